@@ -1,0 +1,51 @@
+"""fjsac_jax: differentiable simulator of a flexible-joint space arm under simple adaptive control."""
+
+from importlib.metadata import PackageNotFoundError, version
+
+from .config import SimConfig as SimConfig
+from .dynamics import coriolis_matrix as coriolis_matrix
+from .dynamics import forward_kinematics as forward_kinematics
+from .dynamics import inverse_kinematics as inverse_kinematics
+from .dynamics import jacobian as jacobian
+from .dynamics import mass_matrix as mass_matrix
+from .dynamics import plant_derivative as plant_derivative
+from .dynamics import rk4_step as rk4_step
+from .dynamics import total_energy as total_energy
+from .gains import CONTROLLERS as CONTROLLERS
+from .gains import Gains as Gains
+from .gains import gains_from_dict as gains_from_dict
+from .gains import gains_to_dict as gains_to_dict
+from .gains import load_gains as load_gains
+from .gains import paper_gains as paper_gains
+from .gains import save_gains as save_gains
+from .gains import validate_gains as validate_gains
+from .metrics import Metrics as Metrics
+from .metrics import MetricStats as MetricStats
+from .metrics import compute_metrics as compute_metrics
+from .metrics import corner_overshoots as corner_overshoots
+from .metrics import metrics_to_dict as metrics_to_dict
+from .metrics import model_following_error as model_following_error
+from .metrics import path_error as path_error
+from .metrics import peak_deflection as peak_deflection
+from .metrics import residual_oscillation as residual_oscillation
+from .metrics import torque_stats as torque_stats
+from .params import PLANT_DEFAULTS as PLANT_DEFAULTS
+from .params import PlantParams as PlantParams
+from .params import default_plant as default_plant
+from .params import plant_batch as plant_batch
+from .params import stack_plants as stack_plants
+from .params import validate_plant as validate_plant
+from .reference_model import ReferenceModel as ReferenceModel
+from .simulate import Rollout as Rollout
+from .simulate import simulate as simulate
+from .simulate import simulate_batch as simulate_batch
+from .stability import check_step_size as check_step_size
+from .trajectory import Trajectory as Trajectory
+from .trajectory import circle_trajectory as circle_trajectory
+from .trajectory import polyline_trajectory as polyline_trajectory
+from .trajectory import square_trajectory as square_trajectory
+
+try:
+    __version__ = version("fjsac-jax")
+except PackageNotFoundError:  # running from a source tree without installing
+    __version__ = "0.0.0"

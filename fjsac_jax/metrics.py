@@ -1,0 +1,218 @@
+"""Reported performance metrics (SPEC §7), exact (hard max) versions.
+
+Every metric is built from :class:`MetricStats`, partial sums and maxima over
+a block of rows that merge associatively, so a sweep can reduce time chunks
+inside its scan and land on the same numbers as a full rollout.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .simulate import Rollout
+from .trajectory import Trajectory
+
+#: Length of the overshoot window after each corner [s] (SPEC §7).
+OVERSHOOT_WINDOW = 5.0
+#: Settling time excluded from the residual-oscillation window [s] (SPEC §7).
+SETTLE_TIME = 2.0
+
+
+class MetricStats(NamedTuple):
+    """Mergeable partial statistics of a block of rows."""
+
+    overshoot_max: jax.Array  # (C,) max of (x_r − C_k)·d_k in window k, −inf if none
+    overshoot_count: jax.Array  # (C,) rows in window k
+    model_sumsq: jax.Array  # () Σ ‖p_m − x_r‖²
+    model_max: jax.Array  # () max ‖p_m − x_r‖
+    path_sumsq: jax.Array  # () Σ ‖x_rd − x_r‖²
+    path_max: jax.Array  # () max ‖x_rd − x_r‖
+    rows: jax.Array  # () number of rows
+    osc_sumsq: jax.Array  # (S,) Σ cross-track² in side window k
+    osc_count: jax.Array  # (S,) rows in side window k
+    torque_sumsq: jax.Array  # () Σ τ_i² over rows and joints
+    torque_peak: jax.Array  # () max |τ_i|
+    deflection_peak: jax.Array  # () max |q_i − q_m,i|
+
+
+class Metrics(NamedTuple):
+    """SPEC §7 metrics of one rollout (inf when it diverged; NaN for an unreached corner)."""
+
+    corner_overshoots: jax.Array  # (C,) [m]
+    model_error_rms: jax.Array  # () [m]
+    model_error_max: jax.Array  # () [m]
+    path_error_rms: jax.Array  # () [m]
+    path_error_max: jax.Array  # () [m]
+    residual_oscillation: jax.Array  # (S,) RMS cross-track per side [m]
+    torque_peak: jax.Array  # () [N·m]
+    torque_rms: jax.Array  # () [N·m]
+    deflection_peak: jax.Array  # () [rad]
+    diverged: jax.Array  # () bool
+
+
+def _geometry(trajectory: Trajectory):
+    wp, ts = trajectory.waypoints, trajectory.times
+    seg = wp[1:] - wp[:-1]
+    direction = seg / jnp.linalg.norm(seg, axis=-1, keepdims=True)
+    normal = jnp.stack([-direction[:, 1], direction[:, 0]], axis=-1)
+    return wp, ts, direction, normal
+
+
+def metric_stats(
+    t: jax.Array,
+    x_r: jax.Array,
+    p_m: jax.Array,
+    x_rd: jax.Array,
+    tau: jax.Array,
+    deflection: jax.Array,
+    trajectory: Trajectory,
+    overshoot_window: float = OVERSHOOT_WINDOW,
+) -> MetricStats:
+    """Partial statistics of rows ``t`` (N,), positions (N, 2), torques and deflections (N, 2)."""
+    wp, ts, direction, normal = _geometry(trajectory)
+    corners, t_k, d_k = wp[1:-1], ts[1:-1], direction[:-1]
+    eps = 1e-9 * (1.0 + ts[-1])
+    in_win = (t[:, None] >= t_k - eps) & (t[:, None] <= t_k + overshoot_window + eps)
+    along = jnp.einsum("nkj,kj->nk", x_r[:, None, :] - corners, d_k)
+    side_win = (t[:, None] >= ts[:-1] + SETTLE_TIME - eps) & (t[:, None] < ts[1:] - eps)
+    cross = jnp.einsum("nkj,kj->nk", x_r[:, None, :] - wp[:-1], normal)
+    model = jnp.sum((p_m - x_r) ** 2, axis=-1)
+    path = jnp.sum((x_rd - x_r) ** 2, axis=-1)
+    zero = jnp.zeros((), t.dtype)
+    return MetricStats(
+        overshoot_max=jnp.max(jnp.where(in_win, along, -jnp.inf), axis=0, initial=-jnp.inf),
+        overshoot_count=jnp.sum(in_win, axis=0),
+        model_sumsq=jnp.sum(model),
+        model_max=jnp.sqrt(jnp.max(model, initial=zero)),
+        path_sumsq=jnp.sum(path),
+        path_max=jnp.sqrt(jnp.max(path, initial=zero)),
+        rows=jnp.asarray(t.shape[0]),
+        osc_sumsq=jnp.sum(jnp.where(side_win, cross**2, 0.0), axis=0),
+        osc_count=jnp.sum(side_win, axis=0),
+        torque_sumsq=jnp.sum(tau**2),
+        torque_peak=jnp.max(jnp.abs(tau), initial=zero),
+        deflection_peak=jnp.max(jnp.abs(deflection), initial=zero),
+    )
+
+
+def merge_stats(a: MetricStats, b: MetricStats) -> MetricStats:
+    """Combine the statistics of two disjoint blocks of rows."""
+    maxed = {"overshoot_max", "model_max", "path_max", "torque_peak", "deflection_peak"}
+    return MetricStats(
+        *(
+            jnp.maximum(x, y) if name in maxed else x + y
+            for name, x, y in zip(MetricStats._fields, a, b, strict=True)
+        )
+    )
+
+
+def finalize_stats(stats: MetricStats, diverged: jax.Array) -> Metrics:
+    """Turn statistics into :class:`Metrics`; a diverged run reports inf everywhere."""
+    reached = stats.overshoot_count > 0
+    overshoot = jnp.where(reached, jnp.maximum(0.0, stats.overshoot_max), jnp.nan)
+    rows = jnp.maximum(stats.rows, 1)
+    osc = jnp.where(
+        stats.osc_count > 0, jnp.sqrt(stats.osc_sumsq / jnp.maximum(stats.osc_count, 1)), jnp.nan
+    )
+    metrics = Metrics(
+        corner_overshoots=overshoot,
+        model_error_rms=jnp.sqrt(stats.model_sumsq / rows),
+        model_error_max=stats.model_max,
+        path_error_rms=jnp.sqrt(stats.path_sumsq / rows),
+        path_error_max=stats.path_max,
+        residual_oscillation=osc,
+        torque_peak=stats.torque_peak,
+        torque_rms=jnp.sqrt(stats.torque_sumsq / (2 * rows)),
+        deflection_peak=stats.deflection_peak,
+        diverged=diverged,
+    )
+    inf = jnp.asarray(jnp.inf, stats.model_sumsq.dtype)
+    return metrics._replace(
+        **{
+            name: jnp.where(diverged, inf, value)
+            for name, value in metrics._asdict().items()
+            if name != "diverged"
+        }
+    )
+
+
+def rollout_stats(rollout: Rollout, overshoot_window: float = OVERSHOOT_WINDOW) -> MetricStats:
+    """:class:`MetricStats` of a whole single rollout."""
+    return metric_stats(
+        rollout.t,
+        rollout.y[:, :2],
+        rollout.y_m[:, :2],
+        rollout.x_rd,
+        rollout.tau,
+        rollout.q - rollout.q_m,
+        rollout.trajectory,
+        overshoot_window,
+    )
+
+
+def _single(rollout: Rollout, overshoot_window: float) -> Metrics:
+    return finalize_stats(rollout_stats(rollout, overshoot_window), rollout.diverged)
+
+
+def compute_metrics(rollout: Rollout, overshoot_window: float = OVERSHOOT_WINDOW) -> Metrics:
+    """All SPEC §7 metrics of a rollout (a batched rollout gives batched metrics).
+
+    Example:
+        >>> import fjsac_jax as fj
+        >>> m = fj.compute_metrics(fj.simulate(fj.default_plant(), fj.paper_gains()))
+        >>> float(m.torque_peak) > 0
+        True
+    """
+    fn = _single
+    for _ in range(np.ndim(rollout.t) - 1):
+        fn = jax.vmap(fn, in_axes=(0, None))
+    return fn(rollout, overshoot_window)
+
+
+def corner_overshoots(rollout: Rollout, overshoot_window: float = OVERSHOOT_WINDOW) -> jax.Array:
+    """How far the end effector runs past each corner along the arriving side, (3,) [m]."""
+    return compute_metrics(rollout, overshoot_window).corner_overshoots
+
+
+def model_following_error(rollout: Rollout) -> tuple[jax.Array, jax.Array]:
+    """RMS and max of ‖p_m − x_r‖ over the run [m]."""
+    m = compute_metrics(rollout)
+    return m.model_error_rms, m.model_error_max
+
+
+def path_error(rollout: Rollout) -> tuple[jax.Array, jax.Array]:
+    """RMS and max of ‖x_rd − x_r‖ over the run [m]."""
+    m = compute_metrics(rollout)
+    return m.path_error_rms, m.path_error_max
+
+
+def residual_oscillation(rollout: Rollout) -> jax.Array:
+    """RMS cross-track deviation over ``[t_k + 2 s, t_k+1)`` for each side [m]."""
+    return compute_metrics(rollout).residual_oscillation
+
+
+def torque_stats(rollout: Rollout) -> tuple[jax.Array, jax.Array]:
+    """Peak |τ_i| and RMS τ over joints and rows [N·m]."""
+    m = compute_metrics(rollout)
+    return m.torque_peak, m.torque_rms
+
+
+def peak_deflection(rollout: Rollout) -> jax.Array:
+    """Peak joint deflection |q − q_m| [rad]."""
+    return compute_metrics(rollout).deflection_peak
+
+
+def metrics_to_dict(metrics: Metrics) -> dict[str, Any]:
+    """JSON-ready dict (floats / lists; inf and NaN kept as floats)."""
+    out: dict[str, Any] = {}
+    for name, value in metrics._asdict().items():
+        arr = np.asarray(value)
+        if name == "diverged":
+            out[name] = arr.tolist()
+        else:
+            out[name] = arr.astype(float).tolist()
+    return out

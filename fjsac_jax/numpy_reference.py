@@ -1,0 +1,159 @@
+"""Pure-NumPy reference of the SPEC: square path, DSAC / DMSAC, RK4 + Tustin.
+
+Written from SPEC.md alone, sharing no helper with the JAX code, so that the
+two can check each other. It is slow (a Python loop of scalar arithmetic) and
+only meant for tests and the benchmark's baseline.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def reference_simulate(
+    stiffness=(500.0, 500.0),
+    gains: dict | None = None,
+    controller: str = "DSAC",
+    dt: float = 1e-3,
+    duration: float = 60.0,
+    omega_n: float = 10.0,
+    zeta: float = 0.9,
+    beta: float = 0.0,
+    link_lengths=(6.3, 6.3),
+    link_masses=(1.0, 1.0),
+    motor_inertias=(0.1, 0.1),
+) -> dict[str, np.ndarray]:
+    """Simulate the paper's square with the paper's arm; return the recorded rows.
+
+    Args:
+        stiffness: joint stiffness k1, k2 [N·m/rad].
+        gains: dict of diagonals (keys as in the gains JSON); the paper's if None.
+        controller: "DSAC" or "DMSAC".
+        dt: step [s]; duration: horizon [s].
+        omega_n, zeta, beta: reference model (SPEC §4).
+        link_lengths, link_masses, motor_inertias: the arm (SPEC §1).
+
+    Returns:
+        Dict with ``t`` (N,), ``y`` (N, 4), ``y_m`` (N, 4), ``x_rd`` (N, 2),
+        ``tau`` (N, 2), ``q`` (N, 2), ``q_m`` (N, 2).
+    """
+    if gains is None:
+        gains = _paper(controller)
+    l1, l2 = link_lengths
+    m1, m2 = link_masses
+    jm1, jm2 = motor_inertias
+    k1, k2 = stiffness
+    # Uniform rods: centre of mass at l/2, inertia m l^2 / 12 about it.
+    i1, i2 = m1 * l1 * l1 / 12.0, m2 * l2 * l2 / 12.0
+    lc1, lc2 = l1 / 2.0, l2 / 2.0
+
+    def accel(q1, q2, w1, w2, p1, p2, tau1, tau2):
+        c2, s2 = math.cos(q2), math.sin(q2)
+        M11 = m1 * lc1**2 + i1 + m2 * (l1**2 + lc2**2 + 2.0 * l1 * lc2 * c2) + i2
+        M12 = m2 * (lc2**2 + l1 * lc2 * c2) + i2
+        M22 = m2 * lc2**2 + i2
+        h = -m2 * l1 * lc2 * s2
+        # C q̇ with C = [[h w2, h (w1 + w2)], [-h w1, 0]]
+        cq1 = h * w2 * w1 + h * (w1 + w2) * w2
+        cq2 = -h * w1 * w1
+        f1 = -cq1 - k1 * (q1 - p1)
+        f2 = -cq2 - k2 * (q2 - p2)
+        inv = np.linalg.inv(np.array([[M11, M12], [M12, M22]]))
+        a1 = inv[0, 0] * f1 + inv[0, 1] * f2
+        a2 = inv[1, 0] * f1 + inv[1, 1] * f2
+        b1 = (tau1 + k1 * (q1 - p1)) / jm1
+        b2 = (tau2 + k2 * (q2 - p2)) / jm2
+        return a1, a2, b1, b2
+
+    def deriv(s, tau, xrd, vrd):
+        q1, q2, w1, w2, p1, p2, v1, v2, mx, my, mvx, mvy = s
+        a1, a2, b1, b2 = accel(q1, q2, w1, w2, p1, p2, tau[0], tau[1])
+        ax = omega_n**2 * (xrd[0] - mx) + 2 * zeta * omega_n * (beta * vrd[0] - mvx)
+        ay = omega_n**2 * (xrd[1] - my) + 2 * zeta * omega_n * (beta * vrd[1] - mvy)
+        return np.array([w1, w2, a1, a2, v1, v2, b1, b2, mvx, mvy, ax, ay])
+
+    corners = [(6.3, -6.3), (6.3, 6.3), (-6.3, 6.3), (-6.3, -6.3), (6.3, -6.3)]
+
+    def desired(t):
+        side = int(math.floor(t / 15.0))
+        if side >= 4:
+            return np.array(corners[4]), np.zeros(2)
+        a, b = np.array(corners[side]), np.array(corners[side + 1])
+        v = (b - a) / 15.0
+        return a + (t - 15.0 * side) * v, v
+
+    feed = controller == "DSAC"
+    n_rows = 3 if feed else 1
+    gp = np.array([gains["gamma_pe"], gains.get("gamma_px", [0] * 4), gains.get("gamma_pu", [0] * 4)])
+    gi = np.array([gains["gamma_ie"], gains.get("gamma_ix", [0] * 4), gains.get("gamma_iu", [0] * 4)])
+    sg = np.array([gains["sigma_e"], gains.get("sigma_x", [0] * 4), gains.get("sigma_u", [0] * 4)])
+    gp, gi, sg = gp[:n_rows], gi[:n_rows], sg[:n_rows]
+    kv = np.broadcast_to(np.asarray(gains["k_v"], dtype=float), (2,))
+
+    s = np.array([0.0, -math.pi / 2, 0.0, 0.0, 0.0, -math.pi / 2, 0.0, 0.0, 6.3, -6.3, 0.0, 0.0])
+    k_int = np.zeros((n_rows, 4))
+    g_old = np.zeros((n_rows, 4))
+    steps = int(round(duration / dt))
+    out = {name: np.zeros((steps, w)) for name, w in
+           [("y", 4), ("y_m", 4), ("x_rd", 2), ("tau", 2), ("q", 2), ("q_m", 2)]}
+    out["t"] = np.zeros(steps)
+    for n in range(steps):
+        t = n * dt
+        q1, q2, w1, w2 = s[0], s[1], s[2], s[3]
+        xr = l1 * math.cos(q1) + l2 * math.cos(q1 + q2)
+        yr = l1 * math.sin(q1) + l2 * math.sin(q1 + q2)
+        jac = np.array([
+            [-l1 * math.sin(q1) - l2 * math.sin(q1 + q2), -l2 * math.sin(q1 + q2)],
+            [l1 * math.cos(q1) + l2 * math.cos(q1 + q2), l2 * math.cos(q1 + q2)],
+        ])
+        vel = jac @ np.array([w1, w2])
+        y = np.array([xr, yr, vel[0], vel[1]])
+        xm = s[8:12].copy()
+        xrd, vrd = desired(t)
+        um = np.concatenate([xrd, vrd])
+        e = xm - y
+        zs = [e, xm, um][:n_rows]
+        g_new = np.array([e * z for z in zs])
+        k_int = ((1 - sg * dt / 2) * k_int + dt / 2 * gi * (g_old + g_new)) / (1 + sg * dt / 2)
+        g_old = g_new
+        K = gp * g_new + k_int
+        u4 = sum(K[r] * zs[r] for r in range(n_rows))
+        force = np.array([u4[0] + u4[2], u4[1] + u4[3]])
+        tau = jac.T @ force + kv * (np.array([w1, w2]) - s[6:8])
+        out["t"][n] = t
+        out["y"][n], out["y_m"][n], out["x_rd"][n] = y, xm, xrd
+        out["tau"][n], out["q"][n], out["q_m"][n] = tau, s[0:2], s[4:6]
+        d1 = deriv(s, tau, xrd, vrd)
+        d2 = deriv(s + dt / 2 * d1, tau, xrd, vrd)
+        d3 = deriv(s + dt / 2 * d2, tau, xrd, vrd)
+        d4 = deriv(s + dt * d3, tau, xrd, vrd)
+        s = s + dt / 6 * (d1 + 2 * d2 + 2 * d3 + d4)
+    return out
+
+
+def reference_overshoots(rows: dict[str, np.ndarray]) -> np.ndarray:
+    """SPEC §7 corner overshoots of the square from recorded rows, (3,)."""
+    corners = np.array([(6.3, 6.3), (-6.3, 6.3), (-6.3, -6.3)])
+    arriving = np.array([(0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)])
+    t, pos = rows["t"], rows["y"][:, :2]
+    result = np.zeros(3)
+    for k in range(3):
+        tk = 15.0 * (k + 1)
+        sel = (t >= tk - 1e-9) & (t <= tk + 5.0 + 1e-9)
+        result[k] = max(0.0, float(np.max((pos[sel] - corners[k]) @ arriving[k])))
+    return result
+
+
+def _paper(controller: str) -> dict:
+    if controller == "DSAC":
+        return {
+            "gamma_pe": [80, 80, 50, 50], "gamma_ie": [120, 120, 150, 150],
+            "gamma_px": [0.1, 0.1, 2, 2], "gamma_ix": [0.2, 0.2, 2, 2],
+            "gamma_pu": [0.1, 0.1, 2, 2], "gamma_iu": [0.2, 0.2, 2, 2],
+            "sigma_e": [0.75, 0.75, 0.15, 0.15], "sigma_x": [0.9, 0.9, 0.4, 0.4],
+            "sigma_u": [0.9, 0.9, 0.4, 0.4], "k_v": [120, 120],
+        }
+    return {"gamma_pe": [150, 150, 25, 25], "gamma_ie": [150, 150, 25, 25],
+            "sigma_e": [0.008, 0.008, 0.023, 0.023], "k_v": [35, 35]}

@@ -1,0 +1,132 @@
+"""Plant parameters of the two-link flexible-joint arm (SPEC §1)."""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import numpy as np
+from jax.typing import ArrayLike
+
+from ._validate import as_vector, is_traced, require_nonnegative, require_positive
+
+#: SPEC §1 defaults: uniform 6.3 m rods of 1 kg, 0.1 kg·m² motors, 500 N·m/rad joints.
+PLANT_DEFAULTS = {
+    "link_lengths": (6.3, 6.3),
+    "link_masses": (1.0, 1.0),
+    "motor_inertias": (0.1, 0.1),
+    "stiffness": (500.0, 500.0),
+}
+
+
+class PlantParams(NamedTuple):
+    """Physical parameters of the arm; every field is a traced array.
+
+    Links are uniform slender rods (centre of mass at ``l/2``, inertia ``m l²/12``);
+    an optional point payload sits at the tip of link 2. All quantities are
+    referred to the link side (gear ratio 1).
+    """
+
+    link_lengths: jax.Array  # (2,) l1, l2 [m]
+    link_masses: jax.Array  # (2,) m1, m2 [kg]
+    motor_inertias: jax.Array  # (2,) J_m1, J_m2 [kg·m²]
+    stiffness: jax.Array  # (2,) k1, k2 [N·m/rad]
+    payload_mass: jax.Array = np.float64(0.0)  # () point mass at the tip [kg]
+
+
+def default_plant(stiffness: ArrayLike = 500.0, payload_mass: float = 0.0) -> PlantParams:
+    """The SPEC §1 default arm with the given joint stiffness.
+
+    Args:
+        stiffness: joint stiffness in N·m/rad, a scalar (both joints) or a 2-vector.
+        payload_mass: point mass at the end effector in kg (0 in the paper).
+
+    Returns:
+        A validated :class:`PlantParams` of float64 NumPy arrays.
+
+    Example:
+        >>> plant = default_plant(200.0)
+        >>> plant.stiffness.tolist()
+        [200.0, 200.0]
+    """
+    plant = PlantParams(
+        link_lengths=np.array(PLANT_DEFAULTS["link_lengths"]),
+        link_masses=np.array(PLANT_DEFAULTS["link_masses"]),
+        motor_inertias=np.array(PLANT_DEFAULTS["motor_inertias"]),
+        stiffness=as_vector("stiffness", stiffness, 2),
+        payload_mass=np.float64(payload_mass),
+    )
+    return validate_plant(plant)
+
+
+def validate_plant(plant: PlantParams, *, batch: bool = False) -> PlantParams:
+    """Check shapes, signs and finiteness; return the plant as float64 arrays.
+
+    Args:
+        plant: the parameters to check. Scalars broadcast to both joints.
+        batch: allow leading batch axes on every field.
+
+    Returns:
+        The same parameters as float64 NumPy arrays (unchanged if traced).
+
+    Raises:
+        ValueError: naming the offending field and what is allowed.
+    """
+    if not isinstance(plant, PlantParams):
+        raise ValueError(f"plant must be a PlantParams, got {type(plant).__name__}")
+    if is_traced(plant):
+        return plant
+    fields = {}
+    for name in ("link_lengths", "link_masses", "motor_inertias", "stiffness"):
+        arr = as_vector(name, getattr(plant, name), 2, batch=batch)
+        require_positive(name, arr)
+        fields[name] = arr
+    payload = np.asarray(plant.payload_mass, dtype=np.float64)
+    if not np.all(np.isfinite(payload)) or (payload.ndim and not batch):
+        raise ValueError(f"payload_mass must be a finite scalar, got {plant.payload_mass!r}")
+    require_nonnegative("payload_mass", payload)
+    return PlantParams(payload_mass=payload, **fields)
+
+
+def stack_plants(plants: list[PlantParams]) -> PlantParams:
+    """Stack single plants into one batched :class:`PlantParams` (leading axis)."""
+    plants = [validate_plant(p) for p in plants]
+    return PlantParams(*(np.stack(leaves) for leaves in zip(*plants, strict=True)))
+
+
+def plant_batch(base: PlantParams | None = None, **fields: ArrayLike) -> PlantParams:
+    """A batch of plants that differ from ``base`` in the given fields.
+
+    Each keyword is a sequence of B values, one per batch member: scalars for
+    ``payload_mass``, scalars (both joints) or 2-vectors for the others. All
+    given sequences must have the same length B.
+
+    Example:
+        >>> batch = plant_batch(stiffness=[200.0, 350.0, 500.0])
+        >>> batch.stiffness.shape
+        (3, 2)
+    """
+    base = validate_plant(base if base is not None else default_plant())
+    if not fields:
+        raise ValueError("plant_batch needs at least one field to vary")
+    unknown = set(fields) - set(PlantParams._fields)
+    if unknown:
+        raise ValueError(f"unknown plant fields {sorted(unknown)}; allowed: {PlantParams._fields}")
+    sizes = {name: len(np.atleast_1d(np.asarray(v, dtype=np.float64))) for name, v in fields.items()}
+    if len(set(sizes.values())) != 1:
+        raise ValueError(f"all varied fields need the same number of values, got {sizes}")
+    (size,) = set(sizes.values())
+    out = {}
+    for name in PlantParams._fields:
+        base_value = np.asarray(getattr(base, name), dtype=np.float64)
+        if name not in fields:
+            out[name] = np.broadcast_to(base_value, (size, *base_value.shape)).copy()
+            continue
+        values = np.asarray(fields[name], dtype=np.float64).reshape(size, -1)
+        if name == "payload_mass":
+            out[name] = values[:, 0]
+        else:
+            out[name] = np.broadcast_to(values, (size, 2)).copy() if values.shape[1] in (1, 2) else None
+            if out[name] is None:
+                raise ValueError(f"{name} values must be scalars or 2-vectors")
+    return validate_plant(PlantParams(**out), batch=True)
