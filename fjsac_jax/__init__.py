@@ -40,6 +40,9 @@ from .simulate import Rollout as Rollout
 from .simulate import simulate as simulate
 from .simulate import simulate_batch as simulate_batch
 from .stability import check_step_size as check_step_size
+from .sweep import SweepResult as SweepResult
+from .sweep import device_mesh as device_mesh
+from .sweep import sweep as sweep
 from .trajectory import Trajectory as Trajectory
 from .trajectory import circle_trajectory as circle_trajectory
 from .trajectory import polyline_trajectory as polyline_trajectory

@@ -85,17 +85,32 @@ def metric_stats(
     zero = jnp.zeros((), t.dtype)
     return MetricStats(
         overshoot_max=jnp.max(jnp.where(in_win, along, -jnp.inf), axis=0, initial=-jnp.inf),
-        overshoot_count=jnp.sum(in_win, axis=0),
+        overshoot_count=jnp.sum(in_win, axis=0, dtype=jnp.int32),
         model_sumsq=jnp.sum(model),
         model_max=jnp.sqrt(jnp.max(model, initial=zero)),
         path_sumsq=jnp.sum(path),
         path_max=jnp.sqrt(jnp.max(path, initial=zero)),
-        rows=jnp.asarray(t.shape[0]),
+        rows=jnp.asarray(t.shape[0], jnp.int32),
         osc_sumsq=jnp.sum(jnp.where(side_win, cross**2, 0.0), axis=0),
-        osc_count=jnp.sum(side_win, axis=0),
+        osc_count=jnp.sum(side_win, axis=0, dtype=jnp.int32),
         torque_sumsq=jnp.sum(tau**2),
         torque_peak=jnp.max(jnp.abs(tau), initial=zero),
         deflection_peak=jnp.max(jnp.abs(deflection), initial=zero),
+    )
+
+
+def empty_stats(trajectory: Trajectory, dtype=jnp.float64) -> MetricStats:
+    """The identity of :func:`merge_stats` (statistics of no rows)."""
+    corners = trajectory.waypoints.shape[0] - 2
+    sides = corners + 1
+    zero = jnp.zeros((), dtype)
+    count = jnp.zeros((), jnp.int32)
+    return MetricStats(
+        overshoot_max=jnp.full((corners,), -jnp.inf, dtype),
+        overshoot_count=jnp.zeros((corners,), jnp.int32),
+        model_sumsq=zero, model_max=zero, path_sumsq=zero, path_max=zero, rows=count,
+        osc_sumsq=jnp.zeros((sides,), dtype), osc_count=jnp.zeros((sides,), jnp.int32),
+        torque_sumsq=zero, torque_peak=zero, deflection_peak=zero,
     )
 
 

@@ -63,7 +63,8 @@ class _Static(NamedTuple):
     remat: bool
 
 
-def _static(config: SimConfig, remat: bool = False) -> _Static:
+def static_config(config: SimConfig, remat: bool = False) -> _Static:
+    """The static (compile-shaping) part of ``config``; ``remat`` checkpoints each block."""
     return _Static(
         config.controller,
         config.num_rows,
@@ -306,7 +307,7 @@ def simulate(
     """
     plant, gains, trajectory, reference = prepare(plant, gains, config, trajectory, reference)
     return _rollout_jit(
-        plant, gains, reference, trajectory, config.dt, config.divergence_bound, _static(config)
+        plant, gains, reference, trajectory, config.dt, config.divergence_bound, static_config(config)
     )
 
 
@@ -348,6 +349,6 @@ def simulate_batch(
         trajectory,
         config.dt,
         config.divergence_bound,
-        _static(config),
+        static_config(config),
         gains_batched,
     )

@@ -1,0 +1,55 @@
+"""Small helpers shared by the experiment scripts (versions, progress, paper numbers)."""
+
+from __future__ import annotations
+
+import platform
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+#: SPEC §8: the paper's published corner overshoots [m] (DMSAC at k = 500 not printed).
+PAPER_OVERSHOOTS = {
+    "DSAC": {"500": [0.031, 0.030, 0.030], "200": [0.080, 0.083, 0.083]},
+    "DMSAC": {"500": None, "200": [0.095, 0.112, 0.094]},
+}
+#: The four paper cases: (figure number, controller, stiffness, file stem).
+PAPER_CASES = [
+    (1, "DSAC", 500.0, "fig1_dsac_nominal"),
+    (2, "DMSAC", 500.0, "fig2_dmsac_nominal"),
+    (3, "DSAC", 200.0, "fig3_dsac_uncertain"),
+    (4, "DMSAC", 200.0, "fig4_dmsac_uncertain"),
+]
+
+
+def versions() -> dict[str, str]:
+    """Versions of the packages and the machine, for the saved results."""
+    import jax
+    import matplotlib
+    import optax
+
+    import fjsac_jax
+
+    return {
+        "fjsac_jax": fjsac_jax.__version__, "jax": jax.__version__, "optax": optax.__version__,
+        "numpy": np.__version__, "matplotlib": matplotlib.__version__,
+        "python": platform.python_version(), "platform": platform.platform(),
+        "devices": [str(d) for d in jax.devices()],
+    }
+
+
+def log(message: str) -> None:
+    """Progress line on stderr with a wall-clock stamp."""
+    print(f"[{time.strftime('%H:%M:%S')}] {message}", file=sys.stderr, flush=True)
+
+
+def jsonable(value: Any) -> Any:
+    """Recursively turn arrays and NumPy scalars into JSON-ready Python values."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.ndarray | np.generic) or hasattr(value, "__array__"):
+        return np.asarray(value).tolist()
+    return value

@@ -1,0 +1,226 @@
+"""``fjsac-reproduce``: the paper's Figs. 1–4, the overshoot table and a plain report."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .common import PAPER_CASES, PAPER_OVERSHOOTS, jsonable, log, versions
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``fjsac-reproduce``."""
+    p = argparse.ArgumentParser(
+        prog="fjsac-reproduce",
+        description="Run the paper's four cases (DSAC / DMSAC, k = 500 and 200 N·m/rad) with the "
+        "paper's gains, for beta = 0 and beta = 1, and write figures, overshoots.json and report.md.",
+    )
+    p.add_argument("--out", default="results/reproduce", help="output folder")
+    p.add_argument("--beta", type=float, default=0.0, help="main reference-model beta (default 0)")
+    p.add_argument("--dt", type=float, default=1e-3, help="integration step in s")
+    p.add_argument("--duration", type=float, default=60.0, help="horizon in s (reduced settings for tests)")
+    p.add_argument("--no-beta-one", action="store_true", help="skip the beta = 1 comparison")
+    return p
+
+
+def run_cases(
+    beta: float, dt: float, duration: float, record_gains: bool = True, plant=None
+) -> dict[str, Any]:
+    """Simulate the four cases; returns ``{stem: (rollout, metrics dict)}``.
+
+    ``plant`` (default: the SPEC §1 defaults) has its stiffness replaced per case.
+    """
+    import fjsac_jax as fj
+
+    base = plant if plant is not None else fj.default_plant()
+    out = {}
+    for _fig, controller, k, stem in PAPER_CASES:
+        cfg = fj.SimConfig(dt=dt, duration=duration, beta=beta, controller=controller, record_gains=record_gains)
+        case_plant = base._replace(stiffness=np.array([k, k]))
+        r = fj.simulate(case_plant, fj.paper_gains(controller), cfg)
+        out[stem] = (r, fj.metrics_to_dict(fj.compute_metrics(r)))
+    return out
+
+
+def _table(cases: dict[str, Any]) -> dict[str, Any]:
+    table: dict[str, Any] = {"DSAC": {}, "DMSAC": {}}
+    for _fig, controller, k, stem in PAPER_CASES:
+        table[controller][f"{k:.0f}"] = cases[stem][1]["corner_overshoots"]
+    return table
+
+
+def claims(cases: dict[str, Any]) -> list[tuple[str, bool, str]]:
+    m = {stem: cases[stem][1] for stem in cases}
+    claims = []
+    for k, d_stem, m_stem in (("500", "fig1_dsac_nominal", "fig2_dmsac_nominal"),
+                              ("200", "fig3_dsac_uncertain", "fig4_dmsac_uncertain")):
+        d, dm = np.asarray(m[d_stem]["corner_overshoots"]), np.asarray(m[m_stem]["corner_overshoots"])
+        per_corner = ", ".join(f"{a:.3f} vs {b:.3f}" for a, b in zip(d, dm, strict=True))
+        claims.append((f"DSAC overshoots less than DMSAC at k = {k} (every corner)", bool(np.all(d < dm)),
+                       f"DSAC vs DMSAC per corner: {per_corner}"))
+        claims.append((f"DSAC overshoots less than DMSAC at k = {k} (worst corner)", bool(d.max() < dm.max()),
+                       f"{d.max():.4f} vs {dm.max():.4f} m"))
+    osc_d = np.nanmean(m["fig3_dsac_uncertain"]["residual_oscillation"])
+    osc_m = np.nanmean(m["fig4_dmsac_uncertain"]["residual_oscillation"])
+    claims.append(("At k = 200 DSAC has larger residual oscillations than DMSAC", bool(osc_d > osc_m),
+                   f"mean residual cross-track RMS {osc_d * 1e3:.2f} vs {osc_m * 1e3:.2f} mm"))
+    stable = not any(m[s]["diverged"] for s in ("fig3_dsac_uncertain", "fig4_dmsac_uncertain"))
+    claims.append(("Gains tuned at k = 500 keep both controllers stable at k = 200", stable,
+                   "no divergence at k = 200" if stable else "a k = 200 case diverged"))
+    return claims
+
+
+def _figure(path: Path, rollout, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    wp = np.asarray(rollout.trajectory.waypoints)
+    xy = np.asarray(rollout.y[:, :2])
+    fig = plt.figure(figsize=(10, 7))
+    ax = fig.add_axes([0.07, 0.08, 0.55, 0.85])
+    ax.plot(wp[:, 0], wp[:, 1], "k--", lw=1, label="desired $x_{r_d}$")
+    ax.plot(xy[:, 0], xy[:, 1], "C0-", lw=1.3, label="actual $x_r$")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(title)
+    ax.legend(loc="center")
+    for i, corner in enumerate(wp[1:4]):
+        inset = fig.add_axes([0.69, 0.71 - 0.31 * i, 0.26, 0.22])
+        near = np.max(np.abs(xy - corner), axis=1) < 0.25
+        inset.plot(wp[:, 0], wp[:, 1], "k--", lw=1)
+        inset.plot(xy[near, 0], xy[near, 1], "C0.", ms=1)
+        inset.set_xlim(corner[0] - 0.2, corner[0] + 0.2)
+        inset.set_ylim(corner[1] - 0.2, corner[1] + 0.2)
+        inset.set_aspect("equal")
+        inset.set_title(f"corner {i + 1} ({corner[0]:+.1f}, {corner[1]:+.1f}) m", fontsize=8)
+        inset.tick_params(labelsize=7)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _timeseries(path: Path, cases: dict[str, Any]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(4, 4, figsize=(16, 11), sharex=True)
+    for col, (_fig, controller, k, stem) in enumerate(PAPER_CASES):
+        r = cases[stem][0]
+        t = np.asarray(r.t)
+        e = np.asarray(r.y_m[:, :2] - r.y[:, :2])
+        axes[0, col].plot(t, np.linalg.norm(e, axis=1) * 1e3)
+        axes[0, col].set_title(f"{controller}, k = {k:.0f}")
+        axes[1, col].plot(t, np.asarray(r.q - r.q_m) * 1e3)
+        axes[2, col].plot(t, np.asarray(r.tau))
+        if r.adaptive_gains is not None:
+            kg = np.asarray(r.adaptive_gains)
+            labels = ["K_e", "K_x", "K_u"]
+            for row in range(kg.shape[1]):
+                axes[3, col].plot(t, kg[:, row, 0], label=f"{labels[row]}[x]")
+                axes[3, col].plot(t, kg[:, row, 2], "--", label=f"{labels[row]}[ẋ]")
+            axes[3, col].legend(fontsize=6)
+        axes[3, col].set_xlabel("t [s]")
+    for row, label in enumerate(["‖p_m − x_r‖ [mm]", "q − q_m [mrad]", "τ [N·m]", "adaptive gain"]):
+        axes[row, 0].set_ylabel(label)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _report(path: Path, main: dict[str, Any], beta: float, beta_one: dict[str, Any] | None) -> None:
+    lines = ["# Reproduction of Ulrich & Sasiadek (2015), Figs. 1–4", "",
+             f"Plant: SPEC §1 defaults; paper gains; reference model β = {beta:g}; dt = 1 ms, RK4 + Tustin.",
+             "Overshoots are the exact SPEC §7 metric of each rollout (nothing fitted afterwards).", "",
+             "| case | ours (m) | paper (m) | ours − paper (m) |", "|---|---|---|---|"]
+    for _fig, controller, k, stem in PAPER_CASES:
+        ours = main[stem][1]["corner_overshoots"]
+        paper = PAPER_OVERSHOOTS[controller][f"{k:.0f}"]
+        fmt = lambda v: ", ".join(f"{x:.3f}" for x in v)  # noqa: E731
+        diff = fmt(np.subtract(ours, paper)) if paper else "—"
+        lines.append(f"| {controller}, k = {k:.0f} | {fmt(ours)} | {fmt(paper) if paper else 'not printed'} | {diff} |")
+    if beta_one is not None:
+        lines += ["", "## Same cases with β = 1 (velocity feed-in)", "",
+                  "| case | ours, β = 1 (m) | paper (m) |", "|---|---|---|"]
+        for _fig, controller, k, stem in PAPER_CASES:
+            paper = PAPER_OVERSHOOTS[controller][f"{k:.0f}"]
+            lines.append(f"| {controller}, k = {k:.0f} | "
+                         + ", ".join(f"{x:.3f}" for x in beta_one[stem][1]["corner_overshoots"])
+                         + f" | {', '.join(f'{x:.3f}' for x in paper) if paper else 'not printed'} |")
+    for label, cases in (("β = %g" % beta, main), ("β = 1", beta_one)):
+        if cases is None:
+            continue
+        lines += ["", f"## The paper's qualitative claims ({label})", ""]
+        for claim, holds, evidence in claims(cases):
+            lines.append(f"- **{'holds' if holds else 'does NOT hold'}**: {claim} — {evidence}")
+    lines += ["", "## Other SPEC §7 metrics (β = %g)" % beta, "",
+              "| case | RMS model error (mm) | RMS path error (mm) | residual osc. per side (mm) | peak τ (N·m) | peak deflection (mrad) |",
+              "|---|---|---|---|---|---|"]
+    for _fig, controller, k, stem in PAPER_CASES:
+        m = main[stem][1]
+        osc = ", ".join(f"{x * 1e3:.2f}" for x in m["residual_oscillation"])
+        lines.append(f"| {controller}, k = {k:.0f} | {m['model_error_rms'] * 1e3:.2f} | {m['path_error_rms'] * 1e3:.1f} "
+                     f"| {osc} | {m['torque_peak']:.2f} | {m['deflection_peak'] * 1e3:.1f} |")
+    lines += ["", "The paper's link masses and motor inertias are not published; the SPEC defaults are a "
+              "documented guess (see `fjsac-calibrate` for a fit to the published overshoots).", ""]
+    path.write_text("\n".join(lines))
+
+
+def run(out: Path, beta: float, dt: float, duration: float, beta_one: bool) -> dict[str, Any]:
+    """Run everything and write the outputs; returns the overshoots.json content."""
+    import fjsac_jax as fj
+    from fjsac_jax.gains import write_json_atomic
+
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    log(f"four paper cases, beta = {beta:g}")
+    main = run_cases(beta, dt, duration)
+    second = None
+    if beta_one and beta != 1.0:
+        log("four paper cases, beta = 1")
+        second = run_cases(1.0, dt, duration, record_gains=False)
+    result: dict[str, Any] = {**_table(main), "paper": PAPER_OVERSHOOTS, "beta": beta,
+                              "metrics": {stem: main[stem][1] for stem in main}}
+    if second is not None:
+        result["beta_1"] = {**_table(second), "metrics": {stem: second[stem][1] for stem in second}}
+    result["claims"] = [{"claim": c, "holds": h, "evidence": e} for c, h, e in claims(main)]
+    result["settings"] = {"dt": dt, "duration": duration, "plant": "SPEC §1 defaults",
+                          "plant_values": jsonable(fj.default_plant()._asdict())}
+    result["versions"] = versions()
+    log("figures")
+    for fig_no, controller, k, stem in PAPER_CASES:
+        _figure(out / f"{stem}.png", main[stem][0],
+                f"Fig. {fig_no}: {controller}, k = {k:.0f} N·m/rad, β = {beta:g}")
+    _timeseries(out / "timeseries.png", main)
+    result["seconds"] = time.perf_counter() - t0
+    write_json_atomic(out / "overshoots.json", jsonable(result))
+    _report(out / "report.md", main, beta, second)
+    log(f"done in {result['seconds']:.1f} s -> {out}")
+    return result
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the process exit code."""
+    args = build_parser().parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    try:
+        result = run(Path(args.out), args.beta, args.dt, args.duration, not args.no_beta_one)
+    except ValueError as exc:
+        print(f"fjsac-reproduce: error: {exc}", file=sys.stderr)
+        return 2
+    print(Path(args.out, "report.md").read_text())
+    return 0 if result else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,308 @@
+"""``fjsac-sweep``: where does a gain set stay safe? Metrics over stiffness (and more)."""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .common import jsonable, log, versions
+
+GRIDS = ("k-payload", "k-inertia", "k1-k2")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``fjsac-sweep``."""
+    p = argparse.ArgumentParser(
+        prog="fjsac-sweep",
+        description="Evaluate gain sets over many plants (vmapped, chunked, sharded over all "
+        "devices): corner overshoot, RMS errors, torque and divergence vs joint stiffness, 2-D "
+        "grids, or Monte-Carlo samples.",
+    )
+    p.add_argument("--gains", action="append", default=[], metavar="FILE",
+                   help="gains JSON (repeatable); default: paper DSAC and paper DMSAC")
+    p.add_argument("--k-min", type=float, default=50.0, help="lowest stiffness [N·m/rad]")
+    p.add_argument("--k-max", type=float, default=1500.0, help="highest stiffness [N·m/rad]")
+    p.add_argument("--num", type=int, default=256, help="points on the stiffness axis")
+    p.add_argument("--log", action="store_true", help="log-spaced stiffness (default linear)")
+    p.add_argument("--joint", choices=("both", "1", "2"), default="both",
+                   help="vary both joints together, or only joint 1 / 2 (the other stays at 500)")
+    p.add_argument("--grid", choices=GRIDS, default=None,
+                   help="2-D grid: stiffness x tip payload, stiffness x motor inertia, or k1 x k2")
+    p.add_argument("--grid-num", type=int, default=24, help="points per axis of the 2-D grid")
+    p.add_argument("--payload-max", type=float, default=5.0, help="largest tip payload [kg] (k-payload)")
+    p.add_argument("--inertia-range", type=float, nargs=2, default=[0.07, 1.0], metavar=("LO", "HI"),
+                   help="motor inertia range [kg·m²] (k-inertia)")
+    p.add_argument("--samples", type=int, default=0,
+                   help="Monte-Carlo: N random plants (k1, k2 log-uniform in [k-min, k-max], masses and "
+                   "motor inertias x U(0.8, 1.2), payload U(0, payload-max))")
+    p.add_argument("--seed", type=int, default=0, help="PRNG seed of the Monte-Carlo samples")
+    p.add_argument("--duration", type=float, default=60.0, help="horizon in s")
+    p.add_argument("--chunk-size", type=int, default=256, help="members per compiled call")
+    p.add_argument("--out", default="results/sweep", help="output folder")
+    return p
+
+
+def _plants(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
+    import jax
+
+    import fjsac_jax as fj
+
+    base = fj.default_plant()
+    if args.num < 1 or args.grid_num < 2 or args.samples < 0:
+        raise ValueError("--num must be >= 1, --grid-num >= 2 and --samples >= 0")
+    if not 0 < args.k_min <= args.k_max:
+        raise ValueError(f"need 0 < --k-min <= --k-max, got {args.k_min}, {args.k_max}")
+    space = np.geomspace if args.log else np.linspace
+    if args.samples:
+        key = jax.random.PRNGKey(args.seed)
+        keys = jax.random.split(key, 4)
+        n = args.samples
+        logk = jax.random.uniform(keys[0], (n, 2), minval=np.log(args.k_min), maxval=np.log(args.k_max))
+        mass = np.asarray(base.link_masses) * np.asarray(jax.random.uniform(keys[1], (n, 2), minval=0.8, maxval=1.2))
+        jm = np.asarray(base.motor_inertias) * np.asarray(jax.random.uniform(keys[2], (n, 2), minval=0.8, maxval=1.2))
+        payload = np.asarray(jax.random.uniform(keys[3], (n,), minval=0.0, maxval=args.payload_max))
+        plants = fj.plant_batch(base, stiffness=np.exp(np.asarray(logk)), link_masses=mass,
+                                motor_inertias=jm, payload_mass=payload)
+        axes = {"kind": "monte-carlo", "seed": args.seed, "samples": n, "prng": "jax.random.PRNGKey",
+                "distributions": {"stiffness": f"log-uniform [{args.k_min}, {args.k_max}] per joint",
+                                  "link_masses": "nominal x U(0.8, 1.2)", "motor_inertias": "nominal x U(0.8, 1.2)",
+                                  "payload_mass": f"U(0, {args.payload_max})"}}
+        return plants, axes
+    if args.grid:
+        ks = space(args.k_min, args.k_max, args.grid_num)
+        if args.grid == "k-payload":
+            other = np.linspace(0.0, args.payload_max, args.grid_num)
+            kk, oo = np.meshgrid(ks, other, indexing="ij")
+            plants = fj.plant_batch(base, stiffness=kk.ravel(), payload_mass=oo.ravel())
+            names = ("stiffness", "payload_mass")
+        elif args.grid == "k-inertia":
+            lo, hi = args.inertia_range
+            other = np.geomspace(lo, hi, args.grid_num)
+            kk, oo = np.meshgrid(ks, other, indexing="ij")
+            plants = fj.plant_batch(base, stiffness=kk.ravel(), motor_inertias=oo.ravel())
+            names = ("stiffness", "motor_inertia")
+        else:
+            other = ks
+            kk, oo = np.meshgrid(ks, other, indexing="ij")
+            plants = fj.plant_batch(base, stiffness=np.stack([kk.ravel(), oo.ravel()], 1))
+            names = ("stiffness_1", "stiffness_2")
+        return plants, {"kind": "grid", "grid": args.grid, "x_name": names[0], "y_name": names[1],
+                        "x": ks.tolist(), "y": other.tolist()}
+    ks = space(args.k_min, args.k_max, args.num)
+    if args.joint == "both":
+        stiff = ks
+    else:
+        stiff = np.full((ks.size, 2), 500.0)
+        stiff[:, int(args.joint) - 1] = ks
+    return fj.plant_batch(base, stiffness=stiff), {"kind": "1d", "joint": args.joint, "stiffness": ks.tolist()}
+
+
+def stable_ranges(k: np.ndarray, diverged: np.ndarray) -> list[list[float]]:
+    """Contiguous stiffness intervals (sampled endpoints) where no run diverged."""
+    ranges, start = [], None
+    for value, bad in zip(k, diverged, strict=True):
+        if not bad and start is None:
+            start = value
+        if bad and start is not None:
+            ranges.append([float(start), float(prev)])
+            start = None
+        prev = value
+    if start is not None:
+        ranges.append([float(start), float(k[-1])])
+    return ranges
+
+
+def _plot_1d(path: Path, axes: dict[str, Any], sets: dict[str, Any]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    k = np.asarray(axes["stiffness"])
+    fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
+    for i, (name, res) in enumerate(sets.items()):
+        m = res["metrics"]
+        over = _worst(m["corner_overshoots"])
+        div = np.asarray(m["diverged"], bool)
+        color = f"C{i}"
+        a1.plot(k, np.where(div, np.nan, over), color=color, label=name)
+        a2.plot(k, np.where(div, np.nan, np.asarray(m["model_error_rms"], float)), color=color, label=name)
+        for lo, hi in _runs(k, div):
+            for ax in (a1, a2):
+                ax.axvspan(lo, hi, color=color, alpha=0.15, lw=0)
+    a1.set_ylabel("worst corner overshoot [m]")
+    a2.set_ylabel("RMS model-following error [m]")
+    for ax in (a1, a2):
+        if any(np.any(np.isfinite(np.asarray(line.get_ydata(), float)) & (np.asarray(line.get_ydata(), float) > 0))
+               for line in ax.get_lines()):
+            ax.set_yscale("log")
+    a2.set_xlabel("joint stiffness k [N·m/rad]" + ("" if axes["joint"] == "both" else f" (joint {axes['joint']})"))
+    a1.set_title("overshoot and error vs stiffness (shaded: diverged)")
+    a1.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _worst(overshoots) -> np.ndarray:
+    """Worst corner per point, ignoring corners the horizon never reached."""
+    arr = np.asarray(overshoots, float)
+    finite_any = np.any(~np.isnan(arr), axis=1)
+    return np.where(finite_any, np.nanmax(np.where(np.isnan(arr), -np.inf, arr), axis=1), np.nan)
+
+
+def _runs(k: np.ndarray, flag: np.ndarray) -> list[tuple[float, float]]:
+    out, start = [], None
+    step = (k[1] - k[0]) / 2 if k.size > 1 else 1.0
+    for value, f in zip(k, flag, strict=True):
+        if f and start is None:
+            start = value
+        if not f and start is not None:
+            out.append((start - step, prev + step))
+            start = None
+        prev = value
+    if start is not None:
+        out.append((start - step, k[-1] + step))
+    return out
+
+
+def _plot_grid(path: Path, axes: dict[str, Any], sets: dict[str, Any]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    x, y = np.asarray(axes["x"]), np.asarray(axes["y"])
+    fig, ax_list = plt.subplots(1, len(sets), figsize=(6 * len(sets), 5), squeeze=False)
+    for ax, (name, res) in zip(ax_list[0], sets.items(), strict=True):
+        m = res["metrics"]
+        over = _worst(m["corner_overshoots"]).reshape(x.size, y.size)
+        div = np.asarray(m["diverged"], bool).reshape(x.size, y.size)
+        im = ax.pcolormesh(x, y, np.where(div, np.nan, over).T, shading="auto", cmap="viridis")
+        if div.any() and (~div).any():
+            ax.contour(x, y, div.T.astype(float), levels=[0.5], colors="r", linewidths=2)
+        fig.colorbar(im, ax=ax, label="worst corner overshoot [m]")
+        ax.set_xlabel(axes["x_name"])
+        ax.set_ylabel(axes["y_name"])
+        ax.set_title(f"{name} (red: stability boundary, blank: diverged)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _plot_mc(path: Path, plants, sets: dict[str, Any]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    k = np.asarray(plants.stiffness)
+    fig, ax_list = plt.subplots(1, len(sets), figsize=(6 * len(sets), 5), squeeze=False)
+    for ax, (name, res) in zip(ax_list[0], sets.items(), strict=True):
+        div = np.asarray(res["metrics"]["diverged"], bool)
+        over = _worst(res["metrics"]["corner_overshoots"])
+        sc = ax.scatter(k[~div, 0], k[~div, 1], c=over[~div], s=12, cmap="viridis")
+        ax.scatter(k[div, 0], k[div, 1], marker="x", c="r", s=16, label="diverged")
+        fig.colorbar(sc, ax=ax, label="worst corner overshoot [m]")
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel("k1 [N·m/rad]")
+        ax.set_ylabel("k2 [N·m/rad]")
+        ax.set_title(f"{name}: {div.sum()} of {div.size} diverged")
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Run the sweep for every gain set and write JSON, CSV and figures."""
+    import fjsac_jax as fj
+    from fjsac_jax.gains import write_json_atomic
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    gain_sets = {}
+    if args.gains:
+        for path in args.gains:
+            gains, controller = fj.load_gains(path)
+            gain_sets[f"{Path(path).stem} ({controller})"] = (gains, controller, str(path))
+    else:
+        for controller in fj.CONTROLLERS:
+            gain_sets[f"paper {controller}"] = (fj.paper_gains(controller), controller, "paper")
+    plants, axes = _plants(args)
+    total = int(np.shape(plants.stiffness)[0])
+    sets: dict[str, Any] = {}
+    for name, (gains, controller, source) in gain_sets.items():
+        log(f"{name}: {total} closed-loop runs of {args.duration:g} s")
+
+        def progress(done, n, seconds):
+            print(f"\r  {done}/{n} runs, {done / max(seconds, 1e-9):.1f} runs/s", end="", file=sys.stderr, flush=True)
+
+        cfg = fj.SimConfig(duration=args.duration, controller=controller)
+        res = fj.sweep(plants, gains, cfg, chunk_size=args.chunk_size, progress=progress)
+        print(file=sys.stderr)
+        metrics = fj.metrics_to_dict(res.metrics)
+        entry = {"controller": controller, "source": source, "metrics": metrics,
+                 "diverged_time": res.diverged_time.tolist(), "seconds": res.seconds,
+                 "runs_per_second": total / res.seconds, "devices": res.devices,
+                 "diverged_count": int(np.sum(metrics["diverged"]))}
+        if axes["kind"] == "1d":
+            entry["stable_ranges"] = stable_ranges(np.asarray(axes["stiffness"]), np.asarray(metrics["diverged"]))
+            log(f"  stable over {entry['stable_ranges']} N·m/rad; {entry['diverged_count']} diverged")
+        sets[name] = entry
+    result = {"axes": axes, "gain_sets": sets, "plants": jsonable(plants._asdict()),
+              "duration": args.duration, "versions": versions()}
+    write_json_atomic(out / "sweep.json", jsonable(result))
+    _write_csv(out / "sweep.csv", plants, sets)
+    if axes["kind"] == "1d":
+        _plot_1d(out / "sweep.png", axes, sets)
+    elif axes["kind"] == "grid":
+        _plot_grid(out / f"grid_{axes['grid']}.png", axes, sets)
+    else:
+        _plot_mc(out / "monte_carlo.png", plants, sets)
+    log(f"wrote {out}")
+    return result
+
+
+def _write_csv(path: Path, plants, sets: dict[str, Any]) -> None:
+    k = np.asarray(plants.stiffness)
+    fields = ["gain_set", "k1", "k2", "payload_mass", "motor_inertia_1", "motor_inertia_2", "diverged",
+              "overshoot_1", "overshoot_2", "overshoot_3", "model_error_rms", "path_error_rms",
+              "torque_peak", "residual_oscillation_mean", "deflection_peak"]
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(fields)
+        for name, entry in sets.items():
+            m = entry["metrics"]
+            for i in range(k.shape[0]):
+                w.writerow([name, k[i, 0], k[i, 1], np.asarray(plants.payload_mass)[i],
+                            np.asarray(plants.motor_inertias)[i, 0], np.asarray(plants.motor_inertias)[i, 1],
+                            m["diverged"][i], *m["corner_overshoots"][i], m["model_error_rms"][i],
+                            m["path_error_rms"][i], m["torque_peak"][i],
+                            float(np.nanmean(m["residual_oscillation"][i])), m["deflection_peak"][i]])
+    tmp.replace(path)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the process exit code."""
+    args = build_parser().parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    try:
+        run(args)
+    except ValueError as exc:
+        print(f"fjsac-sweep: error: {exc}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,32 @@
+import json
+
+import numpy as np
+
+import fjsac_jax as fj
+from experiments import calibrate, reproduce
+
+
+def test_reproduce_reduced_settings(tmp_path):
+    out = tmp_path / "rep"
+    assert reproduce.main(["--out", str(out), "--duration", "21", "--no-beta-one"]) == 0
+    for stem in ("fig1_dsac_nominal", "fig2_dmsac_nominal", "fig3_dsac_uncertain", "fig4_dmsac_uncertain"):
+        assert (out / f"{stem}.png").stat().st_size > 10_000
+    assert (out / "timeseries.png").exists() and (out / "report.md").exists()
+    data = json.loads((out / "overshoots.json").read_text())
+    assert data["beta"] == 0.0 and data["paper"]["DSAC"]["500"] == [0.031, 0.030, 0.030]
+    # The reported overshoot is exactly the SPEC §7 metric of a plain simulate run.
+    r = fj.simulate(fj.default_plant(200.0), fj.paper_gains("DMSAC"), fj.SimConfig(duration=21.0, controller="DMSAC"))
+    ours = np.asarray(data["DMSAC"]["200"], dtype=float)
+    assert np.isfinite(ours[0]) and ours[0] > 0
+    np.testing.assert_allclose(ours[0], float(fj.corner_overshoots(r)[0]), rtol=0, atol=1e-12)
+    assert "does NOT hold" in (out / "report.md").read_text() or "holds" in (out / "report.md").read_text()
+
+
+def test_calibrate_quick(tmp_path):
+    out = tmp_path / "cal"
+    assert calibrate.main(["--quick", "--out", str(out)]) == 0
+    data = json.loads((out / "calibration.json").read_text())
+    assert len(data["history"]) == 3
+    assert data["history"][-1]["loss"] < data["history"][0]["loss"]
+    assert len(data["fitted"]["link_masses"]) == 2
+    assert (out / "calibration.png").exists() and (out / "calibration.md").exists()

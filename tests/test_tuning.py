@@ -1,0 +1,135 @@
+import json
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fjsac_jax as fj
+from tuning import tune
+from tuning.aggregate import aggregate
+from tuning.losses import LossWeights, soft_corner_overshoots
+from tuning.objective import make_objective
+from tuning.optimizer import run_tuning
+from tuning.parametrization import make_parametrization
+
+#: Relative agreement of jax.grad with central finite differences (issue 4).
+GRAD_RTOL = 1e-4
+
+
+def test_soft_overshoot_within_1mm_of_hard_metric():
+    r = fj.simulate(fj.default_plant(200.0), fj.paper_gains())
+    hard = np.asarray(fj.corner_overshoots(r))
+    soft = np.asarray(soft_corner_overshoots(r))
+    assert hard.min() > 0.05  # a typical rollout with cm-level overshoots
+    assert np.all(soft >= hard - 1e-12)  # log-sum-exp never understates
+    assert np.abs(soft - hard).max() < 1e-3
+    # Same on the tuner's decimated sampling.
+    r10 = fj.simulate(fj.default_plant(200.0), fj.paper_gains(), fj.SimConfig(save_every=10))
+    assert np.abs(np.asarray(soft_corner_overshoots(r10)) - hard).max() < 1e-3
+
+
+def test_aggregates():
+    x = jnp.array([1.0, 2.0, 3.0, 10.0, 4.0])
+    assert float(aggregate(x, "mean")) == pytest.approx(4.0)
+    soft = float(aggregate(x, "softmax", temperature=2.0))
+    assert 4.0 < soft < 10.0
+    assert float(aggregate(x, "softmax", temperature=200.0)) == pytest.approx(10.0 - np.log(5) / 200, abs=1e-6)
+    assert float(aggregate(x, "cvar", alpha=0.6)) == pytest.approx(7.0)  # worst 2 of 5
+    assert float(aggregate(x, "cvar", alpha=0.0)) == pytest.approx(4.0)
+    with pytest.raises(ValueError, match="aggregate"):
+        aggregate(x, "median")
+    with pytest.raises(ValueError, match="alpha"):
+        aggregate(x, "cvar", alpha=1.0)
+
+
+def test_parametrization_roundtrip_freeze_bounds():
+    g = fj.paper_gains()
+    p = make_parametrization(g, "DSAC", freeze=["sigma_u", "gamma_pe[1]"], span=10.0)
+    assert p.free.sum() == 38 - 4 - 1
+    assert "gamma_pe[1]" not in p.names and "gamma_pe[0]" in p.names
+    back = p.to_gains(p.init())
+    for a, b in zip(back, g, strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-14)
+    far = p.project(p.init() + 100.0)
+    top = p.to_gains(far)
+    np.testing.assert_allclose(top.gamma_pe, [800, 80, 500, 500], rtol=1e-12)  # entry 1 frozen
+    np.testing.assert_allclose(top.k_v, [180.0, 180.0], rtol=1e-12)  # K_v capped by stability
+    np.testing.assert_allclose(top.sigma_u, g.sigma_u)
+    dm = make_parametrization(fj.paper_gains("DMSAC"), "DMSAC")
+    assert dm.free.sum() == 4 + 4 + 4 + 2
+    with pytest.raises(ValueError, match="unknown gain entry"):
+        make_parametrization(g, "DSAC", tune=["gamma_zz"])
+    with pytest.raises(ValueError, match="starting value is 0"):
+        make_parametrization(fj.paper_gains("DMSAC"), "DSAC")
+
+
+@pytest.mark.slow
+def test_grad_of_full_60s_loss_matches_finite_differences():
+    p = make_parametrization(fj.paper_gains(), "DSAC")
+    plants = fj.plant_batch(stiffness=[300.0, 700.0])
+    obj = make_objective(p, plants, fj.SimConfig(save_every=10), aggregate_method="mean")
+    w = LossWeights()
+    theta = p.init()
+    (value, _), grad = obj.value_and_grad(theta, w)
+    names = p.names
+    h = 1e-5
+    checked = 0
+    for entry in ("gamma_pe[0]", "sigma_x[2]", "k_v[0]", "gamma_iu[3]"):
+        i = names.index(entry)
+        e = jnp.zeros_like(theta).at[i].set(h)
+        fd = (float(obj.loss_jit(theta + e, w)[0]) - float(obj.loss_jit(theta - e, w)[0])) / (2 * h)
+        assert abs(float(grad[i])) > 1e-4, entry  # a parameter that matters
+        assert abs(float(grad[i]) - fd) <= GRAD_RTOL * abs(fd), (entry, float(grad[i]), fd)
+        checked += 1
+    assert checked >= 3
+    assert np.isfinite(float(value))
+
+
+def test_remat_does_not_change_the_gradient():
+    p = make_parametrization(fj.paper_gains(), "DSAC", tune=["gamma_pe", "k_v"])
+    plants = fj.plant_batch(stiffness=[400.0])
+    cfg = fj.SimConfig(duration=17.0, save_every=10)
+    g1 = make_objective(p, plants, cfg, remat=True).value_and_grad(p.init(), LossWeights())[1]
+    g2 = make_objective(p, plants, cfg, remat=False).value_and_grad(p.init(), LossWeights())[1]
+    np.testing.assert_allclose(g1, g2, rtol=1e-9, atol=1e-12)
+
+
+def test_quick_cli_run_lowers_loss_writes_files_and_resumes(tmp_path):
+    out = tmp_path / "tune"
+    assert tune.main(["--quick", "--out", str(out)]) == 0
+    for name in ("gains.json", "history.json", "evaluation.json", "tuning.png", "run.json", "checkpoint.npz"):
+        assert (out / name).exists(), name
+    hist = json.loads((out / "history.json").read_text())["history"]
+    assert len(hist) == 4
+    assert hist[-1]["loss"] < hist[0]["loss"]
+    ev = json.loads((out / "evaluation.json").read_text())
+    assert len(ev["tuned"]["metrics"]["torque_peak"]) == 3
+    gains, controller = fj.load_gains(out / "gains.json")
+    assert controller == "DSAC"
+    # Resume for two more iterations: the first four are kept, two are appended.
+    assert tune.main(["--resume", "--iterations", "6", "--out", str(out)]) == 0
+    hist2 = json.loads((out / "history.json").read_text())["history"]
+    assert len(hist2) == 6
+    assert [h["loss"] for h in hist2[:4]] == [h["loss"] for h in hist]
+    assert hist2[4]["iteration"] == 4
+
+
+def test_diverging_iterates_are_rejected_and_never_saved():
+    p = make_parametrization(fj.paper_gains(), "DSAC", span=1e4, bounds={"k_v": (1.0, 180.0)})
+    plants = fj.plant_batch(stiffness=[200.0])
+    cfg = fj.SimConfig(duration=16.0, save_every=10)
+    obj = make_objective(p, plants, cfg)
+    res = run_tuning(obj, iterations=6, lr=3.0, progress=False)
+    rejected = [h for h in res.history if h["rejected"]]
+    assert rejected, "lr = 3 in log space should step into divergence"
+    best = p.to_gains(jnp.asarray(res.best_theta))
+    r = fj.simulate(fj.default_plant(200.0), best, cfg)
+    assert not bool(r.diverged)
+    assert res.best_loss <= min(h["loss"] for h in res.history if not h["rejected"])
+
+
+def test_cli_bad_input():
+    assert tune.main(["--train-k", "200,-5", "--out", "/tmp/x"]) == 2
+    assert tune.main(["--loss", "speed=3", "--out", "/tmp/x"]) == 2
+    with pytest.raises(ValueError, match="A:B:N"):
+        tune.parse_k_list("1:2")

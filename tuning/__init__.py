@@ -1,0 +1,13 @@
+"""Gradient-based tuning of the DSAC / DMSAC adaptation gains (Optax)."""
+
+from .aggregate import aggregate as aggregate
+from .losses import LossTerms as LossTerms
+from .losses import LossWeights as LossWeights
+from .losses import loss_terms as loss_terms
+from .losses import soft_corner_overshoots as soft_corner_overshoots
+from .objective import Objective as Objective
+from .objective import make_objective as make_objective
+from .parametrization import GainParametrization as GainParametrization
+from .parametrization import make_parametrization as make_parametrization
+from .optimizer import TuneResult as TuneResult
+from .optimizer import run_tuning as run_tuning

@@ -1,0 +1,76 @@
+"""Figures of a tuning run (matplotlib, no display needed)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+
+def plot_tuning(path, history: list[dict[str, Any]], evaluation: dict[str, Any], rollout) -> None:
+    """Loss curve, overshoot/torque vs stiffness (paper vs tuned), tuned path over the square."""
+    fig, axes = plt.subplots(2, 2, figsize=(12, 9))
+    ax = axes[0, 0]
+    its = [h["iteration"] for h in history]
+    ax.semilogy(its, [h["loss"] for h in history], "k-", label="loss")
+    for name in ("overshoot", "tracking", "oscillation"):
+        ax.semilogy(its, [np.mean(h[name]) for h in history], label=f"mean {name} [m]", alpha=0.7)
+    rejected = [h["iteration"] for h in history if h.get("rejected")]
+    if rejected:
+        ax.plot(rejected, [history[i]["loss"] for i in range(len(history)) if history[i].get("rejected")],
+                "rx", label="rejected (diverged)")
+    ax.set_xlabel("iteration")
+    ax.set_title("training loss and smooth terms (train batch)")
+    ax.legend(fontsize=8)
+    ks = np.asarray(evaluation["stiffness"])
+    for key, style in (("paper", "o--"), ("tuned", "s-")):
+        m = evaluation[key]["metrics"]
+        overs = np.asarray(m["corner_overshoots"], dtype=float)
+        axes[0, 1].plot(ks, np.nanmax(overs, axis=1), style, label=key)
+        axes[1, 0].plot(ks, m["torque_peak"], style, label=f"{key} peak torque")
+        axes[1, 0].plot(ks, np.asarray(m["model_error_rms"]) * 1e3, style, alpha=0.5,
+                        label=f"{key} RMS model error [mm]")
+    for k in evaluation.get("train_k", []):
+        axes[0, 1].axvline(k, color="0.85", zorder=0)
+    axes[0, 1].set_xlabel("joint stiffness k [N·m/rad]")
+    axes[0, 1].set_ylabel("worst corner overshoot [m]")
+    axes[0, 1].set_title("held-out evaluation (grey: train k)")
+    axes[0, 1].legend()
+    axes[1, 0].set_xlabel("joint stiffness k [N·m/rad]")
+    axes[1, 0].set_title("peak torque [N·m] and RMS model-following error")
+    axes[1, 0].legend(fontsize=8)
+    ax = axes[1, 1]
+    wp = np.asarray(rollout.trajectory.waypoints)
+    ax.plot(wp[:, 0], wp[:, 1], "k--", lw=1, label="desired")
+    ax.plot(np.asarray(rollout.y[:, 0]), np.asarray(rollout.y[:, 1]), "C1-", lw=1.2, label="tuned")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title(evaluation.get("trajectory_title", "tuned end-effector path"))
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_pareto(path, points: list[dict[str, Any]], paper: dict[str, Any]) -> None:
+    """Worst overshoot and RMS error against peak torque, paper gains marked."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4.5))
+    peak = [p["summary"]["torque_peak"] for p in points]
+    for ax, key, label in ((axes[0], "worst_overshoot", "worst corner overshoot [m]"),
+                           (axes[1], "model_error_rms", "worst RMS model-following error [m]")):
+        ax.plot(peak, [p["summary"][key] for p in points], "o-", label="tuned (torque weight sweep)")
+        for p, x in zip(points, peak, strict=True):
+            ax.annotate(f"w={p['torque_weight']:g}", (x, p["summary"][key]), fontsize=7)
+        ax.plot(paper["summary"]["torque_peak"], paper["summary"][key], "r*", ms=14, label="paper gains")
+        ax.set_xlabel("peak torque over held-out k [N·m]")
+        ax.set_ylabel(label)
+        ax.legend(fontsize=8)
+    fig.suptitle("Pareto front of the torque-penalty weight")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
