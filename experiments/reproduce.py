@@ -55,6 +55,7 @@ def _table(cases: dict[str, Any]) -> dict[str, Any]:
 
 
 def claims(cases: dict[str, Any]) -> list[tuple[str, bool, str]]:
+    """Check the paper's qualitative claims (SPEC §8) on the four cases."""
     m = {stem: cases[stem][1] for stem in cases}
     claims = []
     for k, d_stem, m_stem in (("500", "fig1_dsac_nominal", "fig2_dmsac_nominal"),
@@ -155,19 +156,21 @@ def _report(path: Path, main: dict[str, Any], beta: float, beta_one: dict[str, A
             lines.append(f"| {controller}, k = {k:.0f} | "
                          + ", ".join(f"{x:.3f}" for x in beta_one[stem][1]["corner_overshoots"])
                          + f" | {', '.join(f'{x:.3f}' for x in paper) if paper else 'not printed'} |")
-    for label, cases in (("β = %g" % beta, main), ("β = 1", beta_one)):
+    for label, cases in ((f"β = {beta:g}", main), ("β = 1", beta_one)):
         if cases is None:
             continue
         lines += ["", f"## The paper's qualitative claims ({label})", ""]
         for claim, holds, evidence in claims(cases):
             lines.append(f"- **{'holds' if holds else 'does NOT hold'}**: {claim} — {evidence}")
-    lines += ["", "## Other SPEC §7 metrics (β = %g)" % beta, "",
-              "| case | RMS model error (mm) | RMS path error (mm) | residual osc. per side (mm) | peak τ (N·m) | peak deflection (mrad) |",
+    lines += ["", f"## Other SPEC §7 metrics (β = {beta:g})", "",
+              "| case | RMS model error (mm) | RMS path error (mm) | residual osc. per side (mm) | peak τ (N·m) "
+              "| peak deflection (mrad) |",
               "|---|---|---|---|---|---|"]
     for _fig, controller, k, stem in PAPER_CASES:
         m = main[stem][1]
         osc = ", ".join(f"{x * 1e3:.2f}" for x in m["residual_oscillation"])
-        lines.append(f"| {controller}, k = {k:.0f} | {m['model_error_rms'] * 1e3:.2f} | {m['path_error_rms'] * 1e3:.1f} "
+        lines.append(f"| {controller}, k = {k:.0f} | {m['model_error_rms'] * 1e3:.2f} "
+                     f"| {m['path_error_rms'] * 1e3:.1f} "
                      f"| {osc} | {m['torque_peak']:.2f} | {m['deflection_peak'] * 1e3:.1f} |")
     lines += ["", "The paper's link masses and motor inertias are not published; the SPEC defaults are a "
               "documented guess (see `fjsac-calibrate` for a fit to the published overshoots).", ""]

@@ -102,19 +102,23 @@ def _plants(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
     return fj.plant_batch(base, stiffness=stiff), {"kind": "1d", "joint": args.joint, "stiffness": ks.tolist()}
 
 
+def _segments(flag: np.ndarray) -> list[tuple[int, int]]:
+    """Index ranges ``(first, last)`` of the runs of True in ``flag``."""
+    out, start = [], None
+    for i, f in enumerate(np.asarray(flag, bool)):
+        if f and start is None:
+            start = i
+        if not f and start is not None:
+            out.append((start, i - 1))
+            start = None
+    if start is not None:
+        out.append((start, len(flag) - 1))
+    return out
+
+
 def stable_ranges(k: np.ndarray, diverged: np.ndarray) -> list[list[float]]:
     """Contiguous stiffness intervals (sampled endpoints) where no run diverged."""
-    ranges, start = [], None
-    for value, bad in zip(k, diverged, strict=True):
-        if not bad and start is None:
-            start = value
-        if bad and start is not None:
-            ranges.append([float(start), float(prev)])
-            start = None
-        prev = value
-    if start is not None:
-        ranges.append([float(start), float(k[-1])])
-    return ranges
+    return [[float(k[a]), float(k[b])] for a, b in _segments(~np.asarray(diverged, bool))]
 
 
 def _plot_1d(path: Path, axes: dict[str, Any], sets: dict[str, Any]) -> None:
@@ -157,18 +161,9 @@ def _worst(overshoots) -> np.ndarray:
 
 
 def _runs(k: np.ndarray, flag: np.ndarray) -> list[tuple[float, float]]:
-    out, start = [], None
+    """Shaded intervals (half a step beyond the sampled ends) where ``flag`` holds."""
     step = (k[1] - k[0]) / 2 if k.size > 1 else 1.0
-    for value, f in zip(k, flag, strict=True):
-        if f and start is None:
-            start = value
-        if not f and start is not None:
-            out.append((start - step, prev + step))
-            start = None
-        prev = value
-    if start is not None:
-        out.append((start - step, k[-1] + step))
-    return out
+    return [(k[a] - step, k[b] + step) for a, b in _segments(flag)]
 
 
 def _plot_grid(path: Path, axes: dict[str, Any], sets: dict[str, Any]) -> None:

@@ -31,9 +31,14 @@ def reference_simulate(
         stiffness: joint stiffness k1, k2 [N·m/rad].
         gains: dict of diagonals (keys as in the gains JSON); the paper's if None.
         controller: "DSAC" or "DMSAC".
-        dt: step [s]; duration: horizon [s].
-        omega_n, zeta, beta: reference model (SPEC §4).
-        link_lengths, link_masses, motor_inertias: the arm (SPEC §1).
+        dt: step [s].
+        duration: horizon [s].
+        omega_n: reference-model natural frequency (SPEC §4).
+        zeta: reference-model damping ratio.
+        beta: reference-model velocity feed-in.
+        link_lengths: the arm's link lengths (SPEC §1).
+        link_masses: the arm's link masses.
+        motor_inertias: the motor inertias.
 
     Returns:
         Dict with ``t`` (N,), ``y`` (N, 4), ``y_m`` (N, 4), ``x_rd`` (N, 2),

@@ -9,6 +9,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._validate import is_traced
 from .config import SimConfig
 from .controller import adaptation_rows, cartesian_force, joint_torque, stacked_gains, tustin_integral
 from .dynamics import forward_kinematics, inverse_kinematics, jacobian, plant_derivative, rk4_step
@@ -17,7 +18,6 @@ from .params import PlantParams, validate_plant
 from .reference_model import ReferenceModel, reference_derivative, reference_from_config
 from .stability import check_step_size
 from .trajectory import Trajectory, desired_state, square_trajectory, validate_trajectory
-from ._validate import is_traced
 
 #: A state entry above this magnitude counts as divergence (keeps frozen states finite).
 STATE_BOUND = 1e6

@@ -10,12 +10,12 @@ CONFIGS = [np.array([0.3, -1.2]), np.array([-2.0, 0.7]), np.array([1.1, 2.9])]
 
 def test_mass_matrix_matches_spec_formula():
     q = np.array([0.4, -0.9])
-    m, l = 1.0, 6.3
-    inertia = m * l**2 / 12
+    m, ll = 1.0, 6.3
+    inertia = m * ll**2 / 12
     c2 = np.cos(q[1])
-    m11 = m * l**2 / 4 + inertia + m * (l**2 + l**2 / 4 + l * l * c2) + inertia
-    m12 = m * (l**2 / 4 + l * l / 2 * c2) + inertia
-    m22 = m * l**2 / 4 + inertia
+    m11 = m * ll**2 / 4 + inertia + m * (ll**2 + ll**2 / 4 + ll * ll * c2) + inertia
+    m12 = m * (ll**2 / 4 + ll * ll / 2 * c2) + inertia
+    m22 = m * ll**2 / 4 + inertia
     np.testing.assert_allclose(fj.mass_matrix(PLANT, q), [[m11, m12], [m12, m22]], rtol=1e-13)
 
 

@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 import fjsac_jax as fj
-from fjsac_jax.simulate import TRACE_COUNT
 from fjsac_jax.numpy_reference import reference_overshoots, reference_simulate
+from fjsac_jax.simulate import TRACE_COUNT
 
 from .conftest import REFERENCE_TOL
 

@@ -77,7 +77,8 @@ def test_stable_ranges():
 
 def test_sweep_cli_1d_grid_and_monte_carlo(tmp_path):
     out = tmp_path / "s"
-    assert sweep_cli.main(["--num", "4", "--k-min", "100", "--k-max", "900", "--duration", "16", "--out", str(out)]) == 0
+    args = ["--num", "4", "--k-min", "100", "--k-max", "900", "--duration", "16", "--out", str(out)]
+    assert sweep_cli.main(args) == 0
     data = json.loads((out / "sweep.json").read_text())
     assert set(data["gain_sets"]) == {"paper DSAC", "paper DMSAC"}
     assert len(data["gain_sets"]["paper DSAC"]["metrics"]["diverged"]) == 4

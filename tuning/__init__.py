@@ -7,7 +7,7 @@ from .losses import loss_terms as loss_terms
 from .losses import soft_corner_overshoots as soft_corner_overshoots
 from .objective import Objective as Objective
 from .objective import make_objective as make_objective
-from .parametrization import GainParametrization as GainParametrization
-from .parametrization import make_parametrization as make_parametrization
 from .optimizer import TuneResult as TuneResult
 from .optimizer import run_tuning as run_tuning
+from .parametrization import GainParametrization as GainParametrization
+from .parametrization import make_parametrization as make_parametrization

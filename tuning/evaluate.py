@@ -8,9 +8,9 @@ import numpy as np
 
 from fjsac_jax.config import SimConfig
 from fjsac_jax.gains import Gains
-from fjsac_jax.metrics import compute_metrics, metrics_to_dict
+from fjsac_jax.metrics import metrics_to_dict
 from fjsac_jax.params import PlantParams, default_plant, plant_batch
-from fjsac_jax.simulate import simulate_batch
+from fjsac_jax.sweep import sweep
 
 #: The issue's goal for tuned vs paper gains on the held-out stiffness values.
 GOAL = {
@@ -27,23 +27,17 @@ def evaluate_gains(
     config: SimConfig,
     *,
     base: PlantParams | None = None,
-    chunk: int = 16,
+    chunk: int = 64,
 ) -> dict[str, Any]:
-    """Exact metrics of ``gains`` at each stiffness (full-resolution rollouts, in chunks).
+    """Exact metrics of ``gains`` at each stiffness (every step, reduced inside the scan).
 
     Returns:
         ``{"stiffness": [...], "metrics": {name: per-k values}, "summary": {...}}``.
     """
     stiffness = np.asarray(stiffness, dtype=np.float64)
     base = base if base is not None else default_plant()
-    cfg = config.replace(save_every=1, record_gains=False)
-    per: dict[str, list] = {}
-    for start in range(0, stiffness.size, chunk):
-        ks = stiffness[start : start + chunk]
-        rollouts = simulate_batch(plant_batch(base, stiffness=ks), gains, cfg)
-        d = metrics_to_dict(compute_metrics(rollouts))
-        for name, values in d.items():
-            per.setdefault(name, []).extend(values)
+    result = sweep(plant_batch(base, stiffness=stiffness), gains, config, chunk_size=chunk)
+    per = metrics_to_dict(result.metrics)
     return {"stiffness": stiffness.tolist(), "metrics": per, "summary": summarize(per)}
 
 

@@ -58,7 +58,9 @@ def make_objective(
         parametrization: what is tuned and how.
         plants: batched train plants.
         config: simulation settings (``save_every`` sets the loss's sampling).
-        aggregate_method, temperature, alpha: see :func:`tuning.aggregate`.
+        aggregate_method: ``"mean"``, ``"softmax"`` or ``"cvar"`` (see :func:`tuning.aggregate`).
+        temperature: soft-max temperature of the aggregate.
+        alpha: CVaR level of the aggregate.
         trajectory: desired path (the square by default).
         remat: wrap each recorded block in ``jax.checkpoint`` (bounded memory).
         guards: optional batched "guard" plants (e.g. stiffness beyond the train range)

@@ -17,8 +17,6 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from fjsac_jax.gains import write_json_atomic
-
 from .losses import LossTerms, LossWeights
 from .objective import Objective
 
@@ -128,6 +126,20 @@ def _progress(it: int, total: int, loss: float, best: float, gnorm: float, rate:
     print(msg, end="", file=sys.stderr, flush=True)
 
 
+def _backtrack(objective, weights, state, theta, opt_state, optimizer):
+    """After a diverged iterate: the largest fraction of the last step that stays stable."""
+    good = jnp.asarray(state["good_theta"])
+    delta = theta - good
+    for fraction in (0.5, 0.25, 0.125):
+        candidate = objective.parametrization.project(good + fraction * delta)
+        loss, aux = objective.loss_jit(candidate, weights)
+        if math.isfinite(float(loss)) and not bool(np.any(np.asarray(aux[0].diverged) > 0)):
+            state["backtracks"] = state.get("backtracks", 0) + 1
+            return candidate, opt_state
+    state["scale"] *= 0.5
+    return good, optimizer.init(good)
+
+
 def run_tuning(
     objective: Objective,
     *,
@@ -139,15 +151,21 @@ def run_tuning(
     resume: bool = False,
     on_checkpoint: Callable[[TuneResult], None] | None = None,
     progress: bool = True,
+    time_budget: float | None = None,
+    on_iteration: Callable[[dict[str, Any]], None] | None = None,
 ) -> TuneResult:
     """Minimise the objective with Optax from the parametrisation's starting θ.
 
-    An iterate at which any member diverges is rejected: the loop goes back to
-    the last good iterate, resets Adam's moments (so the momentum that led
-    over the edge is dropped) and halves the step scale; each accepted step
-    grows the scale back by 1.5× up to 1. Every
+    An iterate at which any member diverges is rejected: the loop backtracks
+    from the last good iterate along the same step (½, ¼, ⅛ of it, checked with
+    forward runs only); if all of those diverge too it returns to the good
+    iterate, resets Adam's moments and halves the step scale. Each accepted
+    step grows the scale back by 1.5× up to 1. Every
     ``checkpoint_every`` iterations (and on Ctrl-C) the state is saved and
     ``on_checkpoint`` is called with the best result so far.
+
+    ``time_budget`` (seconds, compilation included) stops the loop early;
+    ``on_iteration`` receives each history row as it is made.
 
     Raises:
         ValueError: for a non-positive iteration count or learning rate, or a
@@ -195,11 +213,10 @@ def run_tuning(
             bad = (not math.isfinite(loss)) or bool(np.any(np.asarray(aux[0].diverged) > 0))
             row["rejected"] = bad
             state["history"].append(row)
+            if on_iteration is not None:
+                on_iteration(row)
             if bad:
-                # Back to the last good iterate, fresh moments, half the step.
-                theta = jnp.asarray(state["good_theta"])
-                opt_state = optimizer.init(theta)
-                state["scale"] *= 0.5
+                theta, opt_state = _backtrack(objective, weights, state, theta, opt_state, optimizer)
             else:
                 if loss < state["best_loss"]:
                     state["best_loss"], state["best_theta"] = loss, np.asarray(theta)
@@ -212,6 +229,8 @@ def run_tuning(
                 _progress(it, iterations, loss, state["best_loss"], float(gnorm), time.perf_counter() - t0)
             if it % checkpoint_every == 0 or it == iterations:
                 checkpoint()
+            if time_budget is not None and time.perf_counter() - t_start > time_budget:
+                break
         # The last update's output has not been evaluated yet: do it (forward only).
         loss, aux = objective.loss_jit(theta, weights)
         if math.isfinite(float(loss)) and not bool(np.any(np.asarray(aux[0].diverged) > 0)):

@@ -223,7 +223,8 @@ def run(settings: dict[str, Any], out: Path, resume: bool) -> dict[str, Any]:
     plot_tuning(out / "tuning.png", result.history, evaluation, shown)
     if settings["pareto"] and not result.interrupted:
         points = []
-        torque_weights = np.geomspace(1.0, 500.0, settings["pareto"]) if settings["pareto"] > 1 else [weights.peak_torque]
+        n = settings["pareto"]
+        torque_weights = np.geomspace(1.0, 500.0, n) if n > 1 else [weights.peak_torque]
         for i, w in enumerate(torque_weights):
             print(f"pareto run {i + 1}/{len(torque_weights)}: peak_torque weight {w:g}", file=sys.stderr)
             sub = out / "pareto" / f"run_{i:02d}"

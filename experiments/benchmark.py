@@ -1,0 +1,230 @@
+"""``fjsac-bench``: how fast is the simulator? Prints a table and writes bench.json.
+
+Every timing is the median of several runs after compilation. Peak memory of
+the gradient is measured in fresh subprocesses (RSS only grows), with and
+without ``jax.checkpoint`` on the scan blocks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .common import log, versions
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``fjsac-bench``."""
+    p = argparse.ArgumentParser(prog="fjsac-bench", description="Benchmark fjsac_jax and write bench.json.")
+    p.add_argument("--out", default="results/bench", help="output folder")
+    p.add_argument("--quick", action="store_true", help="tiny sizes (for tests): 2 s horizon, small batches")
+    p.add_argument("--repeats", type=int, default=5, help="timed runs per item (median)")
+    p.add_argument("--batches", type=int, nargs="*", default=None, help="batch sizes (default 16 256 1024)")
+    p.add_argument("--no-numpy", action="store_true", help="skip the NumPy-reference baseline")
+    p.add_argument("--memory-probe", nargs=4, metavar=("B", "REMAT", "DURATION", "DTYPE"), help=argparse.SUPPRESS)
+    return p
+
+
+def _median_time(fn, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def _block(tree):
+    import jax
+
+    return jax.block_until_ready(tree)
+
+
+def _grad_setup(batch: int, duration: float, dtype: str, remat: bool):
+    import fjsac_jax as fj
+    from tuning.losses import LossWeights
+    from tuning.objective import make_objective
+    from tuning.parametrization import make_parametrization
+
+    param = make_parametrization(fj.paper_gains(), "DSAC")
+    ks = np.linspace(200.0, 800.0, batch)
+    cfg = fj.SimConfig(duration=duration, save_every=10, dtype=dtype)
+    obj = make_objective(param, fj.plant_batch(stiffness=ks), cfg, aggregate_method="cvar", remat=remat)
+    return obj, param.init(), LossWeights()
+
+
+def memory_probe(batch: int, remat: bool, duration: float, dtype: str) -> dict[str, float]:
+    """Run in a fresh process: one value_and_grad, report peak RSS."""
+    obj, theta, w = _grad_setup(batch, duration, dtype, remat)
+    _block(obj.value_and_grad(theta, w))
+    return {"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def _probe_subprocess(batch: int, remat: bool, duration: float, dtype: str) -> float | None:
+    cmd = [sys.executable, "-m", "experiments.benchmark", "--memory-probe", str(batch), str(int(remat)),
+           str(duration), dtype]
+    out = subprocess.run(cmd, capture_output=True, text=True, timeout=1800, env=os.environ.copy())
+    if out.returncode != 0:
+        log(f"memory probe failed: {out.stderr[-500:]}")
+        return None
+    return json.loads(out.stdout.strip().splitlines()[-1])["peak_rss_mb"]
+
+
+def accuracy_table(duration: float) -> dict[str, Any]:
+    """Overshoot and path error of cheaper settings against float64 at dt = 0.1 ms."""
+    import fjsac_jax as fj
+
+    plant, gains = fj.default_plant(200.0), fj.paper_gains()
+
+    def run_at(dt: float, dtype: str):
+        r = fj.simulate(plant, gains, fj.SimConfig(dt=dt, duration=duration, dtype=dtype))
+        return np.asarray(fj.corner_overshoots(r), float), np.asarray(r.y[:, :2], float), np.asarray(r.t)
+
+    log("accuracy of dt / float32 against float64, dt = 0.1 ms")
+    ref_o, ref_y, ref_t = run_at(1e-4, "float64")
+    table = {}
+    for dt, dtype in ((1e-3, "float64"), (1e-3, "float32"), (5e-4, "float64"), (1.5e-3, "float64")):
+        o, y, t = run_at(dt, dtype)
+        stride = round(dt / 1e-4)
+        n = min(y.shape[0], ref_y[::stride].shape[0])
+        pos_err = float(np.max(np.linalg.norm(y[:n] - ref_y[::stride][:n], axis=1)))
+        with np.errstate(invalid="ignore"):
+            over_err = float(np.nanmax(np.abs(o - ref_o))) if np.isfinite(o).any() else float("nan")
+        table[f"dt={dt:g},{dtype}"] = {"max_position_error_m": pos_err, "max_overshoot_error_m": over_err}
+    return {"reference": "float64, dt = 1e-4 s, DSAC paper gains, k = 200", "settings": table}
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Measure everything; returns the bench.json content."""
+    import fjsac_jax as fj
+    from fjsac_jax.gains import write_json_atomic
+    from fjsac_jax.numpy_reference import reference_simulate
+    from fjsac_jax.simulate import TRACE_COUNT  # noqa: F401  (imported to warm the module)
+
+    quick = args.quick
+    duration = 2.0 if quick else 60.0
+    repeats = 1 if quick else args.repeats
+    batches = args.batches or ([2, 4] if quick else [16, 256, 1024])
+    grad_batches = [1, 2] if quick else [1, 16]
+    steps = round(duration / 1e-3)
+    result: dict[str, Any] = {"duration_s": duration, "steps": steps, "repeats": repeats, "quick": quick,
+                              "machine": {"cpu": platform.processor() or platform.machine(),
+                                          "cores": os.cpu_count(), **versions()}}
+    plant, gains = fj.default_plant(350.0), fj.paper_gains()
+    for dtype in ("float64", "float32"):
+        log(f"{dtype}: single rollout")
+        cfg = fj.SimConfig(duration=duration, dtype=dtype)
+        t0 = time.perf_counter()
+        _block(fj.simulate(plant, gains, cfg).y)
+        compile_fwd = time.perf_counter() - t0
+        t = _median_time(lambda cfg=cfg: _block(fj.simulate(plant, gains, cfg).y), repeats)
+        entry: dict[str, Any] = {"single": {"seconds": t, "us_per_step": t / steps * 1e6,
+                                            "compile_plus_first_run_s": compile_fwd}}
+        entry["batched"] = {}
+        for b in batches:
+            log(f"{dtype}: batch {b} (sweep, metrics in the scan)")
+            plants = fj.plant_batch(stiffness=np.linspace(150.0, 900.0, b))
+            _block(fj.sweep(plants, gains, cfg, chunk_size=b).metrics)
+            tb = _median_time(lambda plants=plants, cfg=cfg, b=b: fj.sweep(plants, gains, cfg, chunk_size=b),
+                              max(1, repeats // 2) if b >= 1024 else repeats)
+            entry["batched"][str(b)] = {"seconds": tb, "us_per_member_step": tb / (b * steps) * 1e6,
+                                        "rollouts_per_second": b / tb}
+        entry["grad"] = {}
+        for b in grad_batches:
+            log(f"{dtype}: value_and_grad of the tuning loss, batch {b}")
+            obj, theta, w = _grad_setup(b, duration, dtype, remat=True)
+            t0 = time.perf_counter()
+            _block(obj.value_and_grad(theta, w))
+            compile_grad = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            _block(obj.loss_jit(theta, w))
+            compile_loss = time.perf_counter() - t0
+            tg = _median_time(lambda obj=obj, theta=theta, w=w: _block(obj.value_and_grad(theta, w)), repeats)
+            tf = _median_time(lambda obj=obj, theta=theta, w=w: _block(obj.loss_jit(theta, w)), repeats)
+            entry["grad"][str(b)] = {"grad_seconds": tg, "forward_seconds": tf, "ratio": tg / tf,
+                                     "compile_grad_plus_first_s": compile_grad,
+                                     "compile_forward_plus_first_s": compile_loss}
+        result[dtype] = entry
+    result["accuracy"] = accuracy_table(duration)
+    mem_b = grad_batches[-1]
+    log(f"peak memory of value_and_grad, batch {mem_b}, with and without jax.checkpoint (subprocesses)")
+    result["grad_memory"] = {
+        "batch": mem_b,
+        "remat_peak_rss_mb": _probe_subprocess(mem_b, True, duration, "float64"),
+        "no_remat_peak_rss_mb": _probe_subprocess(mem_b, False, duration, "float64"),
+    }
+    if not args.no_numpy:
+        log("NumPy reference, one rollout")
+        t0 = time.perf_counter()
+        reference_simulate((350.0, 350.0), duration=duration)
+        t_np = time.perf_counter() - t0
+        t64 = result["float64"]["single"]["seconds"]
+        best_batch = min(v["seconds"] / int(k) for k, v in result["float64"]["batched"].items())
+        result["numpy"] = {"seconds": t_np, "us_per_step": t_np / steps * 1e6,
+                           "speedup_single_float64": t_np / t64,
+                           "speedup_batched_per_rollout_float64": t_np / best_batch}
+    out = Path(args.out)
+    write_json_atomic(out / "bench.json", result)
+    _print_table(result)
+    return result
+
+
+def _print_table(r: dict[str, Any]) -> None:
+    print(f"\nfjsac_jax benchmark: {r['steps']} steps ({r['duration_s']:g} s), median of {r['repeats']}, "
+          f"{r['machine']['cores']} cores, jax {r['machine']['jax']}")
+    print(f"{'item':44s} {'float64':>14s} {'float32':>14s}")
+    row = lambda label, f: print(f"{label:44s} {f('float64'):>14s} {f('float32'):>14s}")  # noqa: E731
+    row("one rollout [s]", lambda d: f"{r[d]['single']['seconds']:.4f}")
+    row("one rollout [µs/step]", lambda d: f"{r[d]['single']['us_per_step']:.3f}")
+    row("compile + first rollout [s]", lambda d: f"{r[d]['single']['compile_plus_first_run_s']:.2f}")
+    for b in r["float64"]["batched"]:
+        row(f"batch {b} [µs/member-step]", lambda d, b=b: f"{r[d]['batched'][b]['us_per_member_step']:.4f}")
+        row(f"batch {b} [rollouts/s]", lambda d, b=b: f"{r[d]['batched'][b]['rollouts_per_second']:.1f}")
+    for b in r["float64"]["grad"]:
+        row(f"value_and_grad B={b} [s]", lambda d, b=b: f"{r[d]['grad'][b]['grad_seconds']:.3f}")
+        row(f"value_and_grad / forward B={b}", lambda d, b=b: f"{r[d]['grad'][b]['ratio']:.2f}")
+        row(f"compile + first grad B={b} [s]", lambda d, b=b: f"{r[d]['grad'][b]['compile_grad_plus_first_s']:.2f}")
+    m = r["grad_memory"]
+    print(f"peak RSS of value_and_grad B={m['batch']}: with checkpoint {m['remat_peak_rss_mb']} MB, "
+          f"without {m['no_remat_peak_rss_mb']} MB")
+    print("accuracy vs float64 at dt = 0.1 ms (DSAC, k = 200):")
+    for name, v in r["accuracy"]["settings"].items():
+        print(f"  {name:22s} max position error {v['max_position_error_m']:.2e} m, "
+              f"max overshoot error {v['max_overshoot_error_m']:.2e} m")
+    if "numpy" in r:
+        n = r["numpy"]
+        print(f"NumPy reference: {n['seconds']:.2f} s per rollout ({n['us_per_step']:.1f} µs/step); JAX is "
+              f"{n['speedup_single_float64']:.0f}x faster single, {n['speedup_batched_per_rollout_float64']:.0f}x "
+              "per rollout batched (float64)")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the process exit code."""
+    args = build_parser().parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    if args.memory_probe:
+        b, remat, duration, dtype = args.memory_probe
+        print(json.dumps(memory_probe(int(b), bool(int(remat)), float(duration), dtype)))
+        return 0
+    if args.repeats < 1:
+        print("fjsac-bench: error: --repeats must be >= 1", file=sys.stderr)
+        return 2
+    run(args)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

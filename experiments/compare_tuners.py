@@ -1,0 +1,369 @@
+"""``fjsac-compare``: gradient tuning head-to-head with the black-box tuners.
+
+Every method minimises the same loss (``tuning.make_objective``: same train
+stiffness batch, guards, weights and aggregation), from the same starting gains,
+in the same log-space parametrisation and bounds, on the same jitted, vmapped
+simulator, under the same wall-clock budget (compilation included). Cost is
+counted in closed-loop rollouts of the full horizon; a gradient counts as its
+measured cost ``(t_grad / t_forward) × batch``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .common import jsonable, log, versions
+
+METHODS = ("gradient", "cmaes", "optuna", "random", "finite_difference")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The argument parser of ``fjsac-compare``."""
+    p = argparse.ArgumentParser(
+        prog="fjsac-compare",
+        description="Compare the Optax gradient tuner with CMA-ES, Optuna (TPE), random search and "
+        "finite-difference gradients on the same loss, budget and simulator.",
+    )
+    p.add_argument("--budget-seconds", type=float, default=80.0, help="wall-clock budget per method and seed")
+    p.add_argument("--seeds", type=int, default=3, help="seeds per method (default 3)")
+    p.add_argument("--methods", nargs="*", default=list(METHODS), choices=METHODS)
+    p.add_argument("--controller", choices=("DSAC", "DMSAC"), default="DSAC")
+    p.add_argument("--duration", type=float, default=60.0, help="horizon in s")
+    p.add_argument("--eval-k", default="150:900:25", help="held-out stiffness values ('A:B:N' or a list)")
+    p.add_argument("--out", default="results/compare", help="output folder")
+    p.add_argument("--quick", action="store_true", help="tiny run for tests (16 s horizon, 1 seed, 3 s budget)")
+    return p
+
+
+class Budget:
+    """Records (seconds, best loss so far, rollouts) as a method evaluates θ's."""
+
+    def __init__(self, seconds: float, batch: int):
+        self.seconds, self.batch = seconds, batch
+        self.t0 = time.perf_counter()
+        self.best, self.best_theta, self.rollouts = math.inf, None, 0.0
+        self.curve: list[list[float]] = []
+
+    def elapsed(self) -> float:
+        """Seconds since the method started."""
+        return time.perf_counter() - self.t0
+
+    def done(self) -> bool:
+        """Whether the budget is spent."""
+        return self.elapsed() >= self.seconds
+
+    def report(self, losses: np.ndarray, thetas: np.ndarray, rollouts: float, valid: np.ndarray) -> None:
+        """Account for evaluated θ's (invalid = a diverged member) and their cost."""
+        self.rollouts += rollouts
+        losses = np.where(valid & np.isfinite(losses), losses, np.inf)
+        i = int(np.argmin(losses))
+        if losses[i] < self.best:
+            self.best, self.best_theta = float(losses[i]), np.asarray(thetas[i])
+        self.curve.append([self.elapsed(), self.best, self.rollouts])
+
+
+def _batched_loss(objective, weights):
+    import jax
+
+    fn = jax.jit(jax.vmap(lambda th: objective.loss(th, weights)))
+
+    def evaluate(thetas: np.ndarray):
+        loss, (terms, _member) = fn(np.asarray(thetas))
+        diverged = np.asarray(terms.diverged).reshape(len(thetas), -1).max(axis=1) > 0
+        return np.asarray(loss, float), ~diverged
+
+    return evaluate
+
+
+def run_gradient(objective, weights, theta0, budget: Budget, seed: int, cost: float, t_grad: float) -> None:
+    """The Optax tuner (deterministic from the start: seeds differ only in timing)."""
+    from tuning.optimizer import run_tuning
+
+    est_iter = max(5, int(budget.seconds / max(t_grad, 1e-3)))
+
+    def on_iteration(row):
+        budget.report(np.array([row["loss"]]), np.array([np.nan]), cost, np.array([not row["rejected"]]))
+
+    res = run_tuning(objective, iterations=est_iter, lr=0.2, weights=weights, progress=False,
+                     time_budget=budget.seconds, on_iteration=on_iteration)
+    budget.best_theta = res.best_theta
+    budget.best = min(budget.best, res.best_loss)
+
+
+def run_cmaes(evaluate, theta0, lower, upper, budget: Budget, seed: int, members: int) -> None:
+    """Pycma CMA-ES, each population evaluated as one vmapped batch."""
+    import cma
+
+    es = cma.CMAEvolutionStrategy(np.asarray(theta0), 0.3, {"bounds": [lower, upper], "seed": seed + 1,
+                                                            "verbose": -9})
+    losses, valid = evaluate(np.asarray(theta0)[None])
+    budget.report(losses, np.asarray(theta0)[None], members, valid)
+    while not budget.done() and not es.stop():
+        pop = np.array(es.ask())
+        losses, valid = evaluate(pop)
+        es.tell(list(pop), list(np.where(np.isfinite(losses), losses, 1e12)))
+        budget.report(losses, pop, members * len(pop), valid)
+
+
+def run_optuna(evaluate, theta0, lower, upper, budget: Budget, seed: int, members: int) -> None:
+    """Optuna TPE, one trial at a time (its natural mode), the start enqueued first."""
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    names = [f"p{i}" for i in range(len(theta0))]
+    study = optuna.create_study(sampler=optuna.samplers.TPESampler(seed=seed))
+    study.enqueue_trial({n: float(v) for n, v in zip(names, theta0, strict=True)})
+    while not budget.done():
+        trial = study.ask()
+        theta = np.array([trial.suggest_float(n, float(lo), float(hi)) for n, lo, hi in
+                          zip(names, lower, upper, strict=True)])
+        losses, valid = evaluate(theta[None])
+        study.tell(trial, float(losses[0]) if np.isfinite(losses[0]) else 1e12)
+        budget.report(losses, theta[None], members, valid)
+
+
+def run_random(evaluate, theta0, lower, upper, budget: Budget, seed: int, members: int, batch: int = 16) -> None:
+    """Gaussian random search around the start (σ = 0.3 in log units), batches of 16."""
+    rng = np.random.default_rng(seed)
+    first = True
+    while not budget.done():
+        pop = np.clip(np.asarray(theta0) + 0.3 * rng.standard_normal((batch, len(theta0))), lower, upper)
+        if first:
+            pop[0], first = np.asarray(theta0), False
+        losses, valid = evaluate(pop)
+        budget.report(losses, pop, members * batch, valid)
+
+
+def run_finite_difference(evaluate, theta0, lower, upper, budget: Budget, seed: int, members: int,
+                          step: float = 1e-3) -> None:
+    """Forward differences (MATLAB's default) feeding the same Adam as the gradient tuner."""
+    import jax.numpy as jnp
+    import optax
+
+    from tuning.optimizer import make_schedule
+
+    n = len(theta0)
+    tx = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(make_schedule(0.2, 60)))
+    theta = np.asarray(theta0, float)
+    state = tx.init(jnp.asarray(theta))
+    while not budget.done():
+        pts = np.vstack([theta[None], theta[None] + step * np.eye(n)])
+        losses, valid = evaluate(pts)
+        budget.report(losses[:1], pts[:1], members * (n + 1), valid[:1])
+        if not (valid.all() and np.all(np.isfinite(losses))):
+            break
+        grad = (losses[1:] - losses[0]) / step
+        updates, state = tx.update(jnp.asarray(grad), state, jnp.asarray(theta))
+        theta = np.clip(theta + np.asarray(updates), lower, upper)
+
+
+def time_to_reach(curve: list[list[float]], target: float) -> float:
+    """First wall-clock time at which the best-so-far loss is ≤ target (inf if never)."""
+    for seconds, best, _ in curve:
+        if best <= target + 1e-12:
+            return seconds
+    return math.inf
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """Run every method over the seeds and write compare.json / compare.png / report.md."""
+    import jax
+
+    import fjsac_jax as fj
+    from fjsac_jax.gains import gains_to_dict, write_json_atomic
+    from tuning.evaluate import evaluate_gains
+    from tuning.losses import LossWeights
+    from tuning.objective import make_objective
+    from tuning.parametrization import make_parametrization
+    from tuning.tune import DEFAULT_TRAIN_K, parse_k_list
+
+    quick = args.quick
+    duration = 16.0 if quick else args.duration
+    budget_s = 3.0 if quick else args.budget_seconds
+    seeds = 1 if quick else args.seeds
+    train_k = [200.0, 500.0] if quick else DEFAULT_TRAIN_K
+    guard_k = [] if quick else [0.6 * min(train_k), 1.4 * max(train_k)]
+    eval_k = parse_k_list("180:850:3" if quick else args.eval_k)
+    if budget_s <= 0 or seeds < 1:
+        raise ValueError("--budget-seconds must be > 0 and --seeds >= 1")
+    available = {"cmaes": "cma", "optuna": "optuna"}
+    methods = []
+    for m in args.methods:
+        if m in available and importlib.util.find_spec(available[m]) is None:
+            log(f"skipping {m}: package {available[m]!r} not installed (pip install '.[compare]')")
+            continue
+        methods.append(m)
+    controller = args.controller
+    start = fj.paper_gains(controller)
+    base = fj.default_plant()
+    cfg = fj.SimConfig(duration=duration, controller=controller, save_every=10)
+    param = make_parametrization(start, controller, motor_inertias=base.motor_inertias, dt=cfg.dt)
+    guards = fj.plant_batch(base, stiffness=guard_k) if guard_k else None
+    objective = make_objective(param, fj.plant_batch(base, stiffness=train_k), cfg, guards=guards)
+    members = len(train_k) + len(guard_k)
+    weights = LossWeights(*(jax.numpy.asarray(w, float) for w in LossWeights()))
+    theta0 = np.asarray(param.init())
+    lower, upper = np.log(param.lower[param.free]), np.log(param.upper[param.free])
+    evaluate = _batched_loss(objective, weights)
+    # Measured cost of a gradient in rollouts (after compilation).
+    jax.block_until_ready(objective.value_and_grad(param.init(), weights))
+    jax.block_until_ready(objective.loss_jit(param.init(), weights))
+    t0 = time.perf_counter()
+    jax.block_until_ready(objective.value_and_grad(param.init(), weights))
+    t_grad = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    jax.block_until_ready(objective.loss_jit(param.init(), weights))
+    t_fwd = time.perf_counter() - t0
+    grad_cost = t_grad / t_fwd * members
+    log(f"gradient costs {t_grad / t_fwd:.2f} forward batches = {grad_cost:.1f} rollouts")
+    runners = {
+        "gradient": lambda b, s: run_gradient(objective, weights, theta0, b, s, grad_cost, t_grad),
+        "cmaes": lambda b, s: run_cmaes(evaluate, theta0, lower, upper, b, s, members),
+        "optuna": lambda b, s: run_optuna(evaluate, theta0, lower, upper, b, s, members),
+        "random": lambda b, s: run_random(evaluate, theta0, lower, upper, b, s, members),
+        "finite_difference": lambda b, s: run_finite_difference(evaluate, theta0, lower, upper, b, s, members),
+    }
+    results: dict[str, Any] = {}
+    for method in methods:
+        results[method] = {"curves": [], "final_gains": [], "final_loss": []}
+        for seed in range(seeds):
+            log(f"{method}, seed {seed}: {budget_s:g} s budget")
+            budget = Budget(budget_s, members)
+            runners[method](budget, seed)
+            theta = budget.best_theta if budget.best_theta is not None else theta0
+            gains = param.to_gains(jax.numpy.asarray(theta))
+            results[method]["curves"].append(budget.curve)
+            results[method]["final_gains"].append(gains_to_dict(gains, controller))
+            results[method]["final_loss"].append(budget.best)
+            log(f"  best loss {budget.best:.4f} after {budget.rollouts:.0f} rollouts")
+    log("held-out evaluation of every final gain set")
+    paper_eval = evaluate_gains(start, eval_k, cfg.replace(save_every=1))
+    for method, entry in results.items():
+        evals = []
+        for g in entry["final_gains"]:
+            gains, _ = fj.gains_from_dict(g)
+            evals.append(evaluate_gains(gains, eval_k, cfg.replace(save_every=1))["summary"])
+        entry["heldout"] = {"per_seed": evals, "median": {k: float(np.median([e[k] for e in evals]))
+                                                          for k in evals[0]}}
+    verdict = _verdict(results)
+    out = {"budget_seconds": budget_s, "seeds": seeds, "train_k": train_k, "guard_k": guard_k,
+           "eval_k": eval_k, "duration": duration, "gradient_cost_rollouts": grad_cost,
+           "gradient_over_forward": t_grad / t_fwd, "methods": results, "paper_heldout": paper_eval["summary"],
+           "verdict": verdict, "versions": versions()}
+    path = Path(args.out)
+    path.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(path / "compare.json", jsonable(out))
+    _plot(path / "compare.png", results)
+    _report(path / "report.md", out)
+    return out
+
+
+def _verdict(results: dict[str, Any]) -> dict[str, Any]:
+    if "gradient" not in results:
+        return {}
+    grad_curves = results["gradient"]["curves"]
+    verdict = {}
+    for method, entry in results.items():
+        if method == "gradient":
+            continue
+        target = float(np.median(entry["final_loss"]))
+        t_other = float(np.median([time_to_reach(c, loss)
+                                   for c, loss in zip(entry["curves"], entry["final_loss"], strict=True)]))
+        t_grad = float(np.median([time_to_reach(c, target) for c in grad_curves]))
+        verdict[method] = {"their_median_final_loss": target, "their_time_to_final_s": t_other,
+                           "gradient_time_to_reach_s": t_grad,
+                           "speedup": t_other / t_grad if t_grad > 0 and math.isfinite(t_grad) else 0.0,
+                           "gradient_final_loss": float(np.median(results["gradient"]["final_loss"]))}
+    return verdict
+
+
+def _plot(path: Path, results: dict[str, Any]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4.5))
+    for i, (method, entry) in enumerate(results.items()):
+        for col, ax in ((0, axes[0]), (2, axes[1])):
+            grid = np.geomspace(1e-1, max(max(c[-1][col] for c in entry["curves"] if c), 1.0), 80)
+            ys = []
+            for c in entry["curves"]:
+                arr = np.asarray(c)
+                if arr.size == 0:
+                    continue
+                idx = np.searchsorted(arr[:, col], grid, side="right") - 1
+                ys.append(np.where(idx >= 0, arr[np.maximum(idx, 0), 1], np.nan))
+            ys = np.asarray(ys)
+            med = np.nanmedian(ys, axis=0)
+            ax.plot(grid, med, color=f"C{i}", label=method)
+            ax.fill_between(grid, np.nanmin(ys, axis=0), np.nanmax(ys, axis=0), color=f"C{i}", alpha=0.2)
+    for ax, label in ((axes[0], "wall-clock seconds"), (axes[1], "closed-loop rollouts")):
+        ax.set_xscale("log")
+        ax.set_yscale("log")
+        ax.set_xlabel(label)
+        ax.set_ylabel("best loss so far")
+        ax.legend(fontsize=8)
+    axes[0].set_title("median and range over seeds")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _report(path: Path, out: dict[str, Any]) -> None:
+    lines = ["# Gradient tuning vs black-box tuners", "",
+             f"Same loss, train batch {out['train_k']} (+ guards {out['guard_k']}), start (paper gains), "
+             f"parametrisation and simulator; {out['budget_seconds']:g} s per method and seed, "
+             f"{out['seeds']} seeds; a gradient costs {out['gradient_over_forward']:.2f} forward batches "
+             f"({out['gradient_cost_rollouts']:.1f} rollouts).", "",
+             "| method | median final loss | median rollouts used | held-out worst overshoot (m) | "
+             "held-out RMS model error (m) | held-out peak torque (N·m) | diverged |", "|---|---|---|---|---|---|---|"]
+    for method, entry in out["methods"].items():
+        h = entry["heldout"]["median"]
+        rollouts = np.median([c[-1][2] if c else 0 for c in entry["curves"]])
+        lines.append(f"| {method} | {np.median(entry['final_loss']):.4f} | {rollouts:.0f} | "
+                     f"{h['worst_overshoot']:.4f} | {h['model_error_rms']:.4f} | {h['torque_peak']:.2f} | "
+                     f"{h['diverged_count']:.0f} |")
+    p = out["paper_heldout"]
+    lines.append(f"| paper gains | — | — | {p['worst_overshoot']:.4f} | {p['model_error_rms']:.4f} | "
+                 f"{p['torque_peak']:.2f} | {p['diverged_count']} |")
+    lines += ["", "## Verdict", ""]
+    for method, v in out["verdict"].items():
+        reached = math.isfinite(v["gradient_time_to_reach_s"])
+        if reached:
+            lines.append(f"- vs **{method}**: its median final loss {v['their_median_final_loss']:.4f} took it "
+                         f"{v['their_time_to_final_s']:.1f} s; the gradient tuner got there in "
+                         f"{v['gradient_time_to_reach_s']:.1f} s — **{v['speedup']:.1f}× faster**"
+                         + (" (goal: ≥ 5×)" if v["speedup"] < 5 else "") + ".")
+        else:
+            lines.append(f"- vs **{method}**: the gradient tuner did **not** reach its median final loss "
+                         f"{v['their_median_final_loss']:.4f} within the budget (gradient: "
+                         f"{v['gradient_final_loss']:.4f}).")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point; returns the process exit code."""
+    args = build_parser().parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    try:
+        run(args)
+    except ValueError as exc:
+        print(f"fjsac-compare: error: {exc}", file=sys.stderr)
+        return 2
+    print(Path(args.out, "report.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
