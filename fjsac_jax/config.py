@@ -41,7 +41,7 @@ class SimConfig:
     record_gains: bool = False
     divergence_bound: float = 50.0
     dtype: str | None = None
-    unroll: int = 1
+    unroll: int = 4
 
     def __post_init__(self) -> None:
         """Validate every field; raise ``ValueError`` naming the bad one."""

@@ -46,7 +46,6 @@ class LoopState(NamedTuple):
 
     x: jax.Array  # (12,) plant [q, q̇, q_m, q̇_m] then reference model [p_m, v_m]
     adapt: jax.Array  # (2, rows, 4) integral gains K_I and last products g = e ⊙ z
-    n: jax.Array  # () int32 step index
     diverged: jax.Array  # () bool
     diverged_time: jax.Array  # () first divergence time, inf if none
 
@@ -96,7 +95,6 @@ def initial_state(
     return LoopState(
         x=x,
         adapt=jnp.zeros((2, rows, 4), dtype),
-        n=jnp.zeros((), jnp.int32),
         diverged=jnp.zeros((), bool),
         diverged_time=jnp.full((), jnp.inf, dtype),
     )
@@ -111,7 +109,10 @@ def make_step(
     bound: jax.Array,
     controller: str,
 ):
-    """The closed-loop step ``state -> (state, row)`` of SPEC §6 (one RK4 step).
+    """The closed-loop step ``(state, (t_n, u_m,n)) -> (state, row)`` of SPEC §6 (one RK4 step).
+
+    The time and the command ``u_m = [x_rd; ẋ_rd]`` come in precomputed: they are
+    the same for every member of a batch, so they stay unbatched under vmap.
 
     Once the run diverges (non-finite or out-of-bound state, or |e| above
     ``bound``) the state is frozen at its last good value, so a batch or a
@@ -120,11 +121,10 @@ def make_step(
     rows = adaptation_rows(controller)
     gamma_p, gamma_i, sigma = stacked_gains(gains, rows)
 
-    def step(state: LoopState):
+    def step(state: LoopState, inputs):
+        t, u_m = inputs
         x, adapt = state.x, state.adapt
-        t = state.n.astype(x.dtype) * dt
-        x_rd, xd_rd = desired_state(trajectory, t)
-        u_m = jnp.concatenate([x_rd, xd_rd])
+        x_rd = u_m[:2]
         q, qd, qd_m, x_m = x[0:2], x[2:4], x[6:8], x[8:12]
         jac = jacobian(plant, q)
         y = jnp.concatenate([forward_kinematics(plant, q), jac @ qd])
@@ -151,7 +151,6 @@ def make_step(
         new_state = LoopState(
             x=jnp.where(diverged, x, x_new),
             adapt=jnp.where(diverged, adapt, jnp.stack([k_int, g])),
-            n=state.n + 1,
             diverged=diverged,
             diverged_time=jnp.where(diverged & ~state.diverged, t, state.diverged_time),
         )
@@ -171,26 +170,33 @@ def run_loop(
     state: LoopState,
     static: _Static,
     num_rows: int,
+    start: jax.Array | int = 0,
 ):
-    """Run ``num_rows * save_every`` steps from ``state``; return the state and the rows.
+    """Run ``num_rows * save_every`` steps from step index ``start``; return the state and the rows.
 
     One row is recorded every ``save_every`` steps (the first of each block);
     with ``static.remat`` each block is a ``jax.checkpoint``, so the backward
     pass stores only the carry at block boundaries.
     """
     step = make_step(plant, gains, reference, trajectory, dt, bound, static.controller)
-    skip = static.save_every - 1
+    se = static.save_every
+    skip = se - 1
+    # t_n = n·dt as a product (SPEC §6), and the desired state, for every step at once.
+    t = (start + jnp.arange(num_rows * se)).astype(state.x.dtype) * dt
+    x_rd, xd_rd = jax.vmap(desired_state, in_axes=(None, 0))(trajectory, t)
+    inputs = (t.reshape(num_rows, se), jnp.concatenate([x_rd, xd_rd], axis=-1).reshape(num_rows, se, 4))
 
-    def block(carry, _):
-        carry, row = step(carry)
+    def block(carry, blk):
+        t_blk, u_blk = blk
+        carry, row = step(carry, (t_blk[0], u_blk[0]))
         if skip:
-            carry = jax.lax.fori_loop(0, skip, lambda _, c: step(c)[0], carry)
+            carry = jax.lax.fori_loop(1, se, lambda i, c: step(c, (t_blk[i], u_blk[i]))[0], carry)
         return carry, row
 
     if static.remat:
         block = jax.checkpoint(block)
     unroll = static.unroll if skip == 0 else 1
-    return jax.lax.scan(block, state, None, length=num_rows, unroll=unroll)
+    return jax.lax.scan(block, state, inputs, length=num_rows, unroll=unroll)
 
 
 def _rows_to_rollout(final: LoopState, rows, trajectory: Trajectory, record_gains: bool) -> Rollout:

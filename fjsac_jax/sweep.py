@@ -65,14 +65,16 @@ def sweep_member(
     gains = gains._replace(k_v=jnp.broadcast_to(gains.k_v, (2,)))
     state = initial_state(plant, trajectory, static.controller, dtype)
 
-    def chunk(carry, _):
+    def chunk(carry, index):
         state, stats = carry
-        state, rows = run_loop(plant, gains, reference, trajectory, dt, bound, state, static, time_chunk)
+        state, rows = run_loop(
+            plant, gains, reference, trajectory, dt, bound, state, static, time_chunk, index * time_chunk
+        )
         t, y, y_m, x_rd, tau, q, q_m, _k = rows
         block = metric_stats(t, y[:, :2], y_m[:, :2], x_rd, tau, q - q_m, trajectory)
         return (state, merge_stats(stats, block)), None
 
-    (final, stats), _ = jax.lax.scan(chunk, (state, empty_stats(trajectory, dtype)), None, length=num_chunks)
+    (final, stats), _ = jax.lax.scan(chunk, (state, empty_stats(trajectory, dtype)), jnp.arange(num_chunks))
     return finalize_stats(stats, final.diverged), final.diverged_time
 
 

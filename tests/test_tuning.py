@@ -96,8 +96,11 @@ def test_remat_does_not_change_the_gradient():
 
 def test_quick_cli_run_lowers_loss_writes_files_and_resumes(tmp_path):
     out = tmp_path / "tune"
-    assert tune.main(["--quick", "--out", str(out)]) == 0
-    for name in ("gains.json", "history.json", "evaluation.json", "tuning.png", "run.json", "checkpoint.npz"):
+    assert tune.main(["--quick", "--pareto", "2", "--out", str(out)]) == 0
+    pareto = json.loads((out / "pareto.json").read_text())
+    assert [p["torque_weight"] for p in pareto["points"]] == [1.0, 500.0]
+    names = ("gains.json", "history.json", "evaluation.json", "tuning.png", "run.json", "checkpoint.npz", "pareto.png")
+    for name in names:
         assert (out / name).exists(), name
     hist = json.loads((out / "history.json").read_text())["history"]
     assert len(hist) == 4
@@ -133,3 +136,22 @@ def test_cli_bad_input():
     assert tune.main(["--loss", "speed=3", "--out", "/tmp/x"]) == 2
     with pytest.raises(ValueError, match="A:B:N"):
         tune.parse_k_list("1:2")
+
+
+def test_ctrl_c_saves_state_and_resume_continues(tmp_path):
+    p = make_parametrization(fj.paper_gains(), "DSAC", tune=["gamma_pe", "k_v"])
+    obj = make_objective(p, fj.plant_batch(stiffness=[300.0]), fj.SimConfig(duration=16.0, save_every=10))
+    saved = []
+
+    def interrupt(row):
+        if row["iteration"] == 2:
+            raise KeyboardInterrupt
+
+    res = run_tuning(obj, iterations=5, checkpoint_dir=tmp_path, on_iteration=interrupt, progress=False,
+                     on_checkpoint=saved.append)
+    assert res.interrupted and len(res.history) == 2
+    assert saved and saved[-1].interrupted
+    assert (tmp_path / "checkpoint.npz").exists()
+    resumed = run_tuning(obj, iterations=5, checkpoint_dir=tmp_path, resume=True, progress=False)
+    assert [h["iteration"] for h in resumed.history] == [0, 1, 2, 3, 4]
+    assert resumed.history[0]["loss"] == res.history[0]["loss"]

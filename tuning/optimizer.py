@@ -238,6 +238,8 @@ def run_tuning(
                 state["best_loss"], state["best_theta"] = float(loss), np.asarray(theta)
         checkpoint()
     except KeyboardInterrupt:
+        # Drop a half-done iteration so that the checkpoint is consistent.
+        del state["history"][it:]
         state["iteration"] = it
         checkpoint(interrupted=True)
         if progress:

@@ -204,6 +204,8 @@ def run(settings: dict[str, Any], out: Path, resume: bool) -> dict[str, Any]:
                         checkpoint_dir=out, checkpoint_every=settings["checkpoint_every"],
                         resume=resume, on_checkpoint=write_progress)
     tune_seconds = time.perf_counter() - t0
+    if result.interrupted:
+        raise KeyboardInterrupt
     tuned = param.to_gains(jax.numpy.asarray(result.best_theta))
     print("evaluating paper vs tuned gains on held-out stiffness ...", file=sys.stderr)
     eval_config = config.replace(save_every=1)
@@ -213,7 +215,7 @@ def run(settings: dict[str, Any], out: Path, resume: bool) -> dict[str, Any]:
         "stiffness": settings["eval_k"], "train_k": settings["train_k"], "controller": controller,
         "start_gains": "paper" if not settings["init_gains"] else settings["init_gains"],
         "paper": paper_eval, "tuned": tuned_eval, "comparison": compare_to_goal(paper_eval, tuned_eval),
-        "tune_seconds": tune_seconds, "interrupted": result.interrupted,
+        "tune_seconds": tune_seconds,
         "iterations_done": len(result.history),
     }
     write_json_atomic(out / "evaluation.json", evaluation)
@@ -221,7 +223,7 @@ def run(settings: dict[str, Any], out: Path, resume: bool) -> dict[str, Any]:
     shown = fj.simulate(fj.default_plant(k_show), tuned, eval_config.replace(save_every=10))
     evaluation["trajectory_title"] = f"tuned path at k = {k_show:.0f} N·m/rad"
     plot_tuning(out / "tuning.png", result.history, evaluation, shown)
-    if settings["pareto"] and not result.interrupted:
+    if settings["pareto"]:
         points = []
         n = settings["pareto"]
         torque_weights = np.geomspace(1.0, 500.0, n) if n > 1 else [weights.peak_torque]
@@ -276,7 +278,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fjsac-tune: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
-        print("fjsac-tune: interrupted; saved files are in place", file=sys.stderr)
+        print(f"fjsac-tune: interrupted; gains.json, history.json and the checkpoint in {out} are saved "
+              "(continue with --resume)", file=sys.stderr)
         return 130
     _print_summary(evaluation)
     print(f"wrote {out}/gains.json, history.json, evaluation.json, tuning.png")
