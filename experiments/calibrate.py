@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from .common import PAPER_OVERSHOOTS, jsonable, log, versions
+from .common import PAPER_OVERSHOOTS, jsonable, log, run_cli, versions
 
 #: The fitted cases: (controller, stiffness) with published overshoots.
 FIT_CASES = [("DSAC", 500.0), ("DSAC", 200.0), ("DMSAC", 200.0)]
@@ -33,7 +33,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--out", default="results/calibrate", help="output folder")
     p.add_argument("--iterations", type=int, default=60, help="Adam steps (default 60)")
-    p.add_argument("--lr", type=float, default=0.08, help="Adam learning rate (log units)")
+    p.add_argument("--lr", type=float, default=0.03, help="Adam learning rate (log units, default 0.03)")
     p.add_argument("--fit-beta", action="store_true", help="also fit beta in [0, 1]")
     p.add_argument("--beta", type=float, default=0.0, help="beta (start value if --fit-beta)")
     p.add_argument("--window", type=float, default=5.0, help="overshoot window in s (SPEC §7: 5)")
@@ -48,8 +48,14 @@ def _targets(duration: float) -> np.ndarray:
     return np.where(reached[None, :], target, np.nan)
 
 
+#: Residual unit [m]: residuals are absolute overshoot errors in centimetres, so the fit
+#: minimises the same RMS error that the report shows (relative errors would favour the
+#: 3 cm targets at the expense of the 8–11 cm ones).
+RESIDUAL_SCALE = 0.01
+
+
 def make_residuals(duration: float, window: float, fit_beta: bool, save_every: int = 10):
-    """``theta -> relative residuals (9,)`` using the smooth overshoot (differentiable)."""
+    """``theta -> residuals (9,)`` in cm, using the smooth overshoot (differentiable)."""
     import jax
     import jax.numpy as jnp
 
@@ -76,7 +82,7 @@ def make_residuals(duration: float, window: float, fit_beta: bool, save_every: i
                         static_config(cfg, remat=True))
             rows.append(soft_corner_overshoots(r, overshoot_window=window))
         pred = jnp.stack(rows)
-        return jnp.where(mask, (pred - safe_target) / safe_target, 0.0).ravel()
+        return jnp.where(mask, (pred - safe_target) / RESIDUAL_SCALE, 0.0).ravel()
 
     return residuals
 
@@ -189,7 +195,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "rms_residual_fitted": rms(fitted), "rms_residual_default": rms(default),
         "gauss_newton": {"parameters": names, "eigenvalues": eigval.tolist(), "eigenvectors": eigvec.tolist(),
                          "sensitivity": np.linalg.norm(jac[:, :n_par], axis=0).tolist(),
-                         "note": "J^T J of the relative residuals w.r.t. log-parameters; small eigenvalues "
+                         "note": "J^T J of the residuals (cm) w.r.t. log-parameters; small eigenvalues "
                                  "are poorly determined directions"},
         "profiles": {"factors": factors, "loss": profile},
         "claims_at_fit": claim_list, "history": history, "seconds": time.perf_counter() - t0,
@@ -234,7 +240,7 @@ def _plot(path: Path, r: dict[str, Any]) -> None:
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     axes[0].semilogy([h["loss"] for h in r["history"]])
     axes[0].set_xlabel("iteration")
-    axes[0].set_ylabel("Σ relative residual²")
+    axes[0].set_ylabel("Σ residual² [cm²]")
     for name, values in r["profiles"]["loss"].items():
         axes[1].plot(r["profiles"]["factors"], values, "o-", label=name)
     axes[1].set_xscale("log")
@@ -249,17 +255,7 @@ def _plot(path: Path, r: dict[str, Any]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
-    args = build_parser().parse_args(argv)
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    try:
-        run(args)
-    except ValueError as exc:
-        print(f"fjsac-calibrate: error: {exc}", file=sys.stderr)
-        return 2
-    print(Path(args.out, "calibration.md").read_text())
-    return 0
+    return run_cli("fjsac-calibrate", build_parser(), run, argv, show="calibration.md")
 
 
 if __name__ == "__main__":

@@ -5,6 +5,7 @@ from __future__ import annotations
 import platform
 import sys
 import time
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -37,6 +38,25 @@ def versions() -> dict[str, str]:
         "python": platform.python_version(), "platform": platform.platform(),
         "devices": [str(d) for d in jax.devices()],
     }
+
+
+def run_cli(prog: str, parser, run, argv: list[str] | None, show: str | None = None) -> int:
+    """Parse ``argv``, turn on float64, call ``run(args)``; a ``ValueError`` exits 2.
+
+    ``show`` names a file under ``args.out`` to print after a successful run.
+    """
+    args = parser.parse_args(argv)
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    try:
+        run(args)
+    except ValueError as exc:
+        print(f"{prog}: error: {exc}", file=sys.stderr)
+        return 2
+    if show:
+        print((Path(args.out) / show).read_text())
+    return 0
 
 
 def log(message: str) -> None:

@@ -13,14 +13,13 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import math
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .common import jsonable, log, versions
+from .common import jsonable, log, run_cli, versions
 
 METHODS = ("gradient", "cmaes", "optuna", "random", "finite_difference")
 
@@ -352,17 +351,7 @@ def _report(path: Path, out: dict[str, Any]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
-    args = build_parser().parse_args(argv)
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    try:
-        run(args)
-    except ValueError as exc:
-        print(f"fjsac-compare: error: {exc}", file=sys.stderr)
-        return 2
-    print(Path(args.out, "report.md").read_text())
-    return 0
+    return run_cli("fjsac-compare", build_parser(), run, argv, show="report.md")
 
 
 if __name__ == "__main__":

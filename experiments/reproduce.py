@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import sys
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .common import PAPER_CASES, PAPER_OVERSHOOTS, jsonable, log, versions
+from .common import PAPER_CASES, PAPER_OVERSHOOTS, jsonable, log, run_cli, versions
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -212,17 +211,13 @@ def run(out: Path, beta: float, dt: float, duration: float, beta_one: bool) -> d
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
-    args = build_parser().parse_args(argv)
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    try:
-        result = run(Path(args.out), args.beta, args.dt, args.duration, not args.no_beta_one)
-    except ValueError as exc:
-        print(f"fjsac-reproduce: error: {exc}", file=sys.stderr)
-        return 2
-    print(Path(args.out, "report.md").read_text())
-    return 0 if result else 1
+    return run_cli(
+        "fjsac-reproduce",
+        build_parser(),
+        lambda a: run(Path(a.out), a.beta, a.dt, a.duration, not a.no_beta_one),
+        argv,
+        show="report.md",
+    )
 
 
 if __name__ == "__main__":

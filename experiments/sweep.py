@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from .common import jsonable, log, versions
+from .common import jsonable, log, run_cli, versions
 
 GRIDS = ("k-payload", "k-inertia", "k1-k2")
 
@@ -287,16 +287,7 @@ def _write_csv(path: Path, plants, sets: dict[str, Any]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
-    args = build_parser().parse_args(argv)
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    try:
-        run(args)
-    except ValueError as exc:
-        print(f"fjsac-sweep: error: {exc}", file=sys.stderr)
-        return 2
-    return 0
+    return run_cli("fjsac-sweep", build_parser(), run, argv)
 
 
 if __name__ == "__main__":

@@ -54,12 +54,31 @@ class Metrics(NamedTuple):
     diverged: jax.Array  # () bool
 
 
-def _geometry(trajectory: Trajectory):
+class PathProjections(NamedTuple):
+    """Rows projected on the path's corners and sides (shared by metrics and smooth losses)."""
+
+    corner_window: jax.Array  # (N, C) bool, row in [t_k, t_k + window] of corner k
+    along: jax.Array  # (N, C) (x_r − C_k)·d_k, distance past corner k along its arriving side
+    side_window: jax.Array  # (N, S) bool, row in [t_k + 2 s, t_k+1) of side k
+    cross: jax.Array  # (N, S) cross-track deviation from side k
+
+
+def path_projections(
+    t: jax.Array, x_r: jax.Array, trajectory: Trajectory, overshoot_window: float = OVERSHOOT_WINDOW
+) -> PathProjections:
+    """Window masks and projections of positions ``x_r`` (N, 2) at times ``t`` (N,) (SPEC §7)."""
     wp, ts = trajectory.waypoints, trajectory.times
     seg = wp[1:] - wp[:-1]
     direction = seg / jnp.linalg.norm(seg, axis=-1, keepdims=True)
     normal = jnp.stack([-direction[:, 1], direction[:, 0]], axis=-1)
-    return wp, ts, direction, normal
+    eps = 1e-9 * (1.0 + ts[-1])  # t_n = n·dt may land a rounding error off a window edge
+    t_k = ts[1:-1]
+    return PathProjections(
+        corner_window=(t[:, None] >= t_k - eps) & (t[:, None] <= t_k + overshoot_window + eps),
+        along=jnp.einsum("nkj,kj->nk", x_r[:, None, :] - wp[1:-1], direction[:-1]),
+        side_window=(t[:, None] >= ts[:-1] + SETTLE_TIME - eps) & (t[:, None] < ts[1:] - eps),
+        cross=jnp.einsum("nkj,kj->nk", x_r[:, None, :] - wp[:-1], normal),
+    )
 
 
 def metric_stats(
@@ -73,13 +92,8 @@ def metric_stats(
     overshoot_window: float = OVERSHOOT_WINDOW,
 ) -> MetricStats:
     """Partial statistics of rows ``t`` (N,), positions (N, 2), torques and deflections (N, 2)."""
-    wp, ts, direction, normal = _geometry(trajectory)
-    corners, t_k, d_k = wp[1:-1], ts[1:-1], direction[:-1]
-    eps = 1e-9 * (1.0 + ts[-1])
-    in_win = (t[:, None] >= t_k - eps) & (t[:, None] <= t_k + overshoot_window + eps)
-    along = jnp.einsum("nkj,kj->nk", x_r[:, None, :] - corners, d_k)
-    side_win = (t[:, None] >= ts[:-1] + SETTLE_TIME - eps) & (t[:, None] < ts[1:] - eps)
-    cross = jnp.einsum("nkj,kj->nk", x_r[:, None, :] - wp[:-1], normal)
+    proj = path_projections(t, x_r, trajectory, overshoot_window)
+    in_win, along, side_win, cross = proj
     model = jnp.sum((p_m - x_r) ** 2, axis=-1)
     path = jnp.sum((x_rd - x_r) ** 2, axis=-1)
     zero = jnp.zeros((), t.dtype)

@@ -216,6 +216,17 @@ def _rows_to_rollout(final: LoopState, rows, trajectory: Trajectory, record_gain
     )
 
 
+def prepare_member(plant, gains, reference, trajectory, dt, bound, static: _Static):
+    """Cast one member's inputs to the run's dtype and build its initial state."""
+    dtype = _float_dtype(static.dtype)
+    plant, gains, reference, trajectory, dt, bound = _cast(
+        (plant, gains, reference, trajectory, dt, bound), dtype
+    )
+    gains = gains._replace(k_v=jnp.broadcast_to(gains.k_v, (2,)))
+    state = initial_state(plant, trajectory, static.controller, dtype)
+    return plant, gains, reference, trajectory, dt, bound, state
+
+
 def rollout(
     plant: PlantParams,
     gains: Gains,
@@ -227,12 +238,9 @@ def rollout(
 ) -> Rollout:
     """Unchecked, un-jitted single rollout (for use inside the caller's jit/vmap/grad)."""
     TRACE_COUNT[0] += 1
-    dtype = _float_dtype(static.dtype)
-    plant, gains, reference, trajectory, dt, bound = _cast(
-        (plant, gains, reference, trajectory, dt, bound), dtype
+    plant, gains, reference, trajectory, dt, bound, state = prepare_member(
+        plant, gains, reference, trajectory, dt, bound, static
     )
-    gains = gains._replace(k_v=jnp.broadcast_to(gains.k_v, (2,)))
-    state = initial_state(plant, trajectory, static.controller, dtype)
     final, rows = run_loop(
         plant, gains, reference, trajectory, dt, bound, state, static, static.num_rows
     )

@@ -25,7 +25,7 @@ from .gains import Gains
 from .metrics import Metrics, empty_stats, finalize_stats, merge_stats, metric_stats
 from .params import PlantParams
 from .reference_model import ReferenceModel
-from .simulate import _cast, _float_dtype, initial_state, prepare, run_loop, static_config
+from .simulate import prepare, prepare_member, run_loop, static_config
 from .trajectory import Trajectory
 
 
@@ -58,12 +58,9 @@ def sweep_member(
     num_chunks: int,
 ):
     """Metrics of one closed-loop run, reduced chunk by chunk inside the scan."""
-    dtype = _float_dtype(static.dtype)
-    plant, gains, reference, trajectory, dt, bound = _cast(
-        (plant, gains, reference, trajectory, dt, bound), dtype
+    plant, gains, reference, trajectory, dt, bound, state = prepare_member(
+        plant, gains, reference, trajectory, dt, bound, static
     )
-    gains = gains._replace(k_v=jnp.broadcast_to(gains.k_v, (2,)))
-    state = initial_state(plant, trajectory, static.controller, dtype)
 
     def chunk(carry, index):
         state, stats = carry
@@ -74,7 +71,8 @@ def sweep_member(
         block = metric_stats(t, y[:, :2], y_m[:, :2], x_rd, tau, q - q_m, trajectory)
         return (state, merge_stats(stats, block)), None
 
-    (final, stats), _ = jax.lax.scan(chunk, (state, empty_stats(trajectory, dtype)), jnp.arange(num_chunks))
+    stats0 = empty_stats(trajectory, state.x.dtype)
+    (final, stats), _ = jax.lax.scan(chunk, (state, stats0), jnp.arange(num_chunks))
     return finalize_stats(stats, final.diverged), final.diverged_time
 
 

@@ -11,7 +11,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from fjsac_jax.metrics import OVERSHOOT_WINDOW, SETTLE_TIME
+from fjsac_jax.metrics import OVERSHOOT_WINDOW, path_projections
 from fjsac_jax.simulate import Rollout
 
 #: Soft-max temperature of the overshoot [1/m]: the log-sum-exp overstates the max by at
@@ -62,15 +62,8 @@ def soft_corner_overshoots(
     overshoot_window: float = OVERSHOOT_WINDOW,
 ) -> jax.Array:
     """Smooth corner overshoots (C,): softplus of a log-sum-exp over each window [m]."""
-    traj = rollout.trajectory
-    wp, ts = traj.waypoints, traj.times
-    seg = wp[1:] - wp[:-1]
-    d = seg / jnp.linalg.norm(seg, axis=-1, keepdims=True)
-    t = rollout.t
-    eps = 1e-9 * (1.0 + ts[-1])
-    t_k = ts[1:-1]
-    win = (t[:, None] >= t_k - eps) & (t[:, None] <= t_k + overshoot_window + eps)
-    along = jnp.einsum("nkj,kj->nk", rollout.y[:, None, :2] - wp[1:-1], d[:-1])
+    proj = path_projections(rollout.t, rollout.y[:, :2], rollout.trajectory, overshoot_window)
+    win, along = proj.corner_window, proj.along
     # Guard corners the horizon never reaches (empty window): they count as zero.
     any_row = jnp.any(win, axis=0)
     peak = _soft_max(along, win | ~any_row, temperature)
@@ -90,14 +83,8 @@ def loss_terms(rollout: Rollout, torque_scale: jax.Array | float = 1.0) -> LossT
     overshoot = jax.nn.logsumexp(OVERSHOOT_TEMPERATURE * overshoots) / OVERSHOOT_TEMPERATURE
     tracking = jnp.sqrt(jnp.mean(jnp.sum((rollout.y_m[:, :2] - x_r) ** 2, axis=-1)) + 1e-12)
     path = jnp.sqrt(jnp.mean(jnp.sum((rollout.x_rd - x_r) ** 2, axis=-1)) + 1e-12)
-    traj = rollout.trajectory
-    wp, ts = traj.waypoints, traj.times
-    seg = wp[1:] - wp[:-1]
-    d = seg / jnp.linalg.norm(seg, axis=-1, keepdims=True)
-    normal = jnp.stack([-d[:, 1], d[:, 0]], axis=-1)
-    eps = 1e-9 * (1.0 + ts[-1])
-    side = (t[:, None] >= ts[:-1] + SETTLE_TIME - eps) & (t[:, None] < ts[1:] - eps)
-    cross = jnp.einsum("nkj,kj->nk", x_r[:, None, :] - wp[:-1], normal)
+    proj = path_projections(t, x_r, rollout.trajectory)
+    side, cross = proj.side_window, proj.cross
     counts = jnp.sum(side, axis=0)
     osc_sq = jnp.sum(jnp.where(side, cross**2, 0.0), axis=0) / jnp.maximum(counts, 1)
     oscillation = jnp.sum(jnp.sqrt(osc_sq + 1e-12) * (counts > 0)) / jnp.maximum(
