@@ -32,7 +32,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=5, help="timed runs per item (median)")
     p.add_argument("--batches", type=int, nargs="*", default=None, help="batch sizes (default 16 256 1024)")
     p.add_argument("--no-numpy", action="store_true", help="skip the NumPy-reference baseline")
+    p.add_argument("--sweep-scaling", type=int, nargs="+", metavar="N",
+                   help="only measure fj.sweep throughput and peak RSS for these point counts "
+                   "(each in a fresh subprocess), e.g. 1 64 256 4096")
     p.add_argument("--memory-probe", nargs=4, metavar=("B", "REMAT", "DURATION", "DTYPE"), help=argparse.SUPPRESS)
+    p.add_argument("--sweep-probe", type=int, help=argparse.SUPPRESS)
     return p
 
 
@@ -69,6 +73,37 @@ def memory_probe(batch: int, remat: bool, duration: float, dtype: str) -> dict[s
     obj, theta, w = _grad_setup(batch, duration, dtype, remat)
     _block(obj.value_and_grad(theta, w))
     return {"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def sweep_probe(points: int) -> dict[str, float]:
+    """Run in a fresh process: a 60 s paper-DSAC sweep over ``points`` stiffness values."""
+    import fjsac_jax as fj
+
+    plants = fj.plant_batch(stiffness=np.linspace(50.0, 1500.0, points))
+    chunk = min(points, 256)
+    first = fj.sweep(plants, fj.paper_gains(), chunk_size=chunk).seconds
+    res = fj.sweep(plants, fj.paper_gains(), chunk_size=chunk)
+    return {"points": points, "seconds": res.seconds, "runs_per_second": points / res.seconds,
+            "first_call_seconds": first, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def run_sweep_scaling(points: list[int], out: Path) -> list[dict[str, float]]:
+    """Throughput and peak memory of ``fj.sweep`` for each point count; writes sweep_scaling.json."""
+    from fjsac_jax.gains import write_json_atomic
+
+    rows = []
+    for n in points:
+        log(f"sweep of {n} points (fresh subprocess)")
+        cmd = [sys.executable, "-m", "experiments.benchmark", "--sweep-probe", str(n)]
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=3600, env=os.environ.copy())
+        if done.returncode != 0:
+            raise ValueError(f"sweep probe of {n} points failed: {done.stderr[-500:]}")
+        rows.append(json.loads(done.stdout.strip().splitlines()[-1]))
+        r = rows[-1]
+        print(f"{n:6d} points: {r['seconds']:8.2f} s, {r['runs_per_second']:6.1f} runs/s, "
+              f"peak RSS {r['peak_rss_mb']:.0f} MB")
+    write_json_atomic(out / "sweep_scaling.json", {"rows": rows, "machine": versions()})
+    return rows
 
 
 def _probe_subprocess(batch: int, remat: bool, duration: float, dtype: str) -> float | None:
@@ -218,6 +253,15 @@ def main(argv: list[str] | None = None) -> int:
     if args.memory_probe:
         b, remat, duration, dtype = args.memory_probe
         print(json.dumps(memory_probe(int(b), bool(int(remat)), float(duration), dtype)))
+        return 0
+    if args.sweep_probe:
+        print(json.dumps(sweep_probe(args.sweep_probe)))
+        return 0
+    if args.sweep_scaling:
+        if min(args.sweep_scaling) < 1:
+            print("fjsac-bench: error: --sweep-scaling needs point counts >= 1", file=sys.stderr)
+            return 2
+        run_sweep_scaling(args.sweep_scaling, Path(args.out))
         return 0
     if args.repeats < 1:
         print("fjsac-bench: error: --repeats must be >= 1", file=sys.stderr)

@@ -215,12 +215,15 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     # Measured cost of a gradient in rollouts (after compilation).
     jax.block_until_ready(objective.value_and_grad(param.init(), weights))
     jax.block_until_ready(objective.loss_jit(param.init(), weights))
-    t0 = time.perf_counter()
-    jax.block_until_ready(objective.value_and_grad(param.init(), weights))
-    t_grad = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    jax.block_until_ready(objective.loss_jit(param.init(), weights))
-    t_fwd = time.perf_counter() - t0
+    def timed(fn) -> float:
+        times = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            jax.block_until_ready(fn(param.init(), weights))
+            times.append(time.perf_counter() - t0)
+        return float(np.median(times))
+
+    t_grad, t_fwd = timed(objective.value_and_grad), timed(objective.loss_jit)
     grad_cost = t_grad / t_fwd * members
     log(f"gradient costs {t_grad / t_fwd:.2f} forward batches = {grad_cost:.1f} rollouts")
     runners = {
@@ -334,7 +337,12 @@ def _report(path: Path, out: dict[str, Any]) -> None:
     p = out["paper_heldout"]
     lines.append(f"| paper gains | — | — | {p['worst_overshoot']:.4f} | {p['model_error_rms']:.4f} | "
                  f"{p['torque_peak']:.2f} | {p['diverged_count']} |")
-    lines += ["", "## Verdict", ""]
+    ranked = sorted(out["methods"], key=lambda m: float(np.median(out["methods"][m]["final_loss"])))
+    lines += ["", "## Verdict", "",
+              "Ranking by median final loss: " + ", ".join(
+                  f"{m} ({np.median(out['methods'][m]['final_loss']):.4f})" for m in ranked) + ".",
+              f"**{ranked[0]} wins** on final loss"
+              + ("." if ranked[0] != "gradient" else f", {_margin(out, ranked)}."), ""]
     for method, v in out["verdict"].items():
         reached = math.isfinite(v["gradient_time_to_reach_s"])
         if reached:
@@ -346,7 +354,25 @@ def _report(path: Path, out: dict[str, Any]) -> None:
             lines.append(f"- vs **{method}**: the gradient tuner did **not** reach its median final loss "
                          f"{v['their_median_final_loss']:.4f} within the budget (gradient: "
                          f"{v['gradient_final_loss']:.4f}).")
+    lines += ["", "## Where the gradient method loses", "",
+              f"- One gradient of the 60 s batch costs {out['gradient_over_forward']:.1f} forward batches on this "
+              "CPU (reverse mode through 60 000 steps with checkpointing), so in the same seconds a population "
+              "method evaluates several times more candidates, all in one vmapped batch.",
+              "- The loss has a stability cliff (a guard member that goes unstable between two neighbouring "
+              "gain sets, with no warning in the loss); gradient steps that cross it are rejected and "
+              "backtracked, while rank-based CMA-ES simply discards such samples.",
+              "- The gradient path is local and deterministic from the start gains; CMA-ES explores "
+              "a population and found better basins in some seeds.", ""]
     path.write_text("\n".join(lines) + "\n")
+
+
+def _margin(out: dict[str, Any], ranked: list[str]) -> str:
+    second = ranked[1] if len(ranked) > 1 else None
+    if second is None:
+        return "the only method run"
+    a = float(np.median(out["methods"]["gradient"]["final_loss"]))
+    b = float(np.median(out["methods"][second]["final_loss"]))
+    return f"{(1 - a / b) * 100:.0f} % below the runner-up {second}"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -119,8 +119,9 @@ def _timeseries(path: Path, cases: dict[str, Any]) -> None:
         e = np.asarray(r.y_m[:, :2] - r.y[:, :2])
         axes[0, col].plot(t, np.linalg.norm(e, axis=1) * 1e3)
         axes[0, col].set_title(f"{controller}, k = {k:.0f}")
-        axes[1, col].plot(t, np.asarray(r.q - r.q_m) * 1e3)
-        axes[2, col].plot(t, np.asarray(r.tau))
+        axes[1, col].plot(t, np.asarray(r.q - r.q_m) * 1e3, label=["joint 1", "joint 2"])
+        axes[2, col].plot(t, np.asarray(r.tau), label=["joint 1", "joint 2"])
+        axes[1, col].legend(fontsize=7)
         if r.adaptive_gains is not None:
             kg = np.asarray(r.adaptive_gains)
             labels = ["K_e", "K_x", "K_u"]

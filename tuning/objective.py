@@ -38,6 +38,7 @@ class Objective:
     num_train: int
     parametrization: GainParametrization
     config: SimConfig
+    cache: dict = dataclasses.field(default_factory=dict)  # compiled functions built on this objective
 
 
 def make_objective(

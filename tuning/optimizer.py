@@ -21,6 +21,9 @@ from .losses import LossTerms, LossWeights
 from .objective import Objective
 
 CHECKPOINT_NAME = "checkpoint.npz"
+#: An iterate whose loss exceeds this multiple of the best so far is treated like a diverged
+#: one: it has gone unstable (torques blowing up) without yet crossing the divergence bound.
+REJECT_FACTOR = 10.0
 
 
 def make_schedule(lr: float, iterations: int) -> optax.Schedule:
@@ -133,8 +136,8 @@ def _backtrack(objective, weights, state, theta, opt_state, optimizer):
     for fraction in (0.5, 0.25, 0.125):
         candidate = objective.parametrization.project(good + fraction * delta)
         loss, aux = objective.loss_jit(candidate, weights)
-        if math.isfinite(float(loss)) and not bool(np.any(np.asarray(aux[0].diverged) > 0)):
-            state["backtracks"] = state.get("backtracks", 0) + 1
+        stable = not bool(np.any(np.asarray(aux[0].diverged) > 0))
+        if math.isfinite(float(loss)) and stable and float(loss) <= REJECT_FACTOR * state["best_loss"]:
             return candidate, opt_state
     state["scale"] *= 0.5
     return good, optimizer.init(good)
@@ -156,7 +159,8 @@ def run_tuning(
 ) -> TuneResult:
     """Minimise the objective with Optax from the parametrisation's starting θ.
 
-    An iterate at which any member diverges is rejected: the loop backtracks
+    An iterate at which any member diverges (or whose loss exceeds
+    ``REJECT_FACTOR`` times the best so far) is rejected: the loop backtracks
     from the last good iterate along the same step (½, ¼, ⅛ of it, checked with
     forward runs only); if all of those diverge too it returns to the good
     iterate, resets Adam's moments and halves the step scale. Each accepted
@@ -175,7 +179,10 @@ def run_tuning(
         raise ValueError("iterations and checkpoint_every must be >= 1 and lr > 0")
     optimizer = make_optimizer()
     schedule = make_schedule(lr, iterations)
-    update = make_update(objective, optimizer)
+    # The learning rate is injected, so one compiled update serves every run of this objective.
+    update = objective.cache.get("update")
+    if update is None:
+        update = objective.cache["update"] = make_update(objective, optimizer)
     theta = objective.parametrization.init()
     opt_state = optimizer.init(theta)
     ckpt = Path(checkpoint_dir) / CHECKPOINT_NAME if checkpoint_dir is not None else None
@@ -210,7 +217,11 @@ def run_tuning(
             )
             loss = float(loss)
             row = _record(it, loss, aux, gnorm, time.perf_counter() - t_start, state["scale"])
-            bad = (not math.isfinite(loss)) or bool(np.any(np.asarray(aux[0].diverged) > 0))
+            bad = (
+                not math.isfinite(loss)
+                or bool(np.any(np.asarray(aux[0].diverged) > 0))
+                or loss > REJECT_FACTOR * state["best_loss"]
+            )
             row["rejected"] = bad
             state["history"].append(row)
             if on_iteration is not None:

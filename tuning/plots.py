@@ -7,22 +7,36 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
+import os  # noqa: E402
+from pathlib import Path  # noqa: E402
+
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+
+
+def save_figure(fig, path) -> None:
+    """Save atomically: a temporary file in the same folder, then a rename."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    fig.savefig(tmp, dpi=110)
+    os.replace(tmp, path)
+    plt.close(fig)
 
 
 def plot_tuning(path, history: list[dict[str, Any]], evaluation: dict[str, Any], rollout) -> None:
     """Loss curve, overshoot/torque vs stiffness (paper vs tuned), tuned path over the square."""
     fig, axes = plt.subplots(2, 2, figsize=(12, 9))
     ax = axes[0, 0]
-    its = [h["iteration"] for h in history]
-    ax.semilogy(its, [h["loss"] for h in history], "k-", label="loss")
+    good = [h for h in history if not h.get("rejected")]
+    its = [h["iteration"] for h in good]
+    ax.semilogy(its, [h["loss"] for h in good], "k-", label="loss (accepted iterates)")
     for name in ("overshoot", "tracking", "oscillation"):
-        ax.semilogy(its, [np.mean(h[name]) for h in history], label=f"mean {name} [m]", alpha=0.7)
+        ax.semilogy(its, [np.mean(h[name]) for h in good], label=f"mean {name} [m]", alpha=0.7)
     rejected = [h["iteration"] for h in history if h.get("rejected")]
-    if rejected:
-        ax.plot(rejected, [history[i]["loss"] for i in range(len(history)) if history[i].get("rejected")],
-                "rx", label="rejected (diverged)")
+    if rejected and good:
+        # Mark each rejected (diverged) iterate at the last accepted loss before it.
+        level = [next((g["loss"] for g in reversed(good) if g["iteration"] < r), good[0]["loss"]) for r in rejected]
+        ax.plot(rejected, level, "rx", label=f"rejected: a member diverged ({len(rejected)})")
     ax.set_xlabel("iteration")
     ax.set_title("training loss and smooth terms (train batch)")
     ax.legend(fontsize=8)
@@ -53,8 +67,7 @@ def plot_tuning(path, history: list[dict[str, Any]], evaluation: dict[str, Any],
     ax.set_title(evaluation.get("trajectory_title", "tuned end-effector path"))
     ax.legend()
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def plot_pareto(path, points: list[dict[str, Any]], paper: dict[str, Any]) -> None:
@@ -72,5 +85,4 @@ def plot_pareto(path, points: list[dict[str, Any]], paper: dict[str, Any]) -> No
         ax.legend(fontsize=8)
     fig.suptitle("Pareto front of the torque-penalty weight")
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
