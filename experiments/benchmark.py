@@ -28,7 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``fjsac-bench``."""
     p = argparse.ArgumentParser(prog="fjsac-bench", description="Benchmark fjsac_jax and write bench.json.")
     p.add_argument("--out", default="results/bench", help="output folder")
-    p.add_argument("--quick", action="store_true", help="tiny sizes (for tests): 2 s horizon, small batches")
+    p.add_argument("--quick", action="store_true", help="tiny sizes (for tests): 3 s horizon, small batches")
     p.add_argument("--repeats", type=int, default=5, help="timed runs per item (median)")
     p.add_argument("--batches", type=int, nargs="*", default=None, help="batch sizes (default 16 256 1024)")
     p.add_argument("--no-numpy", action="store_true", help="skip the NumPy-reference baseline")
@@ -148,7 +148,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from fjsac_jax.simulate import TRACE_COUNT  # noqa: F401  (imported to warm the module)
 
     quick = args.quick
-    duration = 2.0 if quick else 60.0
+    duration = 3.0 if quick else 60.0  # 3 s: a whole number of steps for every dt in the accuracy table
     repeats = 1 if quick else args.repeats
     batches = args.batches or ([2, 4] if quick else [16, 256, 1024])
     grad_batches = [1, 2] if quick else [1, 16]
