@@ -78,7 +78,7 @@ def plot_pareto(path, points: list[dict[str, Any]], paper: dict[str, Any]) -> No
                            (axes[1], "model_error_rms", "worst RMS model-following error [m]")):
         ax.plot(peak, [p["summary"][key] for p in points], "o-", label="tuned (torque weight sweep)")
         for p, x in zip(points, peak, strict=True):
-            ax.annotate(f"w={p['torque_weight']:g}", (x, p["summary"][key]), fontsize=7)
+            ax.annotate(f"w={p['torque_weight']:.3g}", (x, p["summary"][key]), fontsize=7)
         ax.plot(paper["summary"]["torque_peak"], paper["summary"][key], "r*", ms=14, label="paper gains")
         ax.set_xlabel("peak torque over held-out k [N·m]")
         ax.set_ylabel(label)
