@@ -14,6 +14,7 @@ import argparse
 import importlib.util
 import math
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -305,9 +306,11 @@ def _plot(path: Path, results: dict[str, Any]) -> None:
                 idx = np.searchsorted(arr[:, col], grid, side="right") - 1
                 ys.append(np.where(idx >= 0, arr[np.maximum(idx, 0), 1], np.nan))
             ys = np.asarray(ys)
-            med = np.nanmedian(ys, axis=0)
+            with warnings.catch_warnings():  # grid points before a method's first evaluation are all-NaN
+                warnings.simplefilter("ignore", RuntimeWarning)
+                med, lo, hi = np.nanmedian(ys, axis=0), np.nanmin(ys, axis=0), np.nanmax(ys, axis=0)
             ax.plot(grid, med, color=f"C{i}", label=method)
-            ax.fill_between(grid, np.nanmin(ys, axis=0), np.nanmax(ys, axis=0), color=f"C{i}", alpha=0.2)
+            ax.fill_between(grid, lo, hi, color=f"C{i}", alpha=0.2)
     for ax, label in ((axes[0], "wall-clock seconds"), (axes[1], "closed-loop rollouts")):
         ax.set_xscale("log")
         ax.set_yscale("log")
