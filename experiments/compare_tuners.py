@@ -46,8 +46,8 @@ def build_parser() -> argparse.ArgumentParser:
 class Budget:
     """Records (seconds, best loss so far, rollouts) as a method evaluates θ's."""
 
-    def __init__(self, seconds: float, batch: int):
-        self.seconds, self.batch = seconds, batch
+    def __init__(self, seconds: float):
+        self.seconds = seconds
         self.t0 = time.perf_counter()
         self.best, self.best_theta, self.rollouts = math.inf, None, 0.0
         self.curve: list[list[float]] = []
@@ -83,7 +83,7 @@ def _batched_loss(objective, weights):
     return evaluate
 
 
-def run_gradient(objective, weights, theta0, budget: Budget, seed: int, cost: float, t_grad: float) -> None:
+def run_gradient(objective, weights, budget: Budget, cost: float, t_grad: float) -> None:
     """The Optax tuner (deterministic from the start: seeds differ only in timing)."""
     from tuning.optimizer import run_tuning
 
@@ -228,7 +228,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     grad_cost = t_grad / t_fwd * members
     log(f"gradient costs {t_grad / t_fwd:.2f} forward batches = {grad_cost:.1f} rollouts")
     runners = {
-        "gradient": lambda b, s: run_gradient(objective, weights, theta0, b, s, grad_cost, t_grad),
+        "gradient": lambda b, s: run_gradient(objective, weights, b, grad_cost, t_grad),
         "cmaes": lambda b, s: run_cmaes(evaluate, theta0, lower, upper, b, s, members),
         "optuna": lambda b, s: run_optuna(evaluate, theta0, lower, upper, b, s, members),
         "random": lambda b, s: run_random(evaluate, theta0, lower, upper, b, s, members),
@@ -239,7 +239,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         results[method] = {"curves": [], "final_gains": [], "final_loss": []}
         for seed in range(seeds):
             log(f"{method}, seed {seed}: {budget_s:g} s budget")
-            budget = Budget(budget_s, members)
+            budget = Budget(budget_s)
             runners[method](budget, seed)
             theta = budget.best_theta if budget.best_theta is not None else theta0
             gains = param.to_gains(jax.numpy.asarray(theta))

@@ -89,9 +89,10 @@ def make_objective(
     batch_terms = jax.vmap(member_terms, in_axes=(None, 0, 0))
     theta0 = parametrization.init()
     ones = jnp.ones(np.shape(plants.stiffness)[0])
-    first = jax.jit(batch_terms)(theta0, plants, ones)
+    terms_jit = jax.jit(batch_terms)  # one compilation serves both calls below
+    first = terms_jit(theta0, plants, ones)
     torque_scale = first.peak_torque  # soft peak ≈ hard peak: a fine relative scale
-    reference = jax.jit(batch_terms)(theta0, plants, torque_scale)
+    reference = terms_jit(theta0, plants, torque_scale)
     if bool(jnp.any(reference.diverged > 0)):
         raise ValueError("the starting gains diverge on a train or guard stiffness; start from stable gains")
 
