@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from .common import log, versions
+from .common import add_cpu_devices_option, log, versions
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sweep-scaling", type=int, nargs="+", metavar="N",
                    help="only measure fj.sweep throughput and peak RSS for these point counts "
                    "(each in a fresh subprocess), e.g. 1 64 256 4096")
+    add_cpu_devices_option(p)
     p.add_argument("--memory-probe", nargs=4, metavar=("B", "REMAT", "DURATION", "DTYPE"), help=argparse.SUPPRESS)
     p.add_argument("--sweep-probe", type=int, help=argparse.SUPPRESS)
     return p
@@ -250,6 +251,12 @@ def main(argv: list[str] | None = None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    from fjsac_jax.devices import use_cpu_cores
+
+    if args.cpu_devices < 0:
+        print("fjsac-bench: error: --cpu-devices must be >= 0", file=sys.stderr)
+        return 2
+    use_cpu_cores(args.cpu_devices or None)
     if args.memory_probe:
         b, remat, duration, dtype = args.memory_probe
         print(json.dumps(memory_probe(int(b), bool(int(remat)), float(duration), dtype)))

@@ -50,6 +50,10 @@ def run_cli(prog: str, parser, run, argv: list[str] | None, show: str | None = N
 
     jax.config.update("jax_enable_x64", True)
     try:
+        if getattr(args, "cpu_devices", None) is not None:
+            from fjsac_jax.devices import use_cpu_cores
+
+            use_cpu_cores(args.cpu_devices or None)
         run(args)
     except ValueError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
@@ -57,6 +61,13 @@ def run_cli(prog: str, parser, run, argv: list[str] | None, show: str | None = N
     if show:
         print((Path(args.out) / show).read_text())
     return 0
+
+
+def add_cpu_devices_option(parser) -> None:
+    """``--cpu-devices N``: CPU devices to shard batches over (0 = one per core, the default)."""
+    parser.add_argument("--cpu-devices", type=int, default=0, metavar="N",
+                        help="expose N CPU devices so batches shard over the cores (default 0: one per core; "
+                        "1 turns sharding off)")
 
 
 def log(message: str) -> None:

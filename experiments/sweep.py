@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from .common import jsonable, log, run_cli, versions
+from .common import add_cpu_devices_option, jsonable, log, run_cli, versions
 
 GRIDS = ("k-payload", "k-inertia", "k1-k2")
 
@@ -44,6 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=60.0, help="horizon in s")
     p.add_argument("--chunk-size", type=int, default=256, help="members per compiled call")
     p.add_argument("--out", default="results/sweep", help="output folder")
+    add_cpu_devices_option(p)
     return p
 
 

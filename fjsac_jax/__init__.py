@@ -3,6 +3,7 @@
 from importlib.metadata import PackageNotFoundError, version
 
 from .config import SimConfig as SimConfig
+from .devices import use_cpu_cores as use_cpu_cores
 from .dynamics import coriolis_matrix as coriolis_matrix
 from .dynamics import forward_kinematics as forward_kinematics
 from .dynamics import inverse_kinematics as inverse_kinematics

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 from jax.typing import ArrayLike
 
+from .fastmath import sincos
 from .params import PlantParams
 
 
@@ -30,7 +31,7 @@ def mass_matrix(plant: PlantParams, q: ArrayLike) -> jax.Array:
     """
     q = jnp.asarray(q)
     a, b, d = _inertia_coefficients(plant)
-    c2 = jnp.cos(q[1])
+    c2 = sincos(q[1])[1]
     m11, m12 = a + 2.0 * b * c2, d + b * c2
     return jnp.array([[m11, m12], [m12, d]])
 
@@ -39,7 +40,7 @@ def coriolis_matrix(plant: PlantParams, q: ArrayLike, qd: ArrayLike) -> jax.Arra
     """Centripetal–Coriolis matrix C(q, q̇), 2×2, with Ṁ − 2C skew-symmetric (SPEC §1)."""
     q, qd = jnp.asarray(q), jnp.asarray(qd)
     _, b, _ = _inertia_coefficients(plant)
-    h = -b * jnp.sin(q[1])
+    h = -b * sincos(q[1])[0]
     return jnp.array([[h * qd[1], h * (qd[0] + qd[1])], [-h * qd[0], jnp.zeros_like(h)]])
 
 
@@ -47,18 +48,15 @@ def forward_kinematics(plant: PlantParams, q: ArrayLike) -> jax.Array:
     """End-effector position x_r = Ω(q), shape (2,) (paper eq. 2.4)."""
     q = jnp.asarray(q)
     l1, l2 = plant.link_lengths[0], plant.link_lengths[1]
-    q12 = q[0] + q[1]
-    return jnp.array(
-        [l1 * jnp.cos(q[0]) + l2 * jnp.cos(q12), l1 * jnp.sin(q[0]) + l2 * jnp.sin(q12)]
-    )
+    (s1, c1), (s12, c12) = sincos(q[0]), sincos(q[0] + q[1])
+    return jnp.array([l1 * c1 + l2 * c12, l1 * s1 + l2 * s12])
 
 
 def jacobian(plant: PlantParams, q: ArrayLike) -> jax.Array:
     """Manipulator Jacobian J(q) with ẋ_r = J(q) q̇, 2×2 (paper eq. 2.3)."""
     q = jnp.asarray(q)
     l1, l2 = plant.link_lengths[0], plant.link_lengths[1]
-    q12 = q[0] + q[1]
-    s1, c1, s12, c12 = jnp.sin(q[0]), jnp.cos(q[0]), jnp.sin(q12), jnp.cos(q12)
+    (s1, c1), (s12, c12) = sincos(q[0]), sincos(q[0] + q[1])
     return jnp.array([[-l1 * s1 - l2 * s12, -l2 * s12], [l1 * c1 + l2 * c12, l2 * c12]])
 
 
@@ -81,7 +79,7 @@ def plant_derivative(plant: PlantParams, state: jax.Array, tau: jax.Array) -> ja
     q1, q2, qd1, qd2 = state[0], state[1], state[2], state[3]
     qm1, qm2, qmd1, qmd2 = state[4], state[5], state[6], state[7]
     a, b, d = _inertia_coefficients(plant)
-    c2, s2 = jnp.cos(q2), jnp.sin(q2)
+    s2, c2 = sincos(q2)
     m11, m12 = a + 2.0 * b * c2, d + b * c2
     h = -b * s2
     spring1 = plant.stiffness[0] * (q1 - qm1)

@@ -75,10 +75,22 @@ def path_projections(
     t_k = ts[1:-1]
     return PathProjections(
         corner_window=(t[:, None] >= t_k - eps) & (t[:, None] <= t_k + overshoot_window + eps),
-        along=jnp.einsum("nkj,kj->nk", x_r[:, None, :] - wp[1:-1], direction[:-1]),
+        along=_project(x_r, wp[1:-1], direction[:-1]),
         side_window=(t[:, None] >= ts[:-1] + SETTLE_TIME - eps) & (t[:, None] < ts[1:] - eps),
-        cross=jnp.einsum("nkj,kj->nk", x_r[:, None, :] - wp[:-1], normal),
+        cross=_project(x_r, wp[:-1], normal),
     )
+
+
+def _project(x_r: jax.Array, origins: jax.Array, axes: jax.Array) -> jax.Array:
+    """``(x_r[n] − origins[k]) · axes[k]``, (N, K); written out (a 2-term dot is cheaper than an einsum)."""
+    dx = x_r[:, None, 0] - origins[:, 0]
+    dy = x_r[:, None, 1] - origins[:, 1]
+    return dx * axes[:, 0] + dy * axes[:, 1]
+
+
+def _sq_norm(v: jax.Array) -> jax.Array:
+    """``‖v‖²`` over a last axis of size 2, written out."""
+    return v[..., 0] ** 2 + v[..., 1] ** 2
 
 
 def metric_stats(
@@ -94,8 +106,8 @@ def metric_stats(
     """Partial statistics of rows ``t`` (N,), positions (N, 2), torques and deflections (N, 2)."""
     proj = path_projections(t, x_r, trajectory, overshoot_window)
     in_win, along, side_win, cross = proj
-    model = jnp.sum((p_m - x_r) ** 2, axis=-1)
-    path = jnp.sum((x_rd - x_r) ** 2, axis=-1)
+    model = _sq_norm(p_m - x_r)
+    path = _sq_norm(x_rd - x_r)
     zero = jnp.zeros((), t.dtype)
     return MetricStats(
         overshoot_max=jnp.max(jnp.where(in_win, along, -jnp.inf), axis=0, initial=-jnp.inf),

@@ -11,8 +11,9 @@ import numpy as np
 
 from ._validate import is_traced
 from .config import SimConfig
-from .controller import adaptation_rows, cartesian_force, joint_torque, stacked_gains, tustin_integral
-from .dynamics import forward_kinematics, inverse_kinematics, jacobian, plant_derivative, rk4_step
+from .controller import adaptation_rows, stacked_gains, tustin_integral
+from .dynamics import inverse_kinematics, plant_derivative, rk4_step
+from .fastmath import sincos
 from .gains import Gains, validate_gains
 from .params import PlantParams, validate_plant
 from .reference_model import ReferenceModel, reference_derivative, reference_from_config
@@ -100,6 +101,14 @@ def initial_state(
     )
 
 
+def _max_abs(v: jax.Array) -> jax.Array:
+    """``max_i |v_i|`` of a short vector as a chain of elementwise maxima (NaN if any is NaN)."""
+    out = jnp.abs(v[0])
+    for i in range(1, v.shape[0]):
+        out = jnp.maximum(out, jnp.abs(v[i]))
+    return out
+
+
 def make_step(
     plant: PlantParams,
     gains: Gains,
@@ -108,6 +117,7 @@ def make_step(
     dt: jax.Array,
     bound: jax.Array,
     controller: str,
+    record_gains: bool = False,
 ):
     """The closed-loop step ``(state, (t_n, u_m,n)) -> (state, row)`` of SPEC §6 (one RK4 step).
 
@@ -120,20 +130,30 @@ def make_step(
     """
     rows = adaptation_rows(controller)
     gamma_p, gamma_i, sigma = stacked_gains(gains, rows)
+    l1, l2 = plant.link_lengths[0], plant.link_lengths[1]
 
     def step(state: LoopState, inputs):
         t, u_m = inputs
         x, adapt = state.x, state.adapt
-        x_rd = u_m[:2]
         q, qd, qd_m, x_m = x[0:2], x[2:4], x[6:8], x[8:12]
-        jac = jacobian(plant, q)
-        y = jnp.concatenate([forward_kinematics(plant, q), jac @ qd])
+        # Kinematics written out (no 2×2 dot: on CPU a dot is a library call per step).
+        (s1, c1), (s12, c12) = sincos(q[0]), sincos(q[0] + q[1])
+        j11, j12 = -l1 * s1 - l2 * s12, -l2 * s12
+        j21, j22 = l1 * c1 + l2 * c12, l2 * c12
+        y = jnp.stack(
+            [l1 * c1 + l2 * c12, l1 * s1 + l2 * s12, j11 * qd[0] + j12 * qd[1], j21 * qd[0] + j22 * qd[1]]
+        )
         e = x_m - y
         z = jnp.stack([e, x_m, u_m][:rows])
         g = e * z
         k_int = tustin_integral(adapt[0], adapt[1], g, gamma_i, sigma, dt)
         k = gamma_p * g + k_int
-        tau = joint_torque(jac, cartesian_force(k, z), gains.k_v, qd, qd_m)
+        f4 = k[0] * z[0]
+        for r in range(1, rows):
+            f4 = f4 + k[r] * z[r]
+        f1, f2 = f4[0] + f4[2], f4[1] + f4[3]
+        damping = gains.k_v * (qd - qd_m)
+        tau = jnp.stack([j11 * f1 + j21 * f2, j12 * f1 + j22 * f2]) + damping
 
         def f(xx):
             return jnp.concatenate(
@@ -141,11 +161,12 @@ def make_step(
             )
 
         x_new = rk4_step(f, x, dt)
+        # Written as elementwise max chains, not reductions (a reduction is a kernel of its
+        # own on the CPU). NaN propagates through the max and fails every comparison.
         ok = (
-            jnp.all(jnp.isfinite(x_new))
-            & jnp.all(jnp.abs(x_new) < STATE_BOUND)
-            & jnp.all(jnp.isfinite(k_int))
-            & jnp.all(jnp.abs(e) <= bound)
+            (_max_abs(x_new) < STATE_BOUND)
+            & (_max_abs(k_int.reshape(-1)) < jnp.inf)
+            & (_max_abs(e) <= bound)
         )
         diverged = state.diverged | ~ok
         new_state = LoopState(
@@ -154,10 +175,15 @@ def make_step(
             diverged=diverged,
             diverged_time=jnp.where(diverged & ~state.diverged, t, state.diverged_time),
         )
-        row = (t, y, x_m, x_rd, tau, q, x[4:6], k)
-        return new_state, row
+        # One packed row per step (one buffer update instead of seven): y, y_m, τ, q, q_m, K.
+        parts = [y, x_m, tau, q, x[4:6]] + ([k.reshape(-1)] if record_gains else [])
+        return new_state, jnp.concatenate(parts)
 
     return step
+
+
+#: Layout of the packed per-step row: name -> (first, last) feature index.
+ROW_FIELDS = {"y": (0, 4), "y_m": (4, 8), "tau": (8, 10), "q": (10, 12), "q_m": (12, 14)}
 
 
 def run_loop(
@@ -171,14 +197,37 @@ def run_loop(
     static: _Static,
     num_rows: int,
     start: jax.Array | int = 0,
+    *,
+    batched: bool = False,
+    gains_batched: bool = False,
 ):
-    """Run ``num_rows * save_every`` steps from step index ``start``; return the state and the rows.
+    """Run ``num_rows * save_every`` steps from step index ``start``.
+
+    Returns ``(final_state, t, u_m, packed)``: the times (num_rows,) and
+    commands (num_rows, 4) of the recorded rows, and the packed rows
+    (num_rows, F) with the fields of :data:`ROW_FIELDS` (then K if recorded).
 
     One row is recorded every ``save_every`` steps (the first of each block);
     with ``static.remat`` each block is a ``jax.checkpoint``, so the backward
     pass stores only the carry at block boundaries.
+
+    With ``batched=True`` the plants (and the gains if ``gains_batched``) and
+    the state carry the batch on their *last* axis, and the member step is
+    vmapped over it inside the scan: every per-member scalar is then a
+    contiguous (B,) vector, which XLA vectorizes (about 1.5× faster on the CPU
+    than batch-first). ``packed`` is then (num_rows, F, B).
     """
-    step = make_step(plant, gains, reference, trajectory, dt, bound, static.controller)
+    if batched:
+        def member_step(plant_, gains_, state_, inputs_):
+            fn = make_step(plant_, gains_, reference, trajectory, dt, bound, static.controller, static.record_gains)
+            return fn(state_, inputs_)
+
+        vstep = jax.vmap(member_step, in_axes=(-1, -1 if gains_batched else None, -1, None), out_axes=(-1, -1))
+
+        def step(carry, inputs_):
+            return vstep(plant, gains, carry, inputs_)
+    else:
+        step = make_step(plant, gains, reference, trajectory, dt, bound, static.controller, static.record_gains)
     se = static.save_every
     skip = se - 1
     # t_n = n·dt as a product (SPEC §6), and the desired state, for every step at once.
@@ -196,23 +245,43 @@ def run_loop(
     if static.remat:
         block = jax.checkpoint(block)
     unroll = static.unroll if skip == 0 else 1
-    return jax.lax.scan(block, state, inputs, length=num_rows, unroll=unroll)
+    final, packed = jax.lax.scan(block, state, inputs, length=num_rows, unroll=unroll)
+    # The time and the command of each row are inputs, not outputs of the scan.
+    return final, inputs[0][:, 0], inputs[1][:, 0], packed
 
 
-def _rows_to_rollout(final: LoopState, rows, trajectory: Trajectory, record_gains: bool) -> Rollout:
-    t, y, y_m, x_rd, tau, q, q_m, k = rows
+def row_field(packed: jax.Array, name: str) -> jax.Array:
+    """One field of packed rows: (N, n) unbatched; (N, n, B) batched (batch last)."""
+    lo, hi = ROW_FIELDS[name]
+    return jax.lax.slice_in_dim(packed, lo, hi, axis=1)
+
+
+def _rows_to_rollout(final, t, u_m, packed, trajectory, static: _Static, batched: bool) -> Rollout:
+    """A :class:`Rollout` from :func:`run_loop`'s output (batch-first if ``batched``)."""
+    fields = {name: row_field(packed, name) for name in ROW_FIELDS}
+    k = None
+    if static.record_gains:
+        k = jax.lax.slice_in_dim(packed, ROW_FIELDS["q_m"][1], packed.shape[1], axis=1)
+    x_rd = u_m[:, :2]
+    if batched:
+        size = packed.shape[-1]
+        fields = {name: jnp.moveaxis(v, -1, 0) for name, v in fields.items()}
+        k = None if k is None else jnp.moveaxis(k, -1, 0)
+        t = jnp.broadcast_to(t, (size,) + t.shape)
+        x_rd = jnp.broadcast_to(x_rd, (size,) + x_rd.shape)
+        final = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, -1, 0), final)
+        # Every field leads with the batch, the shared trajectory too (as under jax.vmap).
+        trajectory = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (size,) + a.shape), trajectory)
+    if k is not None:
+        k = k.reshape(k.shape[:-1] + (-1, 4))
     return Rollout(
         t=t,
-        y=y,
-        y_m=y_m,
         x_rd=x_rd,
-        tau=tau,
-        q=q,
-        q_m=q_m,
         diverged=final.diverged,
         diverged_time=final.diverged_time,
         trajectory=trajectory,
-        adaptive_gains=k if record_gains else None,
+        adaptive_gains=k,
+        **fields,
     )
 
 
@@ -241,21 +310,61 @@ def rollout(
     plant, gains, reference, trajectory, dt, bound, state = prepare_member(
         plant, gains, reference, trajectory, dt, bound, static
     )
-    final, rows = run_loop(
-        plant, gains, reference, trajectory, dt, bound, state, static, static.num_rows
+    out = run_loop(plant, gains, reference, trajectory, dt, bound, state, static, static.num_rows)
+    return _rows_to_rollout(*out, trajectory, static, batched=False)
+
+
+def batch_last(tree):
+    """Move the leading (batch) axis of every leaf to the end."""
+    return jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, 0, -1), tree)
+
+
+def prepare_batch(plants, gains, reference, trajectory, dt, bound, static: _Static, gains_batched: bool):
+    """:func:`prepare_member` for a batch; plants, gains (if batched) and states come out batch-last."""
+    fn = functools.partial(prepare_member, reference=reference, trajectory=trajectory, dt=dt, bound=bound,
+                           static=static)
+    g_axis = 0 if gains_batched else None
+    plants, gains, reference, trajectory, dt, bound, states = jax.vmap(
+        lambda p, g: fn(p, g), in_axes=(0, g_axis), out_axes=(0, g_axis, None, None, None, None, 0)
+    )(plants, gains)
+    gains = batch_last(gains) if gains_batched else gains
+    return batch_last(plants), gains, reference, trajectory, dt, bound, batch_last(states)
+
+
+def rollout_batch(
+    plants: PlantParams,
+    gains: Gains,
+    reference: ReferenceModel,
+    trajectory: Trajectory,
+    dt: jax.Array,
+    bound: jax.Array,
+    static: _Static,
+    gains_batched: bool = False,
+) -> Rollout:
+    """Unchecked, un-jitted batched rollout; ``plants`` (and ``gains`` if batched) lead with B.
+
+    The same closed loop as :func:`rollout`, vmapped over the members inside the
+    scan with the batch on the last axis (see :func:`run_loop`); the returned
+    :class:`Rollout` is batch-first, like ``jax.vmap(rollout)``.
+    """
+    if np.shape(plants.stiffness)[0] == 1:  # one member: the unbatched loop is faster
+        squeeze = functools.partial(jax.tree_util.tree_map, lambda a: a[0])
+        one = rollout(squeeze(plants), squeeze(gains) if gains_batched else gains, reference, trajectory, dt,
+                      bound, static)
+        return jax.tree_util.tree_map(lambda a: a[None], one)
+    TRACE_COUNT[0] += 1
+    plants, gains, reference, trajectory, dt, bound, states = prepare_batch(
+        plants, gains, reference, trajectory, dt, bound, static, gains_batched
     )
-    return _rows_to_rollout(final, rows, trajectory, static.record_gains)
+    out = run_loop(plants, gains, reference, trajectory, dt, bound, states, static, static.num_rows,
+                   batched=True, gains_batched=gains_batched)
+    return _rows_to_rollout(*out, trajectory, static, batched=True)
 
 
 _rollout_jit = jax.jit(rollout, static_argnames=("static",))
 
 
-@functools.partial(jax.jit, static_argnames=("static", "gains_batched"))
-def _rollout_batch(plants, gains, reference, trajectory, dt, bound, static, gains_batched):
-    gains_axis = 0 if gains_batched else None
-    return jax.vmap(rollout, in_axes=(0, gains_axis, None, None, None, None, None))(
-        plants, gains, reference, trajectory, dt, bound, static
-    )
+_rollout_batch = jax.jit(rollout_batch, static_argnames=("static", "gains_batched"))
 
 
 def prepare(

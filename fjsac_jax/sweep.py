@@ -25,7 +25,7 @@ from .gains import Gains
 from .metrics import Metrics, empty_stats, finalize_stats, merge_stats, metric_stats
 from .params import PlantParams
 from .reference_model import ReferenceModel
-from .simulate import prepare, prepare_member, run_loop, static_config
+from .simulate import prepare, prepare_batch, row_field, run_loop, static_config
 from .trajectory import Trajectory
 
 
@@ -46,8 +46,8 @@ def _time_chunk(num_steps: int, requested: int) -> int:
     return 1
 
 
-def sweep_member(
-    plant: PlantParams,
+def sweep_batch(
+    plants: PlantParams,
     gains: Gains,
     reference: ReferenceModel,
     trajectory: Trajectory,
@@ -56,31 +56,42 @@ def sweep_member(
     static,
     time_chunk: int,
     num_chunks: int,
+    gains_batched: bool = False,
 ):
-    """Metrics of one closed-loop run, reduced chunk by chunk inside the scan."""
-    plant, gains, reference, trajectory, dt, bound, state = prepare_member(
-        plant, gains, reference, trajectory, dt, bound, static
+    """Metrics of a batch of closed-loop runs, reduced chunk by chunk inside the scan.
+
+    The batch runs batch-last inside the scan (see :func:`fjsac_jax.simulate.run_loop`);
+    the metrics of each time chunk are vmapped over the members and merged.
+    """
+    plants, gains, reference, trajectory, dt, bound, states = prepare_batch(
+        plants, gains, reference, trajectory, dt, bound, static, gains_batched
     )
+    stats_of = jax.vmap(metric_stats, in_axes=(None, -1, -1, None, -1, -1, None), out_axes=-1)
 
     def chunk(carry, index):
-        state, stats = carry
-        state, rows = run_loop(
-            plant, gains, reference, trajectory, dt, bound, state, static, time_chunk, index * time_chunk
+        states, stats = carry
+        states, t, u_m, packed = run_loop(
+            plants, gains, reference, trajectory, dt, bound, states, static, time_chunk, index * time_chunk,
+            batched=True, gains_batched=gains_batched,
         )
-        t, y, y_m, x_rd, tau, q, q_m, _k = rows
-        block = metric_stats(t, y[:, :2], y_m[:, :2], x_rd, tau, q - q_m, trajectory)
-        return (state, merge_stats(stats, block)), None
+        y, y_m = row_field(packed, "y")[:, :2], row_field(packed, "y_m")[:, :2]
+        deflection = row_field(packed, "q") - row_field(packed, "q_m")
+        block = stats_of(t, y, y_m, u_m[:, :2], row_field(packed, "tau"), deflection, trajectory)
+        return (states, merge_stats(stats, block)), None
 
-    stats0 = empty_stats(trajectory, state.x.dtype)
-    (final, stats), _ = jax.lax.scan(chunk, (state, stats0), jnp.arange(num_chunks))
-    return finalize_stats(stats, final.diverged), final.diverged_time
+    size = states.diverged.shape[-1]
+    stats0 = jax.tree_util.tree_map(
+        lambda a: jnp.broadcast_to(a[..., None], a.shape + (size,)), empty_stats(trajectory, states.x.dtype)
+    )
+    (final, stats), _ = jax.lax.scan(chunk, (states, stats0), jnp.arange(num_chunks))
+    metrics = jax.vmap(finalize_stats, in_axes=(-1, -1))(stats, final.diverged)
+    return metrics, final.diverged_time
 
 
 @functools.partial(jax.jit, static_argnames=("static", "time_chunk", "num_chunks", "gains_batched"))
 def _sweep_chunk(plants, gains, reference, trajectory, dt, bound, static, time_chunk, num_chunks, gains_batched):
-    fn = functools.partial(sweep_member, static=static, time_chunk=time_chunk, num_chunks=num_chunks)
-    in_axes = (0, 0 if gains_batched else None, None, None, None, None)
-    return jax.vmap(fn, in_axes=in_axes)(plants, gains, reference, trajectory, dt, bound)
+    return sweep_batch(plants, gains, reference, trajectory, dt, bound, static, time_chunk, num_chunks,
+                       gains_batched)
 
 
 def device_mesh(devices=None) -> Mesh:

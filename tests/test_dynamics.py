@@ -105,3 +105,47 @@ def test_very_stiff_joints_approach_the_rigid_arm():
     # The flexible arm's error against the rigid one scales like 1/k.
     assert errors[1e5] < 5e-6
     assert errors[1e5] < errors[1e2] / 50
+
+
+def test_fast_sincos_matches_numpy_to_an_ulp():
+    from fjsac_jax.fastmath import sincos
+
+    near = np.linspace(-7.0, 7.0, 200_001)
+    s, c = sincos(jnp.asarray(near))
+    # Within 1 ulp of libm's correctly rounded values over the working range…
+    assert np.max(np.abs(np.asarray(s) - np.sin(near))) <= np.spacing(1.0)
+    assert np.max(np.abs(np.asarray(c) - np.cos(near))) <= np.spacing(1.0)
+    # …and at the quadrant boundaries, where the reduction changes branch.
+    edges = np.pi / 2 * np.arange(-8, 9)
+    edges = np.concatenate([edges, np.nextafter(edges, np.inf), np.nextafter(edges, -np.inf)])
+    s, c = sincos(jnp.asarray(edges))
+    np.testing.assert_allclose(np.asarray(s), np.sin(edges), rtol=0, atol=4e-16)
+    np.testing.assert_allclose(np.asarray(c), np.cos(edges), rtol=0, atol=4e-16)
+    # Far out (up to the state bound 1e6) the absolute error stays at rounding level.
+    far = np.random.default_rng(0).uniform(-1e6, 1e6, 100_000)
+    s, c = sincos(jnp.asarray(far))
+    assert np.max(np.abs(np.asarray(s) - np.sin(far))) < 1e-14
+    assert np.max(np.abs(np.asarray(c) - np.cos(far))) < 1e-14
+
+
+def test_fast_sincos_derivative_is_cos_and_minus_sin():
+    from fjsac_jax.fastmath import sincos
+
+    x = jnp.linspace(-5.0, 5.0, 101)
+    ds = jax.vmap(jax.grad(lambda v: sincos(v)[0]))(x)
+    dc = jax.vmap(jax.grad(lambda v: sincos(v)[1]))(x)
+    np.testing.assert_allclose(ds, np.cos(np.asarray(x)), atol=1e-15)
+    np.testing.assert_allclose(dc, -np.sin(np.asarray(x)), atol=1e-15)
+    # float32 keeps XLA's sin/cos.
+    s32, _ = sincos(jnp.asarray([0.5], jnp.float32))
+    assert s32.dtype == jnp.float32 and abs(float(s32[0]) - np.sin(0.5)) < 1e-7
+
+
+def test_use_cpu_cores_rejects_bad_counts():
+    for bad in (0, -2, 1.5, True, "2"):
+        try:
+            fj.use_cpu_cores(bad)
+        except ValueError as exc:
+            assert "positive integer" in str(exc)
+        else:
+            raise AssertionError(f"use_cpu_cores({bad!r}) did not raise")

@@ -50,8 +50,17 @@ _SHARDED = """
 import json, jax
 jax.config.update("jax_enable_x64", True)
 import numpy as np, fjsac_jax as fj
+assert fj.use_cpu_cores(2) == 2
+assert len(jax.devices()) == 2  # starts the backend
+try:
+    fj.use_cpu_cores(3)  # too late: the device count is fixed once JAX has started
+except ValueError:
+    pass
+else:
+    raise AssertionError("use_cpu_cores after start did not raise")
 plants = fj.plant_batch(stiffness=np.linspace(80, 1200, 6))
 cfg = fj.SimConfig(duration=16.0)
+assert fj.use_cpu_cores() == 2  # None after start: keeps the count
 one = fj.sweep(plants, fj.paper_gains(), cfg, mesh=fj.device_mesh(jax.devices()[:1]))
 two = fj.sweep(plants, fj.paper_gains(), cfg, chunk_size=3)
 diff = max(float(np.nanmax(np.abs(np.asarray(a, float) - np.asarray(b, float))))
@@ -61,7 +70,7 @@ print(json.dumps({"devices": two.devices, "diff": diff, "n": int(one.metrics.div
 
 
 def test_sharded_over_two_devices_equals_unsharded():
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
     out = subprocess.run([sys.executable, "-c", _SHARDED], env=env, capture_output=True, text=True, timeout=600)
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout.strip().splitlines()[-1])

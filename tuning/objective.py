@@ -12,7 +12,7 @@ import numpy as np
 from fjsac_jax.config import SimConfig
 from fjsac_jax.params import PlantParams, validate_plant
 from fjsac_jax.reference_model import reference_from_config
-from fjsac_jax.simulate import rollout, static_config
+from fjsac_jax.simulate import rollout_batch, static_config
 from fjsac_jax.trajectory import Trajectory, square_trajectory
 
 from .aggregate import aggregate
@@ -81,12 +81,11 @@ def make_objective(
     ref_model = reference_from_config(config)
     aggregate(jnp.zeros(n_train), aggregate_method, alpha=alpha)  # validates
 
-    def member_terms(theta, plant, torque_scale):
+    def batch_terms(theta, plants, torque_scale):
         gains = parametrization.to_gains(theta)
-        r = rollout(plant, gains, ref_model, traj, config.dt, config.divergence_bound, static)
-        return loss_terms(r, torque_scale)
+        r = rollout_batch(plants, gains, ref_model, traj, config.dt, config.divergence_bound, static)
+        return jax.vmap(loss_terms)(r, torque_scale)
 
-    batch_terms = jax.vmap(member_terms, in_axes=(None, 0, 0))
     theta0 = parametrization.init()
     ones = jnp.ones(np.shape(plants.stiffness)[0])
     terms_jit = jax.jit(batch_terms)  # one compilation serves both calls below

@@ -12,6 +12,8 @@ from typing import Any
 
 import numpy as np
 
+from fjsac_jax.devices import use_cpu_cores
+
 DEFAULT_TRAIN_K = [200.0, 350.0, 500.0, 650.0, 800.0]
 DEFAULT_EVAL_K = "150:900:25"
 
@@ -99,6 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run N tunings over the torque-penalty weight and plot the front")
     p.add_argument("--out", default="results/tune", help="output folder (default results/tune)")
     p.add_argument("--resume", action="store_true", help="continue the run saved in --out")
+    p.add_argument("--cpu-devices", type=int, default=0, metavar="N",
+                   help="CPU devices the final robustness sweep shards over (default 0: one per core)")
     p.add_argument("--quick", action="store_true",
                    help="tiny run for tests: 20 s horizon, 2 train / 3 eval k, 4 iterations")
     return p
@@ -264,6 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     jax.config.update("jax_enable_x64", True)
     out = Path(args.out)
     try:
+        use_cpu_cores(args.cpu_devices or None)
         settings = _settings(args)
         if args.resume:
             saved = out / "run.json"

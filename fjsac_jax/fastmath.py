@@ -1,0 +1,67 @@
+"""Vectorizable ``sin``/``cos`` for the simulator's hot loop.
+
+On the CPU, XLA lowers float64 ``sin`` and ``cos`` to scalar libm calls
+(about 7–15 ns an element here, a fifth of a batched step). :func:`sincos`
+computes both from one argument reduction and two polynomials: only
+multiplies and adds, which XLA fuses into the step and vectorizes (about
+1.8 ns an element for the pair). Accuracy in float64: within 0.5 ulp of
+NumPy's ``sin``/``cos`` for |x| < 7 rad and within 1.3e-15 absolute up to
+|x| = 1e6 (the simulator's state bound), which ``tests/test_dynamics.py``
+checks. float32 keeps XLA's own (already polynomial) ``sin``/``cos``.
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+# π/2 split in three (Cody–Waite): PIO2_1 has 33 significant bits, so n·PIO2_1 is
+# exact for |n| < 2^20, i.e. |x| < 1.6e6, beyond the state bound.
+_PIO2_1 = 1.57079632673412561417e00
+_PIO2_2 = 6.07710050650619224932e-11
+_PIO2_3 = 2.02226624879595063154e-21
+# Taylor coefficients; on the reduced range |r| ≤ π/4 the first omitted terms
+# (r^19/19!, r^20/20!) are below 1e-18.
+_SIN = tuple((-1) ** i / math.factorial(2 * i + 1) for i in range(9))  # r, r³, …, r¹⁷
+_COS = tuple((-1) ** i / math.factorial(2 * i) for i in range(10))  # 1, r², …, r¹⁸
+
+
+def _horner(coefficients, r2):
+    p = coefficients[-1]
+    for c in reversed(coefficients[:-1]):
+        p = p * r2 + c
+    return p
+
+
+def _sincos64(x):
+    n = jnp.round(x * (2.0 / math.pi))
+    r = ((x - n * _PIO2_1) - n * _PIO2_2) - n * _PIO2_3
+    r2 = r * r
+    s = r * _horner(_SIN, r2)
+    c = _horner(_COS, r2)
+    quadrant = n.astype(jnp.int32) & 3
+    sin = jnp.where(quadrant == 0, s, jnp.where(quadrant == 1, c, jnp.where(quadrant == 2, -s, -c)))
+    cos = jnp.where(quadrant == 0, c, jnp.where(quadrant == 1, -s, jnp.where(quadrant == 2, -c, s)))
+    return sin, cos
+
+
+@jax.custom_jvp
+def sincos(x: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``(sin x, cos x)`` elementwise; float64 by polynomial, other dtypes by XLA.
+
+    Example:
+        >>> s, c = sincos(jnp.array(0.5))  # doctest: +SKIP
+    """
+    x = jnp.asarray(x)
+    if x.dtype == jnp.float64:
+        return _sincos64(x)
+    return jnp.sin(x), jnp.cos(x)
+
+
+@sincos.defjvp
+def _sincos_jvp(primals, tangents):
+    (x,), (dx,) = primals, tangents
+    s, c = sincos(x)
+    return (s, c), (c * dx, -s * dx)
