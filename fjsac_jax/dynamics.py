@@ -4,10 +4,14 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+from jax.ad_checkpoint import checkpoint_name
 from jax.typing import ArrayLike
 
 from .fastmath import sincos
 from .params import PlantParams
+
+#: ``checkpoint_name`` of the RK4 stage derivatives (see :func:`fjsac_jax.simulate.run_loop`).
+RK4_STAGE = "rk4_stage"
 
 
 def _inertia_coefficients(plant: PlantParams) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -97,10 +101,11 @@ def plant_derivative(plant: PlantParams, state: jax.Array, tau: jax.Array) -> ja
 
 def rk4_step(f, x: jax.Array, dt: jax.Array) -> jax.Array:
     """One classical Runge–Kutta 4 step of ``ẋ = f(x)`` (inputs held constant)."""
-    k1 = f(x)
-    k2 = f(x + 0.5 * dt * k1)
-    k3 = f(x + 0.5 * dt * k2)
-    k4 = f(x + dt * k3)
+    # Named so a checkpoint policy can keep just the four stage derivatives.
+    k1 = checkpoint_name(f(x), RK4_STAGE)
+    k2 = checkpoint_name(f(x + 0.5 * dt * k1), RK4_STAGE)
+    k3 = checkpoint_name(f(x + 0.5 * dt * k2), RK4_STAGE)
+    k4 = checkpoint_name(f(x + dt * k3), RK4_STAGE)
     return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4)
 
 

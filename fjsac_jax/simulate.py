@@ -8,11 +8,12 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.ad_checkpoint import checkpoint_name
 
 from ._validate import is_traced
 from .config import SimConfig
 from .controller import adaptation_rows, stacked_gains, tustin_integral
-from .dynamics import inverse_kinematics, plant_derivative, rk4_step
+from .dynamics import RK4_STAGE, inverse_kinematics, plant_derivative, rk4_step
 from .fastmath import sincos
 from .gains import Gains, validate_gains
 from .params import PlantParams, validate_plant
@@ -22,6 +23,8 @@ from .trajectory import Trajectory, desired_state, square_trajectory, validate_t
 
 #: A state entry above this magnitude counts as divergence (keeps frozen states finite).
 STATE_BOUND = 1e6
+#: ``checkpoint_name`` of the joint torque (kept by the single-run checkpoint policy).
+TORQUE = "torque"
 #: Number of times the closed loop has been traced (tests use it to detect retracing).
 TRACE_COUNT = [0]
 
@@ -64,7 +67,7 @@ class _Static(NamedTuple):
 
 
 def static_config(config: SimConfig, remat: bool = False) -> _Static:
-    """The static (compile-shaping) part of ``config``; ``remat`` checkpoints each block."""
+    """The static (compile-shaping) part of ``config``; ``remat`` bounds the gradient's memory."""
     return _Static(
         config.controller,
         config.num_rows,
@@ -153,7 +156,7 @@ def make_step(
             f4 = f4 + k[r] * z[r]
         f1, f2 = f4[0] + f4[2], f4[1] + f4[3]
         damping = gains.k_v * (qd - qd_m)
-        tau = jnp.stack([j11 * f1 + j21 * f2, j12 * f1 + j22 * f2]) + damping
+        tau = checkpoint_name(jnp.stack([j11 * f1 + j21 * f2, j12 * f1 + j22 * f2]) + damping, TORQUE)
 
         def f(xx):
             return jnp.concatenate(
@@ -207,14 +210,16 @@ def run_loop(
     commands (num_rows, 4) of the recorded rows, and the packed rows
     (num_rows, F) with the fields of :data:`ROW_FIELDS` (then K if recorded).
 
-    One row is recorded every ``save_every`` steps (the first of each block);
-    with ``static.remat`` each block is a ``jax.checkpoint``, so the backward
-    pass stores only the carry at block boundaries.
+    One row is recorded every ``save_every`` steps (the first of each block).
+    ``static.remat`` applies ``jax.checkpoint``: per step with a policy that
+    keeps only the RK4 stages and the torque for one run, per recorded block
+    for a batch (whichever measured faster), so the backward pass stores a
+    few numbers per step instead of every intermediate.
 
     With ``batched=True`` the plants (and the gains if ``gains_batched``) and
     the state carry the batch on their *last* axis, and the member step is
     vmapped over it inside the scan: every per-member scalar is then a
-    contiguous (B,) vector, which XLA vectorizes (about 1.5× faster on the CPU
+    contiguous (B,) vector, which XLA vectorizes (about 1.25× faster on the CPU
     than batch-first). ``packed`` is then (num_rows, F, B).
     """
     if batched:
@@ -228,6 +233,11 @@ def run_loop(
             return vstep(plant, gains, carry, inputs_)
     else:
         step = make_step(plant, gains, reference, trajectory, dt, bound, static.controller, static.record_gains)
+    if static.remat and not batched:
+        # One run: checkpoint each step, keeping only the RK4 stage derivatives and the
+        # torque (about 50 numbers a step). JAX would otherwise stash some 80 separate
+        # intermediates per step, each a kernel of its own: 2× slower backward on the CPU.
+        step = jax.checkpoint(step, policy=jax.checkpoint_policies.save_only_these_names(RK4_STAGE, TORQUE))
     se = static.save_every
     skip = se - 1
     # t_n = n·dt as a product (SPEC §6), and the desired state, for every step at once.
@@ -242,7 +252,9 @@ def run_loop(
             carry = jax.lax.fori_loop(1, se, lambda i, c: step(c, (t_blk[i], u_blk[i]))[0], carry)
         return carry, row
 
-    if static.remat:
+    if static.remat and batched:
+        # A batch: checkpoint each recorded block, so the backward keeps only the carry at
+        # block boundaries (a per-step policy measured 1.3–2× slower from B = 8 up).
         block = jax.checkpoint(block)
     unroll = static.unroll if skip == 0 else 1
     final, packed = jax.lax.scan(block, state, inputs, length=num_rows, unroll=unroll)
