@@ -117,3 +117,23 @@ def test_other_trajectories_through_the_same_interface():
     radius = np.linalg.norm(np.asarray(r.y[-1, :2]))
     assert abs(radius - 8.0) < 0.1
     assert fj.corner_overshoots(r).shape == (119,)
+
+
+@pytest.mark.parametrize("controller", ["DSAC", "DMSAC"])
+def test_batch_last_loop_equals_single_runs_with_per_member_gains(controller):
+    # Batches run with the member axis last inside the scan; each member must still be
+    # exactly its own single run, recorded adaptive gains included.
+    cfg = SHORT.replace(controller=controller, record_gains=True)
+    g = fj.paper_gains(controller)
+    members = [g, g._replace(gamma_pe=g.gamma_pe * 2.0, k_v=g.k_v * 0.5), g._replace(sigma_e=g.sigma_e + 1.0)]
+    stiffness = [180.0, 450.0, 700.0]
+    gains = fj.Gains(*(np.stack(f) for f in zip(*members, strict=True)))
+    batch = fj.simulate_batch(fj.plant_batch(stiffness=stiffness), gains, cfg, gains_batched=True)
+    rows = 3 if controller == "DSAC" else 1
+    assert batch.adaptive_gains.shape == (3, 3000, rows, 4)
+    for i, (k, gi) in enumerate(zip(stiffness, members, strict=True)):
+        single = fj.simulate(fj.default_plant(k), gi, cfg)
+        np.testing.assert_allclose(batch.y[i], single.y, atol=1e-12)
+        np.testing.assert_allclose(batch.q_m[i], single.q_m, atol=1e-12)
+        np.testing.assert_allclose(batch.adaptive_gains[i], single.adaptive_gains, rtol=1e-12, atol=1e-9)
+        np.testing.assert_array_equal(batch.t[i], single.t)
