@@ -155,3 +155,48 @@ def test_ctrl_c_saves_state_and_resume_continues(tmp_path):
     resumed = run_tuning(obj, iterations=5, checkpoint_dir=tmp_path, resume=True, progress=False)
     assert [h["iteration"] for h in resumed.history] == [0, 1, 2, 3, 4]
     assert resumed.history[0]["loss"] == res.history[0]["loss"]
+
+
+_SHARDED_OBJECTIVE = """
+import json, jax
+jax.config.update("jax_enable_x64", True)
+import numpy as np, fjsac_jax as fj
+from tuning.losses import LossWeights
+from tuning.objective import make_objective
+from tuning.parametrization import make_parametrization
+fj.use_cpu_cores(2)
+param = make_parametrization(fj.paper_gains(), "DSAC")
+plants = fj.plant_batch(stiffness=[200.0, 450.0, 800.0])  # 3 members: padded to 4 on 2 devices
+cfg = fj.SimConfig(duration=8.0, save_every=10)
+leaves, tree = jax.tree_util.tree_flatten(param.init())
+# Away from the start, where every member's normalised loss ties and the CVaR has a kink.
+rng = np.random.default_rng(3)
+theta = jax.tree_util.tree_unflatten(tree, [np.asarray(x) + 0.05 * rng.normal(size=np.shape(x)) for x in leaves])
+out = {}
+for name, devices in (("one", jax.devices()[:1]), ("two", None)):
+    obj = make_objective(param, plants, cfg, devices=devices)
+    (loss, (terms, member)), grad = obj.value_and_grad(theta, LossWeights())
+    out[name] = (float(loss), np.concatenate([np.ravel(g) for g in jax.tree_util.tree_leaves(grad)]),
+                 np.asarray(member))
+(l1, g1, m1), (l2, g2, m2) = out["one"], out["two"]
+print(json.dumps({"devices": len(jax.devices()), "loss_diff": abs(l1 - l2), "members": m2.size,
+                  "grad_rel": float(np.linalg.norm(g1 - g2) / np.linalg.norm(g1)),
+                  "member_diff": float(np.max(np.abs(m1 - m2)))}))
+"""
+
+
+def test_objective_split_over_two_devices_equals_one_device():
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    done = subprocess.run([sys.executable, "-c", _SHARDED_OBJECTIVE], env=env, capture_output=True, text=True,
+                          timeout=900)
+    assert done.returncode == 0, done.stderr[-2000:]
+    result = json.loads(done.stdout.strip().splitlines()[-1])
+    assert result["devices"] == 2
+    assert result["members"] == 3  # the padding member is dropped
+    assert result["loss_diff"] < 1e-12
+    assert result["member_diff"] < 1e-12
+    assert result["grad_rel"] < 1e-9

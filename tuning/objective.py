@@ -8,11 +8,13 @@ from collections.abc import Callable
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.sharding import PartitionSpec
 
 from fjsac_jax.config import SimConfig
 from fjsac_jax.params import PlantParams, validate_plant
 from fjsac_jax.reference_model import reference_from_config
 from fjsac_jax.simulate import rollout_batch, static_config
+from fjsac_jax.sweep import device_mesh
 from fjsac_jax.trajectory import Trajectory, square_trajectory
 
 from .aggregate import aggregate
@@ -52,6 +54,7 @@ def make_objective(
     trajectory: Trajectory | None = None,
     remat: bool = True,
     guards: PlantParams | None = None,
+    devices=None,
 ) -> Objective:
     """Build the objective over the batch ``plants`` (leading axis = train stiffnesses).
 
@@ -67,6 +70,8 @@ def make_objective(
         guards: optional batched "guard" plants (e.g. stiffness beyond the train range)
             that enter only the constraint penalties (peak torque, divergence), not the
             performance aggregate: a stability margin outside the train set.
+        devices: devices the members are split over (all of ``jax.devices()`` by
+            default; see :func:`fjsac_jax.use_cpu_cores` for one CPU device per core).
 
     The loss is ``aggregate(performance of train members) + Σ_all members penalty``:
     the constraints bind on every member, not only on the aggregate's tail.
@@ -81,13 +86,36 @@ def make_objective(
     ref_model = reference_from_config(config)
     aggregate(jnp.zeros(n_train), aggregate_method, alpha=alpha)  # validates
 
-    def batch_terms(theta, plants, torque_scale):
-        gains = parametrization.to_gains(theta)
-        r = rollout_batch(plants, gains, ref_model, traj, config.dt, config.divergence_bound, static)
-        return jax.vmap(loss_terms)(r, torque_scale)
+    n_members = np.shape(plants.stiffness)[0]
+    mesh = device_mesh(jax.local_devices() if devices is None else devices)
+    n_dev = mesh.devices.size
+    padded = -(-n_members // n_dev) * n_dev
+    if padded != n_members:  # repeat the last member; its terms are dropped again below
+        index = np.minimum(np.arange(padded), n_members - 1)
+        plants = jax.tree_util.tree_map(lambda a: np.asarray(a)[index], plants)
+
+    def local_terms(gains, plants_, torque_scale_):
+        r = rollout_batch(plants_, gains, ref_model, traj, config.dt, config.divergence_bound, static)
+        return jax.vmap(loss_terms)(r, torque_scale_)
+
+    if n_dev > 1:
+        # Members are independent: each device runs its share (one CPU device per core, or
+        # GPUs); 2 CPU devices make a B = 7 gradient about 1.7× faster on 2 cores. check_vma
+        # is off because the loop's constant initial carry (zero gains, no divergence) is
+        # typed replicated while the scan makes it per-device; the terms and the gradient
+        # equal the one-device ones (tests/test_tuning.py checks it).
+        spec = PartitionSpec("batch")
+        local_terms = jax.shard_map(local_terms, mesh=mesh, in_specs=(PartitionSpec(), spec, spec),
+                                    out_specs=spec, check_vma=False)
+
+    def batch_terms(theta, plants_, torque_scale):
+        ts = jnp.broadcast_to(torque_scale, (n_members,))
+        ts = jnp.concatenate([ts, jnp.repeat(ts[-1:], padded - n_members)])
+        terms = local_terms(parametrization.to_gains(theta), plants_, ts)
+        return jax.tree_util.tree_map(lambda a: a[:n_members], terms)
 
     theta0 = parametrization.init()
-    ones = jnp.ones(np.shape(plants.stiffness)[0])
+    ones = jnp.ones(n_members)
     terms_jit = jax.jit(batch_terms)  # one compilation serves both calls below
     first = terms_jit(theta0, plants, ones)
     torque_scale = first.peak_torque  # soft peak ≈ hard peak: a fine relative scale
