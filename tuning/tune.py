@@ -102,7 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="results/tune", help="output folder (default results/tune)")
     p.add_argument("--resume", action="store_true", help="continue the run saved in --out")
     p.add_argument("--cpu-devices", type=int, default=0, metavar="N",
-                   help="CPU devices the final robustness sweep shards over (default 0: one per core)")
+                   help="CPU devices the tuning members and the final sweep are split over "
+                   "(default 0: one per core; 1 turns it off)")
     p.add_argument("--quick", action="store_true",
                    help="tiny run for tests: 20 s horizon, 2 train / 3 eval k, 4 iterations")
     return p
