@@ -38,13 +38,19 @@ def tustin_integral(
 
 
 def cartesian_force(k: jax.Array, z: jax.Array) -> jax.Array:
-    """``F = Σ_rows Wᵀ (K ⊙ z)`` for gains and signals stacked (rows, 4); returns (2,)."""
-    f4 = jnp.sum(k * z, axis=0)
+    """``F = Σ_rows Wᵀ (K ⊙ z)`` for gains and signals stacked (rows, 4); returns (2,).
+
+    The sums are written out: in the step a reduction would be a kernel of its own.
+    """
+    f4 = k[0] * z[0]
+    for r in range(1, k.shape[0]):
+        f4 = f4 + k[r] * z[r]
     return f4[:2] + f4[2:]
 
 
 def joint_torque(
-    jac: jax.Array, force: jax.Array, k_v: jax.Array, qd: jax.Array, qd_m: jax.Array
+    jac: tuple[jax.Array, ...], force: jax.Array, k_v: jax.Array, qd: jax.Array, qd_m: jax.Array
 ) -> jax.Array:
-    """``τ = J(q)ᵀ F + K_v ⊙ (q̇ − q̇_m)`` (paper eq. 4.4)."""
-    return jac.T @ force + k_v * (qd - qd_m)
+    """``τ = J(q)ᵀ F + K_v ⊙ (q̇ − q̇_m)`` (paper eq. 4.4), J given as ``(J11, J12, J21, J22)``."""
+    j11, j12, j21, j22 = jac
+    return jnp.stack([j11 * force[0] + j21 * force[1], j12 * force[0] + j22 * force[1]]) + k_v * (qd - qd_m)

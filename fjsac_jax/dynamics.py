@@ -48,20 +48,27 @@ def coriolis_matrix(plant: PlantParams, q: ArrayLike, qd: ArrayLike) -> jax.Arra
     return jnp.array([[h * qd[1], h * (qd[0] + qd[1])], [-h * qd[0], jnp.zeros_like(h)]])
 
 
-def forward_kinematics(plant: PlantParams, q: ArrayLike) -> jax.Array:
-    """End-effector position x_r = Ω(q), shape (2,) (paper eq. 2.4)."""
+def kinematic_terms(plant: PlantParams, q: ArrayLike) -> tuple[jax.Array, ...]:
+    """Scalars ``(x, y, J11, J12, J21, J22)`` of Ω(q) and J(q), from one sin/cos pass.
+
+    The closed-loop step uses the scalars directly: stacking them into a matrix
+    and multiplying costs extra kernels per step on the CPU.
+    """
     q = jnp.asarray(q)
     l1, l2 = plant.link_lengths[0], plant.link_lengths[1]
     (s1, c1), (s12, c12) = sincos(q[0]), sincos(q[0] + q[1])
-    return jnp.array([l1 * c1 + l2 * c12, l1 * s1 + l2 * s12])
+    return (l1 * c1 + l2 * c12, l1 * s1 + l2 * s12, -l1 * s1 - l2 * s12, -l2 * s12, l1 * c1 + l2 * c12, l2 * c12)
+
+
+def forward_kinematics(plant: PlantParams, q: ArrayLike) -> jax.Array:
+    """End-effector position x_r = Ω(q), shape (2,) (paper eq. 2.4)."""
+    return jnp.stack(kinematic_terms(plant, q)[:2])
 
 
 def jacobian(plant: PlantParams, q: ArrayLike) -> jax.Array:
     """Manipulator Jacobian J(q) with ẋ_r = J(q) q̇, 2×2 (paper eq. 2.3)."""
-    q = jnp.asarray(q)
-    l1, l2 = plant.link_lengths[0], plant.link_lengths[1]
-    (s1, c1), (s12, c12) = sincos(q[0]), sincos(q[0] + q[1])
-    return jnp.array([[-l1 * s1 - l2 * s12, -l2 * s12], [l1 * c1 + l2 * c12, l2 * c12]])
+    _, _, j11, j12, j21, j22 = kinematic_terms(plant, q)
+    return jnp.stack([jnp.stack([j11, j12]), jnp.stack([j21, j22])])
 
 
 def inverse_kinematics(plant: PlantParams, x: ArrayLike, elbow: float = -1.0) -> jax.Array:

@@ -12,9 +12,8 @@ from jax.ad_checkpoint import checkpoint_name
 
 from ._validate import is_traced
 from .config import SimConfig
-from .controller import adaptation_rows, stacked_gains, tustin_integral
-from .dynamics import RK4_STAGE, inverse_kinematics, plant_derivative, rk4_step
-from .fastmath import sincos
+from .controller import adaptation_rows, cartesian_force, joint_torque, stacked_gains, tustin_integral
+from .dynamics import RK4_STAGE, inverse_kinematics, kinematic_terms, plant_derivative, rk4_step
 from .gains import Gains, validate_gains
 from .params import PlantParams, validate_plant
 from .reference_model import ReferenceModel, reference_derivative, reference_from_config
@@ -133,30 +132,20 @@ def make_step(
     """
     rows = adaptation_rows(controller)
     gamma_p, gamma_i, sigma = stacked_gains(gains, rows)
-    l1, l2 = plant.link_lengths[0], plant.link_lengths[1]
 
     def step(state: LoopState, inputs):
         t, u_m = inputs
         x, adapt = state.x, state.adapt
         q, qd, qd_m, x_m = x[0:2], x[2:4], x[6:8], x[8:12]
-        # Kinematics written out (no 2×2 dot: on CPU a dot is a library call per step).
-        (s1, c1), (s12, c12) = sincos(q[0]), sincos(q[0] + q[1])
-        j11, j12 = -l1 * s1 - l2 * s12, -l2 * s12
-        j21, j22 = l1 * c1 + l2 * c12, l2 * c12
-        y = jnp.stack(
-            [l1 * c1 + l2 * c12, l1 * s1 + l2 * s12, j11 * qd[0] + j12 * qd[1], j21 * qd[0] + j22 * qd[1]]
-        )
+        px, py, j11, j12, j21, j22 = kinematic_terms(plant, q)
+        jac = (j11, j12, j21, j22)
+        y = jnp.stack([px, py, j11 * qd[0] + j12 * qd[1], j21 * qd[0] + j22 * qd[1]])
         e = x_m - y
         z = jnp.stack([e, x_m, u_m][:rows])
         g = e * z
         k_int = tustin_integral(adapt[0], adapt[1], g, gamma_i, sigma, dt)
         k = gamma_p * g + k_int
-        f4 = k[0] * z[0]
-        for r in range(1, rows):
-            f4 = f4 + k[r] * z[r]
-        f1, f2 = f4[0] + f4[2], f4[1] + f4[3]
-        damping = gains.k_v * (qd - qd_m)
-        tau = checkpoint_name(jnp.stack([j11 * f1 + j21 * f2, j12 * f1 + j22 * f2]) + damping, TORQUE)
+        tau = checkpoint_name(joint_torque(jac, cartesian_force(k, z), gains.k_v, qd, qd_m), TORQUE)
 
         def f(xx):
             return jnp.concatenate(
