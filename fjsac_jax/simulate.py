@@ -326,7 +326,7 @@ def prepare_batch(plants, gains, reference, trajectory, dt, bound, static: _Stat
                            static=static)
     g_axis = 0 if gains_batched else None
     plants, gains, reference, trajectory, dt, bound, states = jax.vmap(
-        lambda p, g: fn(p, g), in_axes=(0, g_axis), out_axes=(0, g_axis, None, None, None, None, 0)
+        fn, in_axes=(0, g_axis), out_axes=(0, g_axis, None, None, None, None, 0)
     )(plants, gains)
     gains = batch_last(gains) if gains_batched else gains
     return batch_last(plants), gains, reference, trajectory, dt, bound, batch_last(states)
