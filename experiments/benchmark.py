@@ -31,6 +31,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="tiny sizes (for tests): 3 s horizon, small batches")
     p.add_argument("--repeats", type=int, default=5, help="timed runs per item (median)")
     p.add_argument("--batches", type=int, nargs="*", default=None, help="batch sizes (default 16 256 1024)")
+    p.add_argument("--grad-batches", type=int, nargs="*", default=None,
+                   help="batch sizes of the value_and_grad items (default 1 16)")
     p.add_argument("--no-numpy", action="store_true", help="skip the NumPy-reference baseline")
     p.add_argument("--sweep-scaling", type=int, nargs="+", metavar="N",
                    help="only measure fj.sweep throughput and peak RSS for these point counts "
@@ -152,7 +154,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     duration = 3.0 if quick else 60.0  # 3 s: a whole number of steps for every dt in the accuracy table
     repeats = 1 if quick else args.repeats
     batches = args.batches or ([2, 4] if quick else [16, 256, 1024])
-    grad_batches = [1, 2] if quick else [1, 16]
+    grad_batches = args.grad_batches or ([1, 2] if quick else [1, 16])
     steps = round(duration / 1e-3)
     result: dict[str, Any] = {"duration_s": duration, "steps": steps, "repeats": repeats, "quick": quick,
                               "machine": {"cpu": platform.processor() or platform.machine(),
@@ -193,7 +195,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                      "compile_forward_plus_first_s": compile_loss}
         result[dtype] = entry
     result["accuracy"] = accuracy_table(duration)
-    mem_b = grad_batches[-1]
+    mem_b = 2 if quick else 16  # the memory target is for B = 16
     log(f"peak memory of value_and_grad, batch {mem_b}, with and without jax.checkpoint (subprocesses)")
     result["grad_memory"] = {
         "batch": mem_b,
@@ -270,6 +272,12 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         run_sweep_scaling(args.sweep_scaling, Path(args.out))
         return 0
+    for name in ("batches", "grad_batches"):
+        sizes = getattr(args, name) or []
+        if any(b < 1 for b in sizes):
+            print(f"fjsac-bench: error: --{name.replace('_', '-')} needs batch sizes >= 1, got {sizes}",
+                  file=sys.stderr)
+            return 2
     if args.repeats < 1:
         print("fjsac-bench: error: --repeats must be >= 1", file=sys.stderr)
         return 2

@@ -27,7 +27,8 @@ class SimConfig:
         save_every: record every n-th step (decimation); must divide the step count.
         record_gains: also record the adaptive gains ``K = K_P + K_I`` per row.
         divergence_bound: a rollout counts as diverged once any |e| exceeds this.
-        dtype: ``None`` for JAX's default float, or ``"float32"`` / ``"float64"``.
+        dtype: ``None`` for JAX's default float, or ``"float32"`` / ``"float64"`` (which needs
+            ``jax_enable_x64``; a run raises ``ValueError`` otherwise).
         unroll: ``lax.scan`` unroll factor of the inner loop (speed only).
     """
 

@@ -66,7 +66,17 @@ class _Static(NamedTuple):
 
 
 def static_config(config: SimConfig, remat: bool = False) -> _Static:
-    """The static (compile-shaping) part of ``config``; ``remat`` bounds the gradient's memory."""
+    """The static (compile-shaping) part of ``config``; ``remat`` bounds the gradient's memory.
+
+    Raises:
+        ValueError: for ``dtype="float64"`` while JAX runs in 32-bit mode (JAX would
+            otherwise truncate every array to float32 with only a warning).
+    """
+    if config.dtype == "float64" and not jax.config.jax_enable_x64:
+        raise ValueError(
+            "SimConfig(dtype='float64') needs 64-bit JAX: call jax.config.update('jax_enable_x64', True) "
+            "before building arrays, or use dtype='float32' (or None for JAX's default float)"
+        )
     return _Static(
         config.controller,
         config.num_rows,

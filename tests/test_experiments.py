@@ -43,3 +43,11 @@ def test_benchmark_quick_writes_valid_json(tmp_path):
         assert data[dtype]["grad"]["1"]["ratio"] > 0
     assert data["grad_memory"]["remat_peak_rss_mb"] > 0
     assert data["numpy"]["speedup_single_float64"] > 0
+
+
+def test_benchmark_rejects_bad_batch_sizes(capsys):
+    from experiments import benchmark
+
+    assert benchmark.main(["--quick", "--grad-batches", "0"]) == 2
+    assert "--grad-batches needs batch sizes >= 1" in capsys.readouterr().err
+    assert benchmark.main(["--quick", "--batches", "4", "-1"]) == 2

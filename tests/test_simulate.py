@@ -110,6 +110,20 @@ def test_float32_runs_close_to_float64():
     assert np.abs(np.asarray(r32.y[:, :2]) - np.asarray(r64.y[:, :2])).max() < 1e-3
 
 
+def test_float64_without_x64_is_a_clear_error():
+    # In 32-bit mode JAX would silently truncate a float64 run to float32.
+    import jax
+
+    jax.config.update("jax_enable_x64", False)
+    try:
+        with pytest.raises(ValueError, match="jax_enable_x64"):
+            fj.simulate(fj.default_plant(), fj.paper_gains(), SHORT.replace(dtype="float64"))
+        r = fj.simulate(fj.default_plant(), fj.paper_gains(), SHORT.replace(dtype="float32"))
+        assert r.y.dtype == np.float32
+    finally:
+        jax.config.update("jax_enable_x64", True)
+
+
 def test_other_trajectories_through_the_same_interface():
     circle = fj.circle_trajectory(radius=8.0, period=30.0, segments=120)
     r = fj.simulate(fj.default_plant(), fj.paper_gains(), fj.SimConfig(duration=10.0), trajectory=circle)

@@ -1,5 +1,6 @@
 import json
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -40,6 +41,20 @@ def test_aggregates():
         aggregate(x, "median")
     with pytest.raises(ValueError, match="alpha"):
         aggregate(x, "cvar", alpha=1.0)
+
+
+def test_cvar_gradient_off_ties_and_at_ties():
+    cvar = lambda v: aggregate(v, "cvar", alpha=0.6)  # noqa: E731  (worst 2 of 5)
+    # Off ties: the gradient of the mean of the two largest is 1/2 on each of them.
+    g = jax.grad(cvar)(jnp.array([1.0, 2.0, 3.0, 10.0, 4.0]))
+    np.testing.assert_allclose(np.asarray(g), [0.0, 0.0, 0.0, 0.5, 0.5])
+    # Three members tied for two slots: the value is unchanged and the tied ones share.
+    x = jnp.array([1.0, 4.0, 4.0, 4.0, 2.0])
+    assert float(cvar(x)) == pytest.approx(4.0)
+    np.testing.assert_allclose(np.asarray(jax.grad(cvar)(x)), [0.0, 1 / 3, 1 / 3, 1 / 3, 0.0])
+    # All equal up to round-off (the tuning start): the mean's gradient, whatever the last bits.
+    noisy = 2.5 + jnp.array([0.0, 1e-16, -4e-16, 2e-16, 0.0])
+    np.testing.assert_allclose(np.asarray(jax.grad(cvar)(noisy)), np.full(5, 0.2))
 
 
 def test_parametrization_roundtrip_freeze_bounds():
@@ -169,19 +184,24 @@ param = make_parametrization(fj.paper_gains(), "DSAC")
 plants = fj.plant_batch(stiffness=[200.0, 450.0, 800.0])  # 3 members: padded to 4 on 2 devices
 cfg = fj.SimConfig(duration=8.0, save_every=10)
 leaves, tree = jax.tree_util.tree_flatten(param.init())
-# Away from the start, where every member's normalised loss ties and the CVaR has a kink.
+# Away from the start, and at the start, where every member's normalised loss ties (the
+# CVaR's kink: its tie-aware weights must not depend on the round-off of either layout).
 rng = np.random.default_rng(3)
-theta = jax.tree_util.tree_unflatten(tree, [np.asarray(x) + 0.05 * rng.normal(size=np.shape(x)) for x in leaves])
+away = jax.tree_util.tree_unflatten(tree, [np.asarray(x) + 0.05 * rng.normal(size=np.shape(x)) for x in leaves])
 out = {}
 for name, devices in (("one", jax.devices()[:1]), ("two", None)):
     obj = make_objective(param, plants, cfg, devices=devices)
-    (loss, (terms, member)), grad = obj.value_and_grad(theta, LossWeights())
-    out[name] = (float(loss), np.concatenate([np.ravel(g) for g in jax.tree_util.tree_leaves(grad)]),
-                 np.asarray(member))
-(l1, g1, m1), (l2, g2, m2) = out["one"], out["two"]
-print(json.dumps({"devices": len(jax.devices()), "loss_diff": abs(l1 - l2), "members": m2.size,
-                  "grad_rel": float(np.linalg.norm(g1 - g2) / np.linalg.norm(g1)),
-                  "member_diff": float(np.max(np.abs(m1 - m2)))}))
+    for where, theta in (("away", away), ("start", param.init())):
+        (loss, (terms, member)), grad = obj.value_and_grad(theta, LossWeights())
+        out[name, where] = (float(loss), np.concatenate([np.ravel(g) for g in jax.tree_util.tree_leaves(grad)]),
+                            np.asarray(member))
+result = {"devices": len(jax.devices())}
+for where in ("away", "start"):
+    (l1, g1, m1), (l2, g2, m2) = out["one", where], out["two", where]
+    result[where] = {"loss_diff": abs(l1 - l2), "members": m2.size,
+                     "grad_rel": float(np.linalg.norm(g1 - g2) / np.linalg.norm(g1)),
+                     "member_diff": float(np.max(np.abs(m1 - m2)))}
+print(json.dumps(result))
 """
 
 
@@ -196,7 +216,9 @@ def test_objective_split_over_two_devices_equals_one_device():
     assert done.returncode == 0, done.stderr[-2000:]
     result = json.loads(done.stdout.strip().splitlines()[-1])
     assert result["devices"] == 2
-    assert result["members"] == 3  # the padding member is dropped
-    assert result["loss_diff"] < 1e-12
-    assert result["member_diff"] < 1e-12
-    assert result["grad_rel"] < 1e-9
+    for where in ("away", "start"):
+        r = result[where]
+        assert r["members"] == 3  # the padding member is dropped
+        assert r["loss_diff"] < 1e-12, where
+        assert r["member_diff"] < 1e-12, where
+        assert r["grad_rel"] < 1e-9, where

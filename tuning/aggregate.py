@@ -37,4 +37,29 @@ def aggregate(
         raise ValueError(f"cvar alpha must be in [0, 1), got {alpha}")
     n = losses.shape[0]
     worst = max(1, math.ceil(round((1.0 - alpha) * n, 9)))
-    return jnp.mean(jnp.sort(losses)[n - worst :])
+    return jnp.sum(cvar_weights(losses, worst) * losses)
+
+
+#: Members whose losses differ by less than this (relative) count as tied in the CVaR.
+CVAR_TIE_TOL = 1e-9
+
+
+def cvar_weights(losses: jax.Array, worst: int) -> jax.Array:
+    """Weights (summing to 1, no gradient) that make ``Σ w·L`` the mean of the ``worst`` largest losses.
+
+    Members tied with the ``worst``-th largest loss (within :data:`CVAR_TIE_TOL`)
+    share the remaining slots equally. At a tie the CVaR has no gradient, only
+    subgradients; this picks the symmetric one (the average over every order of
+    the tied members) instead of one that depends on round-off. It matters at
+    the start of tuning, where every member's normalised loss is the same 2.5:
+    a sort would pick members by their last bits, which differ with the device
+    count, and the tuning run would then depend on the machine.
+    """
+    losses = jax.lax.stop_gradient(losses)
+    kth = jnp.sort(losses)[losses.shape[0] - worst]
+    band = CVAR_TIE_TOL * jnp.maximum(jnp.abs(kth), 1.0)
+    above = losses > kth + band
+    tied = jnp.abs(losses - kth) <= band
+    slots = worst - jnp.sum(above)  # ≥ 1: the k-th member itself is tied
+    share = slots / jnp.maximum(jnp.sum(tied), 1)
+    return (jnp.where(above, 1.0, 0.0) + jnp.where(tied, share, 0.0)) / worst
