@@ -195,7 +195,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                      "compile_forward_plus_first_s": compile_loss}
         result[dtype] = entry
     result["accuracy"] = accuracy_table(duration)
-    mem_b = 2 if quick else 16  # the memory target is for B = 16
+    mem_b = grad_batches[0] if quick else 16  # the memory target is for B = 16
     log(f"peak memory of value_and_grad, batch {mem_b}, with and without jax.checkpoint (subprocesses)")
     result["grad_memory"] = {
         "batch": mem_b,

@@ -41,7 +41,7 @@ def versions() -> dict[str, str]:
 
 
 def run_cli(prog: str, parser, run, argv: list[str] | None, show: str | None = None) -> int:
-    """Parse ``argv``, turn on float64, call ``run(args)``; a ``ValueError`` exits 2.
+    """Parse ``argv``, turn on float64, call ``run(args)``; a ``ValueError`` exits 2, Ctrl-C 130.
 
     ``show`` names a file under ``args.out`` to print after a successful run.
     """
@@ -58,6 +58,9 @@ def run_cli(prog: str, parser, run, argv: list[str] | None, show: str | None = N
     except ValueError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"{prog}: interrupted", file=sys.stderr)
+        return 130
     if show:
         print((Path(args.out) / show).read_text())
     return 0

@@ -20,9 +20,18 @@ from typing import Any
 
 import numpy as np
 
-from .common import jsonable, log, run_cli, versions
+from .common import add_cpu_devices_option, jsonable, log, run_cli, versions
 
-METHODS = ("gradient", "cmaes", "optuna", "random", "finite_difference")
+METHODS = ("gradient", "adam", "cmaes", "optuna", "random", "finite_difference")
+#: What each method key runs (the report's legend).
+METHOD_DESCRIPTIONS = {
+    "gradient": "fjsac-tune's default: a population of Adam chains on gradients through the simulator",
+    "adam": "one Adam chain with backtracking (fjsac-tune --method adam, the default before)",
+    "cmaes": "CMA-ES (pycma), each population evaluated as one vmapped batch",
+    "optuna": "Optuna TPE, one trial at a time",
+    "random": "Gaussian random search around the start, batches of 16",
+    "finite_difference": "forward-difference gradients feeding the same Adam",
+}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,6 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-k", default="150:900:25", help="held-out stiffness values ('A:B:N' or a list)")
     p.add_argument("--out", default="results/compare", help="output folder")
     p.add_argument("--quick", action="store_true", help="tiny run for tests (16 s horizon, 1 seed, 3 s budget)")
+    add_cpu_devices_option(p)
     return p
 
 
@@ -83,19 +93,26 @@ def _batched_loss(objective, weights):
     return evaluate
 
 
-def run_gradient(objective, weights, budget: Budget, cost: float, t_grad: float) -> None:
-    """The Optax tuner (deterministic from the start: seeds differ only in timing)."""
-    from tuning.optimizer import run_tuning
+def run_gradient(objective, weights, budget: Budget, seed: int, method: str, cost: float) -> None:
+    """A gradient tuner of :func:`tuning.run_tuning` (``method`` "population" or "adam") under the budget.
 
-    est_iter = max(5, int(budget.seconds / max(t_grad, 1e-3)))
+    Exactly ``fjsac-tune``'s default run of that method (its step count and schedule), stopped by the
+    budget if that comes first; ``cost`` is one step's cost in rollouts.
+    """
+    from tuning.optimizer import run_tuning
+    from tuning.tune import DEFAULT_ITERATIONS
 
     def on_iteration(row):
-        budget.report(np.array([row["loss"]]), np.array([np.nan]), cost, np.array([not row["rejected"]]))
+        losses = np.asarray(row.get("chain_loss", [row["loss"]]), float)
+        valid = ~np.asarray(row.get("chain_rejected", [row["rejected"]]), bool)
+        budget.report(losses, np.full((len(losses), 1), np.nan), cost, valid)
 
-    res = run_tuning(objective, iterations=est_iter, lr=0.2, weights=weights, progress=False,
-                     time_budget=budget.seconds, on_iteration=on_iteration)
+    res = run_tuning(objective, iterations=DEFAULT_ITERATIONS[method], method=method, seed=seed, weights=weights,
+                     progress=False, time_budget=budget.seconds, on_iteration=on_iteration)
     budget.best_theta = res.best_theta
-    budget.best = min(budget.best, res.best_loss)
+    if res.best_loss < budget.best:  # the single chain's last update, evaluated after the loop
+        budget.best = res.best_loss
+        budget.curve.append([budget.elapsed(), budget.best, budget.rollouts])
 
 
 def run_cmaes(evaluate, theta0, lower, upper, budget: Budget, seed: int, members: int) -> None:
@@ -165,6 +182,35 @@ def run_finite_difference(evaluate, theta0, lower, upper, budget: Budget, seed: 
         theta = np.clip(theta + np.asarray(updates), lower, upper)
 
 
+def _measure_costs(objective, weights, members: int, chains: int = 4) -> dict[str, float]:
+    """Seconds (after compilation) of a forward batch, a gradient and a population step, in rollouts."""
+    import jax
+
+    from tuning.population import initial_state, make_optimizer, make_population_update
+
+    theta = np.asarray(objective.parametrization.init())
+    optimizer = make_optimizer()
+    state = initial_state(theta, optimizer, 0.5, chains, 0)
+    update = make_population_update(objective, optimizer)
+    calls = {
+        "forward": lambda: objective.loss_jit(theta, weights),
+        "gradient": lambda: objective.value_and_grad(theta, weights),
+        "population": lambda: update(state.thetas, state.opt_state, weights, np.full(chains, 0.1)),
+    }
+    seconds = {}
+    for name, call in calls.items():
+        jax.block_until_ready(call())
+        times = []
+        for _ in range(3):
+            t0 = time.perf_counter()
+            jax.block_until_ready(call())
+            times.append(time.perf_counter() - t0)
+        seconds[name] = float(np.median(times))
+    return {"seconds": seconds, "chains": chains, "gradient_over_forward": seconds["gradient"] / seconds["forward"],
+            "gradient": seconds["gradient"] / seconds["forward"] * members,
+            "population": seconds["population"] / seconds["forward"] * members}
+
+
 def time_to_reach(curve: list[list[float]], target: float) -> float:
     """First wall-clock time at which the best-so-far loss is ≤ target (inf if never)."""
     for seconds, best, _ in curve:
@@ -213,32 +259,28 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     theta0 = np.asarray(param.init())
     lower, upper = np.log(param.lower[param.free]), np.log(param.upper[param.free])
     evaluate = _batched_loss(objective, weights)
-    # Measured cost of a gradient in rollouts (after compilation).
-    jax.block_until_ready(objective.value_and_grad(param.init(), weights))
-    jax.block_until_ready(objective.loss_jit(param.init(), weights))
-    def timed(fn) -> float:
-        times = []
-        for _ in range(3):
-            t0 = time.perf_counter()
-            jax.block_until_ready(fn(param.init(), weights))
-            times.append(time.perf_counter() - t0)
-        return float(np.median(times))
-
-    t_grad, t_fwd = timed(objective.value_and_grad), timed(objective.loss_jit)
-    grad_cost = t_grad / t_fwd * members
-    log(f"gradient costs {t_grad / t_fwd:.2f} forward batches = {grad_cost:.1f} rollouts")
+    costs = _measure_costs(objective, weights, members)
+    log(f"a gradient costs {costs['gradient_over_forward']:.2f} forward batches ({costs['gradient']:.1f} rollouts); "
+        f"a population step of {costs['chains']} chains {costs['population'] / members:.2f} "
+        f"({costs['population']:.1f} rollouts)")
     runners = {
-        "gradient": lambda b, s: run_gradient(objective, weights, b, grad_cost, t_grad),
+        "gradient": lambda b, s: run_gradient(objective, weights, b, s, "population", costs["population"]),
+        "adam": lambda b, s: run_gradient(objective, weights, b, s, "adam", costs["gradient"]),
         "cmaes": lambda b, s: run_cmaes(evaluate, theta0, lower, upper, b, s, members),
         "optuna": lambda b, s: run_optuna(evaluate, theta0, lower, upper, b, s, members),
         "random": lambda b, s: run_random(evaluate, theta0, lower, upper, b, s, members),
         "finite_difference": lambda b, s: run_finite_difference(evaluate, theta0, lower, upper, b, s, members),
     }
-    results: dict[str, Any] = {}
-    for method in methods:
-        results[method] = {"curves": [], "final_gains": [], "final_loss": []}
-        for seed in range(seeds):
+    results: dict[str, Any] = {m: {"curves": [], "final_gains": [], "final_loss": []} for m in methods}
+    # Seed-major order spreads the VM's drift in speed evenly over the methods; every run starts
+    # cold (jax.clear_caches()), so each pays its own compilation inside its budget, as a fresh
+    # fjsac-tune would. --quick (a smoke test of the outputs) keeps the caches warm.
+    for seed in range(seeds):
+        for method in methods:
             log(f"{method}, seed {seed}: {budget_s:g} s budget")
+            if not quick:
+                jax.clear_caches()
+                objective.cache.clear()
             budget = Budget(budget_s)
             runners[method](budget, seed)
             theta = budget.best_theta if budget.best_theta is not None else theta0
@@ -258,9 +300,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                                           for k in evals[0]}}
     verdict = _verdict(results)
     out = {"budget_seconds": budget_s, "seeds": seeds, "train_k": train_k, "guard_k": guard_k,
-           "eval_k": eval_k, "duration": duration, "gradient_cost_rollouts": grad_cost,
-           "gradient_over_forward": t_grad / t_fwd, "methods": results, "paper_heldout": paper_eval["summary"],
-           "verdict": verdict, "versions": versions()}
+           "eval_k": eval_k, "duration": duration, "costs": costs, "gradient_cost_rollouts": costs["gradient"],
+           "gradient_over_forward": costs["gradient_over_forward"], "methods": results,
+           "paper_heldout": paper_eval["summary"], "verdict": verdict, "versions": versions()}
+    out["goals"] = goal_checks(out)
     path = Path(args.out)
     path.mkdir(parents=True, exist_ok=True)
     write_json_atomic(path / "compare.json", jsonable(out))
@@ -323,59 +366,99 @@ def _plot(path: Path, results: dict[str, Any]) -> None:
     plt.close(fig)
 
 
+def _median_final(out: dict[str, Any], method: str) -> float:
+    return float(np.median(out["methods"][method]["final_loss"]))
+
+
+def goal_checks(out: dict[str, Any]) -> dict[str, Any]:
+    """The issue's goals for the default gradient tuner against CMA-ES and the paper gains."""
+    from tuning.evaluate import GOAL
+
+    checks: dict[str, Any] = {}
+    methods = out["methods"]
+    if "gradient" in methods and "cmaes" in methods:
+        target = _median_final(out, "cmaes")
+        reach = float(np.median([time_to_reach(c, target) for c in methods["gradient"]["curves"]]))
+        checks["final_loss_at_or_below_cmaes"] = _median_final(out, "gradient") <= target
+        checks["reaches_cmaes_final_within_a_third"] = reach <= out["budget_seconds"] / 3
+        checks["seconds_to_cmaes_final"] = reach
+    if "gradient" in methods:
+        paper = out["paper_heldout"]
+        held = methods["gradient"]["heldout"]["median"]
+        for name in ("worst_overshoot", "model_error_rms", "torque_peak"):
+            ratio = held[name] / paper[name]
+            checks[f"heldout_{name}_ratio"] = ratio
+            checks[f"heldout_{name}_ok"] = ratio <= GOAL[name]
+        per_seed = methods["gradient"]["heldout"]["per_seed"]
+        checks["heldout_no_divergence"] = all(e["diverged_count"] == 0 for e in per_seed)
+    return checks
+
+
 def _report(path: Path, out: dict[str, Any]) -> None:
+    costs = out["costs"]
+    methods = out["methods"]
     lines = ["# Gradient tuning vs black-box tuners", "",
              f"Same loss, train batch {out['train_k']} (+ guards {out['guard_k']}), start (paper gains), "
-             f"parametrisation and simulator; {out['budget_seconds']:g} s per method and seed, "
-             f"{out['seeds']} seeds; a gradient costs {out['gradient_over_forward']:.2f} forward batches "
-             f"({out['gradient_cost_rollouts']:.1f} rollouts).", "",
-             "| method | median final loss | median rollouts used | held-out worst overshoot (m) | "
+             f"parametrisation, bounds and simulator; {out['budget_seconds']:g} s per method and seed "
+             f"(compilation included: every run starts with cold caches), {out['seeds']} seeds, run seed by seed. "
+             f"After compilation a gradient costs {costs['gradient_over_forward']:.2f} forward batches "
+             f"({costs['gradient']:.1f} rollouts) and a population step of {costs['chains']} chains "
+             f"{costs['population']:.1f} rollouts.", "",
+             "| method | median final loss (range) | median rollouts used | held-out worst overshoot (m) | "
              "held-out RMS model error (m) | held-out peak torque (N·m) | diverged |", "|---|---|---|---|---|---|---|"]
-    for method, entry in out["methods"].items():
+    for method, entry in methods.items():
         h = entry["heldout"]["median"]
         rollouts = np.median([c[-1][2] if c else 0 for c in entry["curves"]])
-        lines.append(f"| {method} | {np.median(entry['final_loss']):.4f} | {rollouts:.0f} | "
+        finals = entry["final_loss"]
+        lines.append(f"| {method} | {np.median(finals):.4f} ({min(finals):.4f}–{max(finals):.4f}) | {rollouts:.0f} | "
                      f"{h['worst_overshoot']:.4f} | {h['model_error_rms']:.4f} | {h['torque_peak']:.2f} | "
                      f"{h['diverged_count']:.0f} |")
     p = out["paper_heldout"]
     lines.append(f"| paper gains | — | — | {p['worst_overshoot']:.4f} | {p['model_error_rms']:.4f} | "
                  f"{p['torque_peak']:.2f} | {p['diverged_count']} |")
-    ranked = sorted(out["methods"], key=lambda m: float(np.median(out["methods"][m]["final_loss"])))
-    lines += ["", "## Verdict", "",
-              "Ranking by median final loss: " + ", ".join(
-                  f"{m} ({np.median(out['methods'][m]['final_loss']):.4f})" for m in ranked) + ".",
-              f"**{ranked[0]} wins** on final loss"
-              + ("." if ranked[0] != "gradient" else f", {_margin(out, ranked)}."), ""]
+    lines += ["", "Methods: " + "; ".join(f"**{m}**: {METHOD_DESCRIPTIONS[m]}" for m in methods) + ".", ""]
+    ranked = sorted(methods, key=lambda m: _median_final(out, m))
+    lines += ["## Verdict", "",
+              "Ranking by median final loss: " + ", ".join(f"{m} ({_median_final(out, m):.4f})" for m in ranked) + ".",
+              f"**{ranked[0]} wins** on final loss, {_margin(out, ranked)}.", ""]
     for method, v in out["verdict"].items():
-        reached = math.isfinite(v["gradient_time_to_reach_s"])
-        if reached:
+        if math.isfinite(v["gradient_time_to_reach_s"]):
             lines.append(f"- vs **{method}**: its median final loss {v['their_median_final_loss']:.4f} took it "
                          f"{v['their_time_to_final_s']:.1f} s; the gradient tuner got there in "
-                         f"{v['gradient_time_to_reach_s']:.1f} s — **{v['speedup']:.1f}× faster**"
-                         + (" (goal: ≥ 5×)" if v["speedup"] < 5 else "") + ".")
+                         f"{v['gradient_time_to_reach_s']:.1f} s ({v['speedup']:.1f}× as fast).")
         else:
             lines.append(f"- vs **{method}**: the gradient tuner did **not** reach its median final loss "
                          f"{v['their_median_final_loss']:.4f} within the budget (gradient: "
                          f"{v['gradient_final_loss']:.4f}).")
-    lines += ["", "## Where the gradient method loses", "",
-              f"- One gradient of the 60 s batch costs {out['gradient_over_forward']:.1f} forward batches on this "
-              "CPU (reverse mode through 60 000 steps with checkpointing), so in the same seconds a population "
-              "method evaluates several times more candidates, all in one vmapped batch.",
-              "- The loss has a stability cliff (a guard member that goes unstable between two neighbouring "
-              "gain sets, with no warning in the loss); gradient steps that cross it are rejected and "
-              "backtracked, while rank-based CMA-ES simply discards such samples.",
-              "- The gradient path is local and deterministic from the start gains; CMA-ES explores "
-              "a population and found better basins in some seeds.", ""]
+    checks = out.get("goals", {})
+    if checks:
+        lines += ["", "## Goals (issue: make gradient tuning beat CMA-ES)", ""]
+        if "final_loss_at_or_below_cmaes" in checks:
+            yes = "yes" if checks["final_loss_at_or_below_cmaes"] else "no"
+            lines.append(f"- median final loss at or below CMA-ES's: **{yes}**")
+            yes = "yes" if checks["reaches_cmaes_final_within_a_third"] else "no"
+            lines.append(f"- reaches CMA-ES's median final loss within a third of the budget "
+                         f"({out['budget_seconds'] / 3:.0f} s): **{yes}** "
+                         f"({checks['seconds_to_cmaes_final']:.1f} s)")
+        for name, limit in (("worst_overshoot", 0.10), ("model_error_rms", 0.12), ("torque_peak", 1.0)):
+            key = f"heldout_{name}_ratio"
+            if key in checks:
+                yes = "yes" if checks[f"heldout_{name}_ok"] else "no"
+                lines.append(f"- held-out {name.replace('_', ' ')}: {checks[key]:.3f}× the paper gains' "
+                             f"(goal ≤ {limit:g}×): **{yes}**")
+        if "heldout_no_divergence" in checks:
+            lines.append(f"- no held-out divergence: **{'yes' if checks['heldout_no_divergence'] else 'no'}**")
+    if "gradient" in methods:
+        lines += ["", "The gradient row is gradient-only: no black-box phase; its selection step only decides "
+                  "which Adam chains continue (see `tuning/population.py`)."]
     path.write_text("\n".join(lines) + "\n")
 
 
 def _margin(out: dict[str, Any], ranked: list[str]) -> str:
-    second = ranked[1] if len(ranked) > 1 else None
-    if second is None:
+    if len(ranked) < 2:
         return "the only method run"
-    a = float(np.median(out["methods"]["gradient"]["final_loss"]))
-    b = float(np.median(out["methods"][second]["final_loss"]))
-    return f"{(1 - a / b) * 100:.0f} % below the runner-up {second}"
+    a, b = _median_final(out, ranked[0]), _median_final(out, ranked[1])
+    return f"{(1 - a / b) * 100:.0f} % below the runner-up {ranked[1]} ({b:.4f})"
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -9,6 +9,8 @@ from typing import Any
 
 import numpy as np
 
+from fjsac_jax.paths import add_path_option
+
 from .common import PAPER_CASES, PAPER_OVERSHOOTS, jsonable, log, run_cli, versions
 
 
@@ -24,15 +26,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dt", type=float, default=1e-3, help="integration step in s")
     p.add_argument("--duration", type=float, default=60.0, help="horizon in s (reduced settings for tests)")
     p.add_argument("--no-beta-one", action="store_true", help="skip the beta = 1 comparison")
+    add_path_option(p)
     return p
 
 
 def run_cases(
-    beta: float, dt: float, duration: float, record_gains: bool = True, plant=None
+    beta: float, dt: float, duration: float, record_gains: bool = True, plant=None, trajectory=None
 ) -> dict[str, Any]:
     """Simulate the four cases; returns ``{stem: (rollout, metrics dict)}``.
 
-    ``plant`` (default: the SPEC §1 defaults) has its stiffness replaced per case.
+    ``plant`` (default: the SPEC §1 defaults) has its stiffness replaced per case;
+    ``trajectory`` is the desired path (default: the paper's square).
     """
     import fjsac_jax as fj
 
@@ -41,7 +45,7 @@ def run_cases(
     for _fig, controller, k, stem in PAPER_CASES:
         cfg = fj.SimConfig(dt=dt, duration=duration, beta=beta, controller=controller, record_gains=record_gains)
         case_plant = base._replace(stiffness=np.array([k, k]))
-        r = fj.simulate(case_plant, fj.paper_gains(controller), cfg)
+        r = fj.simulate(case_plant, fj.paper_gains(controller), cfg, trajectory=trajectory)
         out[stem] = (r, fj.metrics_to_dict(fj.compute_metrics(r)))
     return out
 
@@ -60,6 +64,8 @@ def claims(cases: dict[str, Any]) -> list[tuple[str, bool, str]]:
     for k, d_stem, m_stem in (("500", "fig1_dsac_nominal", "fig2_dmsac_nominal"),
                               ("200", "fig3_dsac_uncertain", "fig4_dmsac_uncertain")):
         d, dm = np.asarray(m[d_stem]["corner_overshoots"]), np.asarray(m[m_stem]["corner_overshoots"])
+        if d.size == 0:
+            continue  # a path without corners: the overshoot claims do not apply
         per_corner = ", ".join(f"{a:.3f} vs {b:.3f}" for a, b in zip(d, dm, strict=True))
         claims.append((f"DSAC overshoots less than DMSAC at k = {k} (every corner)", bool(np.all(d < dm)),
                        f"DSAC vs DMSAC per corner: {per_corner}"))
@@ -81,7 +87,10 @@ def _figure(path: Path, rollout, title: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from fjsac_jax.trajectory import corner_indices
+
     wp = np.asarray(rollout.trajectory.waypoints)
+    corners = wp[np.asarray(corner_indices(rollout.trajectory))[:3]]
     xy = np.asarray(rollout.y[:, :2])
     fig = plt.figure(figsize=(10, 7))
     ax = fig.add_axes([0.07, 0.08, 0.55, 0.85])
@@ -92,7 +101,7 @@ def _figure(path: Path, rollout, title: str) -> None:
     ax.set_ylabel("y [m]")
     ax.set_title(title)
     ax.legend(loc="center")
-    for i, corner in enumerate(wp[1:4]):
+    for i, corner in enumerate(corners):
         inset = fig.add_axes([0.69, 0.71 - 0.31 * i, 0.26, 0.22])
         near = np.max(np.abs(xy - corner), axis=1) < 0.25
         inset.plot(wp[:, 0], wp[:, 1], "k--", lw=1)
@@ -137,17 +146,21 @@ def _timeseries(path: Path, cases: dict[str, Any]) -> None:
     plt.close(fig)
 
 
-def _report(path: Path, main: dict[str, Any], beta: float, beta_one: dict[str, Any] | None) -> None:
+def _report(path: Path, main: dict[str, Any], beta: float, beta_one: dict[str, Any] | None,
+            path_name: str = "square") -> None:
+    square = path_name == "square"
     lines = ["# Reproduction of Ulrich & Sasiadek (2015), Figs. 1–4", "",
              f"Plant: SPEC §1 defaults; paper gains; reference model β = {beta:g}; dt = 1 ms, RK4 + Tustin.",
+             f"Path: {path_name}" + ("" if square else " (the paper flew the square: its numbers do not apply)."),
              "Overshoots are the exact SPEC §7 metric of each rollout (nothing fitted afterwards).", "",
              "| case | ours (m) | paper (m) | ours − paper (m) |", "|---|---|---|---|"]
     for _fig, controller, k, stem in PAPER_CASES:
         ours = main[stem][1]["corner_overshoots"]
-        paper = PAPER_OVERSHOOTS[controller][f"{k:.0f}"]
+        paper = PAPER_OVERSHOOTS[controller][f"{k:.0f}"] if square else None
         fmt = lambda v: ", ".join(f"{x:.3f}" for x in v)  # noqa: E731
         diff = fmt(np.subtract(ours, paper)) if paper else "—"
-        lines.append(f"| {controller}, k = {k:.0f} | {fmt(ours)} | {fmt(paper) if paper else 'not printed'} | {diff} |")
+        shown = fmt(paper) if paper else ("not printed" if square else "—")
+        lines.append(f"| {controller}, k = {k:.0f} | {fmt(ours) or 'no corners'} | {shown} | {diff} |")
     if beta_one is not None:
         lines += ["", "## Same cases with β = 1 (velocity feed-in)", "",
                   "| case | ours, β = 1 (m) | paper (m) |", "|---|---|---|"]
@@ -168,7 +181,9 @@ def _report(path: Path, main: dict[str, Any], beta: float, beta_one: dict[str, A
               "|---|---|---|---|---|---|"]
     for _fig, controller, k, stem in PAPER_CASES:
         m = main[stem][1]
-        osc = ", ".join(f"{x * 1e3:.2f}" for x in m["residual_oscillation"])
+        measured = [x for x in m["residual_oscillation"] if not np.isnan(x)]
+        osc = ", ".join(f"{x * 1e3:.2f}" for x in measured[:8]) + (" …" if len(measured) > 8 else "")
+        osc = osc or "n/a (no segment ≥ 2 s)"
         lines.append(f"| {controller}, k = {k:.0f} | {m['model_error_rms'] * 1e3:.2f} "
                      f"| {m['path_error_rms'] * 1e3:.1f} "
                      f"| {osc} | {m['torque_peak']:.2f} | {m['deflection_peak'] * 1e3:.1f} |")
@@ -177,25 +192,27 @@ def _report(path: Path, main: dict[str, Any], beta: float, beta_one: dict[str, A
     path.write_text("\n".join(lines))
 
 
-def run(out: Path, beta: float, dt: float, duration: float, beta_one: bool) -> dict[str, Any]:
+def run(out: Path, beta: float, dt: float, duration: float, beta_one: bool,
+        path: str = "square") -> dict[str, Any]:
     """Run everything and write the outputs; returns the overshoots.json content."""
     import fjsac_jax as fj
     from fjsac_jax.gains import write_json_atomic
 
+    trajectory = fj.path_from_option(path, duration)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    log(f"four paper cases, beta = {beta:g}")
-    main = run_cases(beta, dt, duration)
+    log(f"four paper cases, beta = {beta:g}, path = {path}")
+    main = run_cases(beta, dt, duration, trajectory=trajectory)
     second = None
     if beta_one and beta != 1.0:
         log("four paper cases, beta = 1")
-        second = run_cases(1.0, dt, duration, record_gains=False)
+        second = run_cases(1.0, dt, duration, record_gains=False, trajectory=trajectory)
     result: dict[str, Any] = {**_table(main), "paper": PAPER_OVERSHOOTS, "beta": beta,
                               "metrics": {stem: main[stem][1] for stem in main}}
     if second is not None:
         result["beta_1"] = {**_table(second), "metrics": {stem: second[stem][1] for stem in second}}
     result["claims"] = [{"claim": c, "holds": h, "evidence": e} for c, h, e in claims(main)]
-    result["settings"] = {"dt": dt, "duration": duration, "plant": "SPEC §1 defaults",
+    result["settings"] = {"dt": dt, "duration": duration, "path": path, "plant": "SPEC §1 defaults",
                           "plant_values": jsonable(fj.default_plant()._asdict())}
     result["versions"] = versions()
     log("figures")
@@ -205,7 +222,7 @@ def run(out: Path, beta: float, dt: float, duration: float, beta_one: bool) -> d
     _timeseries(out / "timeseries.png", main)
     result["seconds"] = time.perf_counter() - t0
     write_json_atomic(out / "overshoots.json", jsonable(result))
-    _report(out / "report.md", main, beta, second)
+    _report(out / "report.md", main, beta, second, path)
     log(f"done in {result['seconds']:.1f} s -> {out}")
     return result
 
@@ -215,7 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     return run_cli(
         "fjsac-reproduce",
         build_parser(),
-        lambda a: run(Path(a.out), a.beta, a.dt, a.duration, not a.no_beta_one),
+        lambda a: run(Path(a.out), a.beta, a.dt, a.duration, not a.no_beta_one, a.path),
         argv,
         show="report.md",
     )

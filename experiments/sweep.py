@@ -4,11 +4,12 @@ from __future__ import annotations
 
 import argparse
 import csv
-import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from fjsac_jax.paths import add_path_option
 
 from .common import add_cpu_devices_option, jsonable, log, run_cli, versions
 
@@ -42,8 +43,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "motor inertias x U(0.8, 1.2), payload U(0, payload-max))")
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the Monte-Carlo samples")
     p.add_argument("--duration", type=float, default=60.0, help="horizon in s")
+    add_path_option(p)
     p.add_argument("--chunk-size", type=int, default=256, help="members per compiled call")
     p.add_argument("--out", default="results/sweep", help="output folder")
+    p.add_argument("--resume", action="store_true",
+                   help="continue an interrupted sweep in --out (same arguments): finished chunks, saved in "
+                   "OUT/partial/ as they complete, are not run again")
     add_cpu_devices_option(p)
     return p
 
@@ -132,7 +137,7 @@ def _plot_1d(path: Path, axes: dict[str, Any], sets: dict[str, Any]) -> None:
     fig, (a1, a2) = plt.subplots(2, 1, figsize=(9, 7), sharex=True)
     for i, (name, res) in enumerate(sets.items()):
         m = res["metrics"]
-        over = _worst(m["corner_overshoots"])
+        over, top_label = _headline(m)
         div = np.asarray(m["diverged"], bool)
         color = f"C{i}"
         a1.plot(k, np.where(div, np.nan, over), color=color, label=name)
@@ -140,7 +145,7 @@ def _plot_1d(path: Path, axes: dict[str, Any], sets: dict[str, Any]) -> None:
         for lo, hi in _runs(k, div):
             for ax in (a1, a2):
                 ax.axvspan(lo, hi, color=color, alpha=0.15, lw=0)
-    a1.set_ylabel("worst corner overshoot [m]")
+    a1.set_ylabel(top_label)
     a2.set_ylabel("RMS model-following error [m]")
     for ax in (a1, a2):
         if any(np.any(np.isfinite(np.asarray(line.get_ydata(), float)) & (np.asarray(line.get_ydata(), float) > 0))
@@ -155,10 +160,19 @@ def _plot_1d(path: Path, axes: dict[str, Any], sets: dict[str, Any]) -> None:
 
 
 def _worst(overshoots) -> np.ndarray:
-    """Worst corner per point, ignoring corners the horizon never reached."""
+    """Worst corner per point, ignoring corners the horizon never reached (NaN for a path without corners)."""
     arr = np.asarray(overshoots, float)
+    if arr.ndim < 2 or arr.shape[1] == 0:
+        return np.full(arr.shape[0], np.nan)
     finite_any = np.any(~np.isnan(arr), axis=1)
     return np.where(finite_any, np.nanmax(np.where(np.isnan(arr), -np.inf, arr), axis=1), np.nan)
+
+
+def _headline(metrics: dict[str, Any]) -> tuple[np.ndarray, str]:
+    """The plotted metric: worst corner overshoot, or the RMS path error on a path without corners."""
+    if np.asarray(metrics["corner_overshoots"], float).shape[-1] == 0:
+        return np.asarray(metrics["path_error_rms"], float), "RMS path error [m] (the path has no corners)"
+    return _worst(metrics["corner_overshoots"]), "worst corner overshoot [m]"
 
 
 def _runs(k: np.ndarray, flag: np.ndarray) -> list[tuple[float, float]]:
@@ -177,12 +191,13 @@ def _plot_grid(path: Path, axes: dict[str, Any], sets: dict[str, Any]) -> None:
     fig, ax_list = plt.subplots(1, len(sets), figsize=(6 * len(sets), 5), squeeze=False)
     for ax, (name, res) in zip(ax_list[0], sets.items(), strict=True):
         m = res["metrics"]
-        over = _worst(m["corner_overshoots"]).reshape(x.size, y.size)
+        over, label = _headline(m)
+        over = over.reshape(x.size, y.size)
         div = np.asarray(m["diverged"], bool).reshape(x.size, y.size)
         im = ax.pcolormesh(x, y, np.where(div, np.nan, over).T, shading="auto", cmap="viridis")
         if div.any() and (~div).any():
             ax.contour(x, y, div.T.astype(float), levels=[0.5], colors="r", linewidths=2)
-        fig.colorbar(im, ax=ax, label="worst corner overshoot [m]")
+        fig.colorbar(im, ax=ax, label=label)
         ax.set_xlabel(axes["x_name"])
         ax.set_ylabel(axes["y_name"])
         ax.set_title(f"{name} (red: stability boundary, blank: diverged)")
@@ -201,10 +216,10 @@ def _plot_mc(path: Path, plants, sets: dict[str, Any]) -> None:
     fig, ax_list = plt.subplots(1, len(sets), figsize=(6 * len(sets), 5), squeeze=False)
     for ax, (name, res) in zip(ax_list[0], sets.items(), strict=True):
         div = np.asarray(res["metrics"]["diverged"], bool)
-        over = _worst(res["metrics"]["corner_overshoots"])
+        over, label = _headline(res["metrics"])
         sc = ax.scatter(k[~div, 0], k[~div, 1], c=over[~div], s=12, cmap="viridis")
         ax.scatter(k[div, 0], k[div, 1], marker="x", c="r", s=16, label="diverged")
-        fig.colorbar(sc, ax=ax, label="worst corner overshoot [m]")
+        fig.colorbar(sc, ax=ax, label=label)
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("k1 [N·m/rad]")
@@ -217,12 +232,17 @@ def _plot_mc(path: Path, plants, sets: dict[str, Any]) -> None:
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    """Run the sweep for every gain set and write JSON, CSV and figures."""
+    """Run the sweep for every gain set and write JSON, CSV and figures.
+
+    Each finished chunk is saved at once (atomically) under ``OUT/partial/``, so
+    an interrupted sweep continues with ``--resume``; the partial files are
+    removed once the final files are written.
+    """
     import fjsac_jax as fj
     from fjsac_jax.gains import write_json_atomic
+    from fjsac_jax.progress import Progress
 
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     gain_sets = {}
     if args.gains:
         for path in args.gains:
@@ -232,28 +252,36 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         for controller in fj.CONTROLLERS:
             gain_sets[f"paper {controller}"] = (fj.paper_gains(controller), controller, "paper")
     plants, axes = _plants(args)
+    trajectory = fj.path_from_option(args.path, args.duration)
     total = int(np.shape(plants.stiffness)[0])
+    store = PartialStore(out / PARTIAL_DIR, _fingerprint(args, plants, gain_sets, trajectory), resume=args.resume)
     sets: dict[str, Any] = {}
-    for name, (gains, controller, source) in gain_sets.items():
-        log(f"{name}: {total} closed-loop runs of {args.duration:g} s")
-
-        def progress(done, n, seconds):
-            print(f"\r  {done}/{n} runs, {done / max(seconds, 1e-9):.1f} runs/s", end="", file=sys.stderr, flush=True)
-
-        cfg = fj.SimConfig(duration=args.duration, controller=controller)
-        res = fj.sweep(plants, gains, cfg, chunk_size=args.chunk_size, progress=progress)
-        print(file=sys.stderr)
-        metrics = fj.metrics_to_dict(res.metrics)
-        entry = {"controller": controller, "source": source, "metrics": metrics,
-                 "diverged_time": res.diverged_time.tolist(), "seconds": res.seconds,
-                 "runs_per_second": total / res.seconds, "devices": res.devices,
-                 "diverged_count": int(np.sum(metrics["diverged"]))}
-        if axes["kind"] == "1d":
-            entry["stable_ranges"] = stable_ranges(np.asarray(axes["stiffness"]), np.asarray(metrics["diverged"]))
-            log(f"  stable over {entry['stable_ranges']} N·m/rad; {entry['diverged_count']} diverged")
-        sets[name] = entry
+    try:
+        for index, (name, (gains, controller, source)) in enumerate(gain_sets.items()):
+            done = store.load(index)
+            log(f"{name}: {total} closed-loop runs of {args.duration:g} s"
+                + (f" ({sum(len(v[1]) for v in done.values())} done before)" if done else ""))
+            bar = Progress(f"  {name}", total)
+            cfg = fj.SimConfig(duration=args.duration, controller=controller)
+            res = fj.sweep(plants, gains, cfg, trajectory=trajectory, chunk_size=args.chunk_size, done=done,
+                           on_chunk=lambda chunk, m, t, index=index: store.save(index, chunk, m, t),
+                           progress=lambda d, n, sec, bar=bar: bar.update(d, f"{d / max(sec, 1e-9):.1f} runs/s"))
+            bar.close()
+            metrics = fj.metrics_to_dict(res.metrics)
+            entry = {"controller": controller, "source": source, "metrics": metrics,
+                     "diverged_time": res.diverged_time.tolist(), "seconds": res.seconds,
+                     "runs_per_second": total / res.seconds, "devices": res.devices,
+                     "diverged_count": int(np.sum(metrics["diverged"]))}
+            if axes["kind"] == "1d":
+                entry["stable_ranges"] = stable_ranges(np.asarray(axes["stiffness"]), np.asarray(metrics["diverged"]))
+                log(f"  stable over {entry['stable_ranges']} N·m/rad; {entry['diverged_count']} diverged")
+            sets[name] = entry
+    except KeyboardInterrupt:
+        log(f"interrupted: {store.count()} finished chunks are saved in {store.folder}; continue with the same "
+            "command plus --resume")
+        raise
     result = {"axes": axes, "gain_sets": sets, "plants": jsonable(plants._asdict()),
-              "duration": args.duration, "versions": versions()}
+              "duration": args.duration, "path": args.path, "versions": versions()}
     write_json_atomic(out / "sweep.json", jsonable(result))
     _write_csv(out / "sweep.csv", plants, sets)
     if axes["kind"] == "1d":
@@ -262,14 +290,120 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         _plot_grid(out / f"grid_{axes['grid']}.png", axes, sets)
     else:
         _plot_mc(out / "monte_carlo.png", plants, sets)
+    store.remove()
     log(f"wrote {out}")
     return result
 
 
+#: Sub-folder of ``--out`` with the finished chunks of a sweep in progress.
+PARTIAL_DIR = "partial"
+
+
+def _fingerprint(args: argparse.Namespace, plants, gain_sets: dict[str, Any], trajectory) -> dict[str, Any]:
+    """What fixes a sweep's results: the points, the path, the gain sets, the horizon and the chunk layout."""
+    import hashlib
+
+    import jax
+
+    import fjsac_jax as fj
+
+    digest = hashlib.sha256()
+    for leaf in (*plants, trajectory.waypoints, trajectory.times):
+        digest.update(np.ascontiguousarray(np.asarray(leaf, np.float64)).tobytes())
+    return {"points": digest.hexdigest(), "total": int(np.shape(plants.stiffness)[0]),
+            "gain_sets": {name: fj.gains_to_dict(g, c) for name, (g, c, _) in gain_sets.items()},
+            "duration": args.duration, "chunk_size": args.chunk_size, "devices": len(jax.devices())}
+
+
+class PartialStore:
+    """Finished sweep chunks on disk: ``manifest.json`` plus one ``.npz`` per chunk, written atomically."""
+
+    def __init__(self, folder: Path, fingerprint: dict[str, Any], *, resume: bool):
+        import json
+        import shutil
+
+        self.folder, self.fingerprint = folder, fingerprint
+        manifest = folder / "manifest.json"
+        if resume:
+            if not manifest.exists():
+                raise ValueError(f"--resume: no interrupted sweep in {folder.parent} ({manifest} not found)")
+            try:
+                saved = json.loads(manifest.read_text())["fingerprint"]
+            except (OSError, UnicodeDecodeError, ValueError, KeyError, TypeError) as exc:
+                raise ValueError(f"--resume: {manifest} is unreadable ({type(exc).__name__}: {exc}); delete "
+                                 f"{folder} to start the sweep again") from None
+            if saved != fingerprint:
+                changed = sorted(k for k in fingerprint if saved.get(k) != fingerprint[k]) if isinstance(saved, dict) \
+                    else ["all"]
+                raise ValueError(f"--resume: the sweep in {folder.parent} was started with other arguments "
+                                 f"(differs in: {', '.join(changed)}); rerun it with the same ones, or without "
+                                 "--resume to start again")
+            return
+        if folder.exists():
+            shutil.rmtree(folder)
+        folder.mkdir(parents=True)
+        from fjsac_jax.gains import write_json_atomic
+
+        write_json_atomic(manifest, {"fingerprint": fingerprint})
+
+    def _path(self, set_index: int, chunk_index: int) -> Path:
+        return self.folder / f"set{set_index:02d}_chunk{chunk_index:05d}.npz"
+
+    def save(self, set_index: int, chunk, metrics, diverged_time) -> None:
+        """Write one finished chunk (a temporary file renamed into place)."""
+        import os
+
+        path = self._path(set_index, chunk.index)
+        tmp = path.with_name(f".{path.stem}.tmp.npz")
+        np.savez(tmp, start=chunk.start, stop=chunk.stop, diverged_time=diverged_time,
+                 **{f"m_{k}": np.asarray(v) for k, v in metrics._asdict().items()})
+        os.replace(tmp, path)
+
+    def load(self, set_index: int) -> dict[int, tuple[Any, np.ndarray]]:
+        """The chunks of gain set ``set_index`` saved so far; a corrupted file is refused by name."""
+        import zipfile
+
+        import fjsac_jax as fj
+
+        done = {}
+        for path in sorted(self.folder.glob(f"set{set_index:02d}_chunk*.npz")):
+            try:
+                index = int(path.stem.split("chunk")[1])
+                with np.load(path, allow_pickle=False) as data:
+                    metrics = fj.Metrics(**{k: np.asarray(data[f"m_{k}"]) for k in fj.Metrics._fields})
+                    dtime = np.asarray(data["diverged_time"])
+                    size = int(data["stop"]) - int(data["start"])
+                if dtime.shape != (size,) or np.shape(metrics.diverged) != (size,):
+                    raise ValueError("sizes disagree")
+            except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as exc:
+                raise ValueError(f"--resume: {path} is unreadable or corrupted ({type(exc).__name__}: {exc}); "
+                                 "delete it to run that chunk again") from None
+            done[index] = (metrics, dtime)
+        return done
+
+    def count(self) -> int:
+        """Number of chunk files saved."""
+        return len(list(self.folder.glob("set*_chunk*.npz")))
+
+    def remove(self) -> None:
+        """Delete the partial folder (after the final files are written)."""
+        import shutil
+
+        shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def _nanmean(values) -> float:
+    """Mean of the measured entries (NaN when none was measured), without NumPy's empty-slice warning."""
+    arr = np.asarray(values, float)
+    arr = arr[~np.isnan(arr)]
+    return float(arr.mean()) if arr.size else float("nan")
+
+
 def _write_csv(path: Path, plants, sets: dict[str, Any]) -> None:
     k = np.asarray(plants.stiffness)
+    corners = max((np.asarray(e["metrics"]["corner_overshoots"], float).shape[-1] for e in sets.values()), default=0)
     fields = ["gain_set", "k1", "k2", "payload_mass", "motor_inertia_1", "motor_inertia_2", "diverged",
-              "overshoot_1", "overshoot_2", "overshoot_3", "model_error_rms", "path_error_rms",
+              *(f"overshoot_{c + 1}" for c in range(corners)), "model_error_rms", "path_error_rms",
               "torque_peak", "residual_oscillation_mean", "deflection_peak"]
     tmp = path.with_suffix(".tmp")
     with open(tmp, "w", newline="") as fh:
@@ -282,7 +416,7 @@ def _write_csv(path: Path, plants, sets: dict[str, Any]) -> None:
                             np.asarray(plants.motor_inertias)[i, 0], np.asarray(plants.motor_inertias)[i, 1],
                             m["diverged"][i], *m["corner_overshoots"][i], m["model_error_rms"][i],
                             m["path_error_rms"][i], m["torque_peak"][i],
-                            float(np.nanmean(m["residual_oscillation"][i])), m["deflection_peak"][i]])
+                            _nanmean(m["residual_oscillation"][i]), m["deflection_peak"][i]])
     tmp.replace(path)
 
 

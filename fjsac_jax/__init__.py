@@ -36,6 +36,10 @@ from .params import default_plant as default_plant
 from .params import plant_batch as plant_batch
 from .params import stack_plants as stack_plants
 from .params import validate_plant as validate_plant
+from .paths import check_reach as check_reach
+from .paths import circle_path as circle_path
+from .paths import load_path_csv as load_path_csv
+from .paths import path_from_option as path_from_option
 from .reference_model import ReferenceModel as ReferenceModel
 from .simulate import Rollout as Rollout
 from .simulate import simulate as simulate

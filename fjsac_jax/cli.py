@@ -12,6 +12,7 @@ from . import metrics as _metrics
 from .config import SimConfig
 from .gains import CONTROLLERS, load_gains, paper_gains
 from .params import default_plant
+from .paths import add_path_option, path_from_option
 from .simulate import simulate
 
 
@@ -19,14 +20,15 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``fjsac-simulate``."""
     p = argparse.ArgumentParser(
         prog="fjsac-simulate",
-        description="Simulate the flexible-joint arm tracking the paper's square under DSAC or "
-        "DMSAC and print the SPEC §7 metrics.",
+        description="Simulate the flexible-joint arm tracking a path (the paper's square by default) "
+        "under DSAC or DMSAC and print the SPEC §7 metrics.",
     )
     p.add_argument("--controller", choices=CONTROLLERS, default="DSAC", help="control law")
     p.add_argument(
         "--stiffness", type=float, nargs="+", default=[500.0], metavar="K",
         help="joint stiffness in N·m/rad: one value (both joints) or two (default 500)",
     )
+    add_path_option(p)
     p.add_argument("--beta", type=float, default=0.0, help="reference-model velocity feed-in")
     p.add_argument("--gains", help="gains JSON file (default: the paper's gains)")
     p.add_argument("--dt", type=float, default=1e-3, help="integration step in s")
@@ -35,6 +37,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="save the rollout arrays to this .npz file")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     return p
+
+
+def _shown(name: str, value):
+    """A metric as printed: rounded, with skipped entries (NaN) and empty lists spelled out."""
+    if isinstance(value, float):
+        return round(value, 5)
+    if not isinstance(value, list):
+        return value
+    if not value:
+        return "none (the path has no corners)" if name == "corner_overshoots" else "none"
+    measured = [round(v, 5) for v in value if not np.isnan(v)]
+    if not measured:
+        return f"not applicable (no segment of the {len(value)} is at least 2 s long)"
+    if len(measured) < len(value):
+        return f"{measured} ({len(value) - len(measured)} segments shorter than 2 s skipped)"
+    return measured
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -56,7 +74,8 @@ def main(argv: list[str] | None = None) -> int:
             gains = paper_gains(controller)
         config = SimConfig(dt=args.dt, duration=args.duration, beta=args.beta, controller=controller)
         plant = default_plant(args.stiffness if len(args.stiffness) == 2 else args.stiffness[0])
-        rollout = simulate(plant, gains, config)
+        trajectory = path_from_option(args.path, config.duration, plant)
+        rollout = simulate(plant, gains, config, trajectory=trajectory)
     except (ValueError, OSError) as exc:
         print(f"fjsac-simulate: error: {exc}", file=sys.stderr)
         return 2
@@ -70,12 +89,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(result, indent=2))
     else:
-        print(f"{controller}, k = {plant.stiffness.tolist()} N·m/rad, beta = {args.beta}")
+        print(f"{controller}, k = {plant.stiffness.tolist()} N·m/rad, beta = {args.beta}, path = {args.path}")
         for name, value in result.items():
-            shown = [round(v, 5) for v in value] if isinstance(value, list) else value
-            if isinstance(shown, float):
-                shown = round(shown, 5)
-            print(f"  {name:22s} {shown}")
+            print(f"  {name:22s} {_shown(name, value)}")
         if args.out:
             print(f"saved {args.out}")
     return 1 if result["diverged"] else 0

@@ -42,8 +42,9 @@ def use_cpu_cores(count: int | None = None) -> int:
     try:
         jax.config.update("jax_num_cpu_devices", n)
     except RuntimeError as exc:
-        if count is None:  # "as many as possible": keep what JAX already has
-            return len(jax.devices("cpu"))
+        have = len(jax.devices("cpu"))
+        if count is None or count == have:  # nothing to change: keep what JAX already has
+            return have
         raise ValueError(
             "use_cpu_cores() must be called before JAX runs any computation "
             "(call it right after importing jax and fjsac_jax)"

@@ -88,15 +88,14 @@ def validate_gains(gains: Gains, *, batch: bool = False) -> Gains:
         batch: allow leading batch axes.
 
     Returns:
-        The gains as float64 NumPy arrays (unchanged if traced).
+        The gains as float64 NumPy arrays; traced fields (under jit / vmap / grad)
+        as JAX arrays with only their shapes checked.
 
     Raises:
         ValueError: naming the offending field and what is allowed.
     """
     if not isinstance(gains, Gains):
         raise ValueError(f"gains must be a Gains, got {type(gains).__name__}")
-    if is_traced(gains):
-        return gains
     out = {}
     for name in Gains._fields:
         arr = as_vector(name, getattr(gains, name), 2 if name == "k_v" else 4, batch=batch)
@@ -108,6 +107,8 @@ def validate_gains(gains: Gains, *, batch: bool = False) -> Gains:
 def gains_to_dict(gains: Gains, controller: str) -> dict[str, Any]:
     """The JSON-ready dict of ``gains`` (the ``save_gains`` format)."""
     check_controller(controller)
+    if is_traced(gains):
+        raise ValueError("gains_to_dict needs concrete gains: call it outside jax.jit / vmap / grad")
     gains = validate_gains(gains)
     out: dict[str, Any] = {"controller": controller}
     for name in Gains._fields:

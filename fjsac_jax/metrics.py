@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .simulate import Rollout
-from .trajectory import Trajectory
+from .trajectory import Trajectory, corner_indices
 
 #: Length of the overshoot window after each corner [s] (SPEC §7).
 OVERSHOOT_WINDOW = 5.0
@@ -55,37 +55,72 @@ class Metrics(NamedTuple):
 
 
 class PathProjections(NamedTuple):
-    """Rows projected on the path's corners and sides (shared by metrics and smooth losses)."""
+    """Each row projected on its corner and its segment (shared by metrics and smooth losses).
 
-    corner_window: jax.Array  # (N, C) bool, row in [t_k, t_k + window] of corner k
-    along: jax.Array  # (N, C) (x_r − C_k)·d_k, distance past corner k along its arriving side
-    side_window: jax.Array  # (N, S) bool, row in [t_k + 2 s, t_k+1) of side k
-    cross: jax.Array  # (N, S) cross-track deviation from side k
+    One entry per row, not one per row and corner, so a path with hundreds of
+    segments (a fine circle) costs no more memory than the square.
+    """
+
+    corner: jax.Array  # (N,) int, the corner whose overshoot window holds the row; C (= none) otherwise
+    along: jax.Array  # (N,) (x_r − C_k)·d_k, distance past that corner along its arriving segment
+    segment: jax.Array  # (N,) int, the segment whose residual window [t_k + 2 s, t_k+1) holds the row; S otherwise
+    cross: jax.Array  # (N,) cross-track deviation from the segment being travelled
+    # Windows are closed, so where one ends on the next corner's time (a segment shorter than
+    # 5 s) the row at that time belongs to both: ``corner_end`` is the earlier corner (C if none).
+    corner_end: jax.Array  # (N,) int
+    along_end: jax.Array  # (N,) (x_r − C_k)·d_k for that earlier corner
+
+    def overshoot_rows(self) -> tuple[jax.Array, jax.Array]:
+        """``(corner ids, along)`` of every (row, window) pair, (2N,) each."""
+        return jnp.concatenate([self.corner, self.corner_end]), jnp.concatenate([self.along, self.along_end])
 
 
 def path_projections(
     t: jax.Array, x_r: jax.Array, trajectory: Trajectory, overshoot_window: float = OVERSHOOT_WINDOW
 ) -> PathProjections:
-    """Window masks and projections of positions ``x_r`` (N, 2) at times ``t`` (N,) (SPEC §7)."""
+    """Window indices and projections of positions ``x_r`` (N, 2) at times ``t`` (N,) (SPEC §7, §7a)."""
     wp, ts = trajectory.waypoints, trajectory.times
+    n_seg = wp.shape[0] - 1
     seg = wp[1:] - wp[:-1]
     direction = seg / jnp.linalg.norm(seg, axis=-1, keepdims=True)
     normal = jnp.stack([-direction[:, 1], direction[:, 0]], axis=-1)
     eps = 1e-9 * (1.0 + ts[-1])  # t_n = n·dt may land a rounding error off a window edge
-    t_k = ts[1:-1]
-    return PathProjections(
-        corner_window=(t[:, None] >= t_k - eps) & (t[:, None] <= t_k + overshoot_window + eps),
-        along=_project(x_r, wp[1:-1], direction[:-1]),
-        side_window=(t[:, None] >= ts[:-1] + SETTLE_TIME - eps) & (t[:, None] < ts[1:] - eps),
-        cross=_project(x_r, wp[:-1], normal),
-    )
+    s = jnp.clip(jnp.searchsorted(ts, t + eps, side="right") - 1, 0, n_seg - 1)
+    in_side = (t >= ts[s] + SETTLE_TIME - eps) & (t < ts[s + 1] - eps)
+    cross = _project(x_r, wp[s], normal[s])
+    index = corner_indices(trajectory)
+    n_corners = index.shape[0]
+    if n_corners == 0:
+        corner, along = jnp.zeros(t.shape, jnp.int32), jnp.zeros_like(t)
+        corner_end, along_end = corner, along
+    else:
+        t_c = ts[index]
+        window = jnp.minimum(overshoot_window, ts[index + 1] - t_c)
+        c = jnp.clip(jnp.searchsorted(t_c, t + eps, side="right") - 1, 0, n_corners - 1)
+        in_window = (t >= t_c[c] - eps) & (t <= t_c[c] + window[c] + eps)
+        corner = jnp.where(in_window, c, n_corners).astype(jnp.int32)
+        along = _project(x_r, wp[index][c], direction[index - 1][c])
+        p = jnp.maximum(c - 1, 0)
+        closes_previous = (c > 0) & (t <= t_c[p] + window[p] + eps)
+        corner_end = jnp.where(closes_previous, p, n_corners).astype(jnp.int32)
+        along_end = _project(x_r, wp[index][p], direction[index - 1][p])
+    return PathProjections(corner=corner, along=along, segment=jnp.where(in_side, s, n_seg).astype(jnp.int32),
+                           cross=cross, corner_end=corner_end, along_end=along_end)
 
 
 def _project(x_r: jax.Array, origins: jax.Array, axes: jax.Array) -> jax.Array:
-    """``(x_r[n] − origins[k]) · axes[k]``, (N, K); written out (a 2-term dot is cheaper than an einsum)."""
-    dx = x_r[:, None, 0] - origins[:, 0]
-    dy = x_r[:, None, 1] - origins[:, 1]
-    return dx * axes[:, 0] + dy * axes[:, 1]
+    """``(x_r[n] − origins[n]) · axes[n]``, (N,); written out (a 2-term dot is cheaper than an einsum)."""
+    return (x_r[:, 0] - origins[:, 0]) * axes[:, 0] + (x_r[:, 1] - origins[:, 1]) * axes[:, 1]
+
+
+def segment_max(values: jax.Array, ids: jax.Array, count: int) -> jax.Array:
+    """Max of ``values`` per id in ``[0, count)`` (−inf where none); ids equal to ``count`` are dropped."""
+    return jax.ops.segment_max(values, ids, num_segments=count + 1)[:count]
+
+
+def segment_sum(values: jax.Array, ids: jax.Array, count: int) -> jax.Array:
+    """Sum of ``values`` per id in ``[0, count)``; ids equal to ``count`` are dropped."""
+    return jax.ops.segment_sum(values, ids, num_segments=count + 1)[:count]
 
 
 def _sq_norm(v: jax.Array) -> jax.Array:
@@ -105,20 +140,24 @@ def metric_stats(
 ) -> MetricStats:
     """Partial statistics of rows ``t`` (N,), positions (N, 2), torques and deflections (N, 2)."""
     proj = path_projections(t, x_r, trajectory, overshoot_window)
-    in_win, along, side_win, cross = proj
+    n_corners = corner_indices(trajectory).shape[0]
+    n_seg = trajectory.waypoints.shape[0] - 1
+    corner_ids, along = proj.overshoot_rows()
+    in_win = corner_ids < n_corners
+    in_side = proj.segment < n_seg
     model = _sq_norm(p_m - x_r)
     path = _sq_norm(x_rd - x_r)
     zero = jnp.zeros((), t.dtype)
     return MetricStats(
-        overshoot_max=jnp.max(jnp.where(in_win, along, -jnp.inf), axis=0, initial=-jnp.inf),
-        overshoot_count=jnp.sum(in_win, axis=0, dtype=jnp.int32),
+        overshoot_max=segment_max(jnp.where(in_win, along, -jnp.inf), corner_ids, n_corners),
+        overshoot_count=segment_sum(in_win.astype(jnp.int32), corner_ids, n_corners),
         model_sumsq=jnp.sum(model),
         model_max=jnp.sqrt(jnp.max(model, initial=zero)),
         path_sumsq=jnp.sum(path),
         path_max=jnp.sqrt(jnp.max(path, initial=zero)),
         rows=jnp.asarray(t.shape[0], jnp.int32),
-        osc_sumsq=jnp.sum(jnp.where(side_win, cross**2, 0.0), axis=0),
-        osc_count=jnp.sum(side_win, axis=0, dtype=jnp.int32),
+        osc_sumsq=segment_sum(jnp.where(in_side, proj.cross**2, 0.0), proj.segment, n_seg),
+        osc_count=segment_sum(in_side.astype(jnp.int32), proj.segment, n_seg),
         torque_sumsq=jnp.sum(tau**2),
         torque_peak=jnp.max(jnp.abs(tau), initial=zero),
         deflection_peak=jnp.max(jnp.abs(deflection), initial=zero),
@@ -127,8 +166,8 @@ def metric_stats(
 
 def empty_stats(trajectory: Trajectory, dtype=jnp.float64) -> MetricStats:
     """The identity of :func:`merge_stats` (statistics of no rows)."""
-    corners = trajectory.waypoints.shape[0] - 2
-    sides = corners + 1
+    corners = corner_indices(trajectory).shape[0]
+    sides = trajectory.waypoints.shape[0] - 1
     zero = jnp.zeros((), dtype)
     count = jnp.zeros((), jnp.int32)
     return MetricStats(

@@ -1,4 +1,4 @@
-"""Pure-NumPy reference of the SPEC: square path, DSAC / DMSAC, RK4 + Tustin.
+"""Pure-NumPy reference of the SPEC: square or polyline path, DSAC / DMSAC, RK4 + Tustin.
 
 Written from SPEC.md alone, sharing no helper with the JAX code, so that the
 two can check each other. It is slow (a Python loop of scalar arithmetic) and
@@ -24,8 +24,9 @@ def reference_simulate(
     link_lengths=(6.3, 6.3),
     link_masses=(1.0, 1.0),
     motor_inertias=(0.1, 0.1),
+    path=None,
 ) -> dict[str, np.ndarray]:
-    """Simulate the paper's square with the paper's arm; return the recorded rows.
+    """Simulate the paper's square (or a polyline) with the paper's arm; return the recorded rows.
 
     Args:
         stiffness: joint stiffness k1, k2 [N·m/rad].
@@ -39,6 +40,9 @@ def reference_simulate(
         link_lengths: the arm's link lengths (SPEC §1).
         link_masses: the arm's link masses.
         motor_inertias: the motor inertias.
+        path: ``(waypoints (K+1, 2), times (K+1,))`` of a polyline (SPEC §7a); the
+            square (SPEC §3) if None. The arm starts at rest on the first waypoint,
+            elbow branch q2 < 0.
 
     Returns:
         Dict with ``t`` (N,), ``y`` (N, 4), ``y_m`` (N, 4), ``x_rd`` (N, 2),
@@ -79,15 +83,28 @@ def reference_simulate(
         ay = omega_n**2 * (xrd[1] - my) + 2 * zeta * omega_n * (beta * vrd[1] - mvy)
         return np.array([w1, w2, a1, a2, v1, v2, b1, b2, mvx, mvy, ax, ay])
 
-    corners = [(6.3, -6.3), (6.3, 6.3), (-6.3, 6.3), (-6.3, -6.3), (6.3, -6.3)]
+    if path is None:
+        points = [(6.3, -6.3), (6.3, 6.3), (-6.3, 6.3), (-6.3, -6.3), (6.3, -6.3)]
+        arrivals = [0.0, 15.0, 30.0, 45.0, 60.0]
+    else:
+        points = [tuple(float(c) for c in p) for p in path[0]]
+        arrivals = [float(v) for v in path[1]]
 
     def desired(t):
-        side = int(math.floor(t / 15.0))
-        if side >= 4:
-            return np.array(corners[4]), np.zeros(2)
-        a, b = np.array(corners[side]), np.array(corners[side + 1])
-        v = (b - a) / 15.0
-        return a + (t - 15.0 * side) * v, v
+        if t >= arrivals[-1]:
+            return np.array(points[-1]), np.zeros(2)
+        side = 0
+        while side + 2 < len(arrivals) and t >= arrivals[side + 1]:
+            side += 1
+        a, b = np.array(points[side]), np.array(points[side + 1])
+        v = (b - a) / (arrivals[side + 1] - arrivals[side])
+        return a + (t - arrivals[side]) * v, v
+
+    # Inverse kinematics of the start point, elbow branch q2 < 0 (law of cosines).
+    x0, y0 = points[0]
+    cos_q2 = (x0 * x0 + y0 * y0 - l1 * l1 - l2 * l2) / (2.0 * l1 * l2)
+    q20 = -math.acos(max(-1.0, min(1.0, cos_q2)))
+    q10 = math.atan2(y0, x0) - math.atan2(l2 * math.sin(q20), l1 + l2 * math.cos(q20))
 
     feed = controller == "DSAC"
     n_rows = 3 if feed else 1
@@ -97,7 +114,7 @@ def reference_simulate(
     gp, gi, sg = gp[:n_rows], gi[:n_rows], sg[:n_rows]
     kv = np.broadcast_to(np.asarray(gains["k_v"], dtype=float), (2,))
 
-    s = np.array([0.0, -math.pi / 2, 0.0, 0.0, 0.0, -math.pi / 2, 0.0, 0.0, 6.3, -6.3, 0.0, 0.0])
+    s = np.array([q10, q20, 0.0, 0.0, q10, q20, 0.0, 0.0, x0, y0, 0.0, 0.0])
     k_int = np.zeros((n_rows, 4))
     g_old = np.zeros((n_rows, 4))
     steps = int(round(duration / dt))
@@ -138,17 +155,38 @@ def reference_simulate(
     return out
 
 
-def reference_overshoots(rows: dict[str, np.ndarray]) -> np.ndarray:
-    """SPEC §7 corner overshoots of the square from recorded rows, (3,)."""
-    corners = np.array([(6.3, 6.3), (-6.3, 6.3), (-6.3, -6.3)])
-    arriving = np.array([(0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)])
+def reference_overshoots(rows: dict[str, np.ndarray], path=None) -> np.ndarray:
+    """SPEC §7 / §7a corner overshoots from recorded rows, (C,).
+
+    The square's three corners when ``path`` is None; otherwise the interior
+    waypoints of ``(waypoints, times)`` where the direction turns by more than 1°
+    (none for a fine circle), each over ``[t_k, t_k + min(5 s, t_{k+1} − t_k)]``.
+    """
     t, pos = rows["t"], rows["y"][:, :2]
-    result = np.zeros(3)
-    for k in range(3):
-        tk = 15.0 * (k + 1)
-        sel = (t >= tk - 1e-9) & (t <= tk + 5.0 + 1e-9)
-        result[k] = max(0.0, float(np.max((pos[sel] - corners[k]) @ arriving[k])))
-    return result
+    if path is None:
+        corners = np.array([(6.3, 6.3), (-6.3, 6.3), (-6.3, -6.3)])
+        arriving = np.array([(0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)])
+        result = np.zeros(3)
+        for k in range(3):
+            tk = 15.0 * (k + 1)
+            sel = (t >= tk - 1e-9) & (t <= tk + 5.0 + 1e-9)
+            result[k] = max(0.0, float(np.max((pos[sel] - corners[k]) @ arriving[k])))
+        return result
+    points = np.asarray(path[0], dtype=float)
+    arrivals = np.asarray(path[1], dtype=float)
+    result = []
+    for k in range(1, len(points) - 1):
+        d_in = points[k] - points[k - 1]
+        d_out = points[k + 1] - points[k]
+        d_in, d_out = d_in / math.hypot(*d_in), d_out / math.hypot(*d_out)
+        turn = math.degrees(math.acos(max(-1.0, min(1.0, float(d_in @ d_out)))))
+        if turn <= 1.0:
+            continue
+        tk = arrivals[k]
+        end = tk + min(5.0, arrivals[k + 1] - tk)
+        sel = (t >= tk - 1e-9) & (t <= end + 1e-9)
+        result.append(max(0.0, float(np.max((pos[sel] - points[k]) @ d_in))))
+    return np.asarray(result)
 
 
 def _paper(controller: str) -> dict:

@@ -5,10 +5,11 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from jax.typing import ArrayLike
 
-from ._validate import as_vector, is_traced, require_nonnegative, require_positive
+from ._validate import as_array, as_scalar, as_vector, is_traced, require_nonnegative, require_positive
 
 #: SPEC §1 defaults: uniform 6.3 m rods of 1 kg, 0.1 kg·m² motors, 500 N·m/rad joints.
 PLANT_DEFAULTS = {
@@ -34,15 +35,18 @@ class PlantParams(NamedTuple):
     payload_mass: jax.Array = np.float64(0.0)  # () point mass at the tip [kg]
 
 
-def default_plant(stiffness: ArrayLike = 500.0, payload_mass: float = 0.0) -> PlantParams:
+def default_plant(stiffness: ArrayLike = 500.0, payload_mass: ArrayLike = 0.0) -> PlantParams:
     """The SPEC §1 default arm with the given joint stiffness.
+
+    Works under ``jax.jit``, ``jax.vmap`` and ``jax.grad``: traced arguments skip
+    the value checks (their shapes are still checked).
 
     Args:
         stiffness: joint stiffness in N·m/rad, a scalar (both joints) or a 2-vector.
         payload_mass: point mass at the end effector in kg (0 in the paper).
 
     Returns:
-        A validated :class:`PlantParams` of float64 NumPy arrays.
+        A validated :class:`PlantParams` (float64 NumPy arrays, JAX arrays where traced).
 
     Example:
         >>> plant = default_plant(200.0)
@@ -54,36 +58,35 @@ def default_plant(stiffness: ArrayLike = 500.0, payload_mass: float = 0.0) -> Pl
         link_masses=np.array(PLANT_DEFAULTS["link_masses"]),
         motor_inertias=np.array(PLANT_DEFAULTS["motor_inertias"]),
         stiffness=as_vector("stiffness", stiffness, 2),
-        payload_mass=np.float64(payload_mass),
+        payload_mass=as_scalar("payload_mass", payload_mass),
     )
     return validate_plant(plant)
 
 
 def validate_plant(plant: PlantParams, *, batch: bool = False) -> PlantParams:
-    """Check shapes, signs and finiteness; return the plant as float64 arrays.
+    """Check shapes, signs and finiteness; return the plant as float arrays.
+
+    Concrete fields are checked and returned as float64 NumPy arrays; traced
+    fields (under jit / vmap / grad) keep only their shape checks.
 
     Args:
         plant: the parameters to check. Scalars broadcast to both joints.
         batch: allow leading batch axes on every field.
 
     Returns:
-        The same parameters as float64 NumPy arrays (unchanged if traced).
+        The same parameters as float arrays.
 
     Raises:
         ValueError: naming the offending field and what is allowed.
     """
     if not isinstance(plant, PlantParams):
         raise ValueError(f"plant must be a PlantParams, got {type(plant).__name__}")
-    if is_traced(plant):
-        return plant
     fields = {}
     for name in ("link_lengths", "link_masses", "motor_inertias", "stiffness"):
         arr = as_vector(name, getattr(plant, name), 2, batch=batch)
         require_positive(name, arr)
         fields[name] = arr
-    payload = np.asarray(plant.payload_mass, dtype=np.float64)
-    if not np.all(np.isfinite(payload)) or (payload.ndim and not batch):
-        raise ValueError(f"payload_mass must be a finite scalar, got {plant.payload_mass!r}")
+    payload = as_scalar("payload_mass", plant.payload_mass, batch=batch)
     require_nonnegative("payload_mass", payload)
     return PlantParams(payload_mass=payload, **fields)
 
@@ -91,7 +94,8 @@ def validate_plant(plant: PlantParams, *, batch: bool = False) -> PlantParams:
 def stack_plants(plants: list[PlantParams]) -> PlantParams:
     """Stack single plants into one batched :class:`PlantParams` (leading axis)."""
     plants = [validate_plant(p) for p in plants]
-    return PlantParams(*(np.stack(leaves) for leaves in zip(*plants, strict=True)))
+    xp = jnp if is_traced(plants) else np
+    return PlantParams(*(xp.stack(leaves) for leaves in zip(*plants, strict=True)))
 
 
 def plant_batch(base: PlantParams | None = None, **fields: ArrayLike) -> PlantParams:
@@ -99,7 +103,8 @@ def plant_batch(base: PlantParams | None = None, **fields: ArrayLike) -> PlantPa
 
     Each keyword is a sequence of B values, one per batch member: scalars for
     ``payload_mass``, scalars (both joints) or 2-vectors for the others. All
-    given sequences must have the same length B.
+    given sequences must have the same length B. Traced values (under jit /
+    vmap / grad) are accepted; only their shapes are checked then.
 
     Example:
         >>> batch = plant_batch(stiffness=[200.0, 350.0, 500.0])
@@ -112,21 +117,34 @@ def plant_batch(base: PlantParams | None = None, **fields: ArrayLike) -> PlantPa
     unknown = set(fields) - set(PlantParams._fields)
     if unknown:
         raise ValueError(f"unknown plant fields {sorted(unknown)}; allowed: {PlantParams._fields}")
-    sizes = {name: len(np.atleast_1d(np.asarray(v, dtype=np.float64))) for name, v in fields.items()}
+    values = {name: _as_batch(name, v) for name, v in fields.items()}
+    sizes = {name: int(np.shape(v)[0]) for name, v in values.items()}
     if len(set(sizes.values())) != 1:
         raise ValueError(f"all varied fields need the same number of values, got {sizes}")
     (size,) = set(sizes.values())
     out = {}
     for name in PlantParams._fields:
-        base_value = np.asarray(getattr(base, name), dtype=np.float64)
-        if name not in fields:
-            out[name] = np.broadcast_to(base_value, (size, *base_value.shape)).copy()
+        base_value = getattr(base, name)
+        if name not in values:
+            xp = jnp if is_traced(base_value) else np
+            out[name] = xp.broadcast_to(base_value, (size, *np.shape(base_value)))
             continue
-        values = np.asarray(fields[name], dtype=np.float64).reshape(size, -1)
+        arr = values[name]
+        xp = jnp if is_traced(arr) else np
         if name == "payload_mass":
-            out[name] = values[:, 0]
+            if arr.ndim != 1:
+                raise ValueError(f"payload_mass values must be scalars, got shape {tuple(arr.shape)}")
+            out[name] = arr
+        elif arr.ndim == 1:
+            out[name] = xp.broadcast_to(arr[:, None], (size, 2))
+        elif arr.ndim == 2 and arr.shape[1] in (1, 2):
+            out[name] = xp.broadcast_to(arr, (size, 2))
         else:
-            out[name] = np.broadcast_to(values, (size, 2)).copy() if values.shape[1] in (1, 2) else None
-            if out[name] is None:
-                raise ValueError(f"{name} values must be scalars or 2-vectors")
+            raise ValueError(f"{name} values must be scalars or 2-vectors, got shape {tuple(arr.shape)}")
     return validate_plant(PlantParams(**out), batch=True)
+
+
+def _as_batch(name: str, value: ArrayLike):
+    """A sequence of per-member values as a float array with a leading batch axis."""
+    arr = as_array(name, value)
+    return arr[None] if arr.ndim == 0 else arr

@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._validate import as_scalar, require_positive
 from .config import SimConfig
 
 
@@ -35,3 +36,17 @@ def reference_derivative(
     x_rd, xd_rd = u_m[:2], u_m[2:]
     w2, two_zw = ref.omega_n**2, 2.0 * ref.zeta * ref.omega_n
     return jnp.concatenate([v_m, w2 * (x_rd - p_m) + two_zw * (ref.beta * xd_rd - v_m)])
+
+
+def validate_reference(ref: ReferenceModel) -> ReferenceModel:
+    """Check ω_n > 0, ζ > 0 and a finite β when concrete (shapes only, when traced).
+
+    Raises:
+        ValueError: naming the offending field.
+    """
+    if not isinstance(ref, ReferenceModel):
+        raise ValueError(f"reference must be a ReferenceModel, got {type(ref).__name__}")
+    fields = {name: as_scalar(name, getattr(ref, name)) for name in ReferenceModel._fields}
+    require_positive("omega_n", fields["omega_n"])
+    require_positive("zeta", fields["zeta"])
+    return ReferenceModel(**fields)

@@ -16,7 +16,7 @@ from .controller import adaptation_rows, cartesian_force, joint_torque, stacked_
 from .dynamics import RK4_STAGE, inverse_kinematics, kinematic_terms, plant_derivative, rk4_step
 from .gains import Gains, validate_gains
 from .params import PlantParams, validate_plant
-from .reference_model import ReferenceModel, reference_derivative, reference_from_config
+from .reference_model import ReferenceModel, reference_derivative, reference_from_config, validate_reference
 from .stability import check_step_size
 from .trajectory import Trajectory, desired_state, square_trajectory, validate_trajectory
 
@@ -299,9 +299,10 @@ def _rows_to_rollout(final, t, u_m, packed, trajectory, static: _Static, batched
 def prepare_member(plant, gains, reference, trajectory, dt, bound, static: _Static):
     """Cast one member's inputs to the run's dtype and build its initial state."""
     dtype = _float_dtype(static.dtype)
-    plant, gains, reference, trajectory, dt, bound = _cast(
-        (plant, gains, reference, trajectory, dt, bound), dtype
+    plant, gains, reference, waypoints, times, dt, bound = _cast(
+        (plant, gains, reference, trajectory.waypoints, trajectory.times, dt, bound), dtype
     )
+    trajectory = trajectory._replace(waypoints=waypoints, times=times)
     gains = gains._replace(k_v=jnp.broadcast_to(gains.k_v, (2,)))
     state = initial_state(plant, trajectory, static.controller, dtype)
     return plant, gains, reference, trajectory, dt, bound, state
@@ -394,13 +395,13 @@ def prepare(
     plant = validate_plant(plant, batch=batch)
     gains = validate_gains(gains, batch=gains_batched)
     trajectory = validate_trajectory(trajectory if trajectory is not None else square_trajectory())
-    reference = reference if reference is not None else reference_from_config(config)
+    reference = validate_reference(reference if reference is not None else reference_from_config(config))
+    if batch and np.ndim(plant.stiffness) != 2:
+        raise ValueError("simulate_batch needs plants with a leading batch axis (e.g. from plant_batch)")
+    # Checks that need values run on whatever is concrete; under a transformation they step aside.
     if not is_traced(plant, gains):
-        if batch and np.ndim(plant.stiffness) != 2:
-            raise ValueError(
-                "simulate_batch needs plants with a leading batch axis (e.g. from plant_batch)"
-            )
         check_step_size(plant, gains, config.dt)
+    if not is_traced(plant.link_lengths, trajectory):
         l_sum = np.sum(np.asarray(plant.link_lengths), axis=-1)
         l_diff = np.abs(np.diff(np.asarray(plant.link_lengths), axis=-1))[..., 0]
         r0 = float(np.linalg.norm(np.asarray(trajectory.waypoints)[0]))

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import functools
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from typing import NamedTuple
 
 import jax
@@ -100,6 +100,31 @@ def device_mesh(devices=None) -> Mesh:
     return Mesh(np.asarray(devices), ("batch",))
 
 
+class ChunkInfo(NamedTuple):
+    """One chunk of a sweep: members ``start:stop`` of the batch."""
+
+    index: int
+    start: int
+    stop: int
+
+
+def sweep_chunks(total: int, chunk_size: int, devices: int) -> list[ChunkInfo]:
+    """How :func:`sweep` splits ``total`` members: chunks of ``chunk_size`` rounded up to the devices.
+
+    Raises:
+        ValueError: for non-positive sizes.
+    """
+    size = _padded_chunk(total, chunk_size, devices)
+    return [ChunkInfo(i, start, min(start + size, total)) for i, start in enumerate(range(0, total, size))]
+
+
+def _padded_chunk(total: int, chunk_size: int, devices: int) -> int:
+    """Members per compiled call: ``chunk_size`` rounded up to the devices, at most the (rounded) total."""
+    if total < 1 or chunk_size < 1 or devices < 1:
+        raise ValueError(f"total, chunk_size and devices must be >= 1, got {total}, {chunk_size}, {devices}")
+    return min(-(-chunk_size // devices) * devices, -(-total // devices) * devices)
+
+
 def _take(tree, index):
     return jax.tree_util.tree_map(lambda a: np.asarray(a)[index], tree)
 
@@ -124,6 +149,8 @@ def sweep(
     time_chunk: int = 1000,
     mesh: Mesh | None = None,
     progress: Callable[[int, int, float], None] | None = None,
+    done: Mapping[int, tuple[Metrics, np.ndarray]] | None = None,
+    on_chunk: Callable[[ChunkInfo, Metrics, np.ndarray], None] | None = None,
 ) -> SweepResult:
     """SPEC §7 metrics and divergence of every member of a plant batch.
 
@@ -138,6 +165,10 @@ def sweep(
         time_chunk: steps per metric reduction inside the scan (memory ∝ chunk_size · time_chunk).
         mesh: device mesh with a ``"batch"`` axis; all devices by default.
         progress: ``callback(done, total, seconds)`` after each chunk.
+        done: results of chunks finished earlier, by chunk index (see :func:`sweep_chunks`):
+            they are not run again (how ``fjsac-sweep --resume`` continues).
+        on_chunk: ``callback(chunk, metrics, diverged_time)`` with each newly finished
+            chunk's NumPy results (how ``fjsac-sweep`` saves them as it goes).
 
     Returns:
         A :class:`SweepResult` of NumPy arrays; diverged members report inf metrics.
@@ -159,25 +190,32 @@ def sweep(
     )
     mesh = mesh if mesh is not None else device_mesh()
     n_dev = mesh.devices.size
-    chunk_size = -(-chunk_size // n_dev) * n_dev
     total = int(np.shape(plants.stiffness)[0])
-    chunk_size = min(chunk_size, -(-total // n_dev) * n_dev)
+    chunks = sweep_chunks(total, chunk_size, n_dev)
+    size = _padded_chunk(total, chunk_size, n_dev)
     tc = _time_chunk(config.num_steps, time_chunk)
     static = static_config(config)
     shard = NamedSharding(mesh, PartitionSpec("batch"))
+    done = dict(done or {})
     metrics_parts, time_parts = [], []
     t0 = time.perf_counter()
-    for start in range(0, total, chunk_size):
-        idx = np.minimum(np.arange(start, start + chunk_size), total - 1)  # pad with the last member
-        chunk_plants = jax.device_put(_take(plants, idx), shard)
-        chunk_gains = jax.device_put(_take(gains, idx), shard) if gains_batched else gains
-        m, dtime = _sweep_chunk(chunk_plants, chunk_gains, reference, trajectory, config.dt,
-                                config.divergence_bound, static, tc, config.num_steps // tc, gains_batched)
-        m, dtime = _gather((m, dtime))
-        keep = min(chunk_size, total - start)
-        metrics_parts.append(_take(m, slice(0, keep)))
-        time_parts.append(dtime[:keep])
+    for chunk in chunks:
+        if chunk.index in done:
+            m, dtime = done[chunk.index]
+        else:
+            idx = np.minimum(np.arange(chunk.start, chunk.start + size), total - 1)  # pad with the last member
+            chunk_plants = jax.device_put(_take(plants, idx), shard)
+            chunk_gains = jax.device_put(_take(gains, idx), shard) if gains_batched else gains
+            m, dtime = _sweep_chunk(chunk_plants, chunk_gains, reference, trajectory, config.dt,
+                                    config.divergence_bound, static, tc, config.num_steps // tc, gains_batched)
+            m, dtime = _gather((m, dtime))
+            keep = chunk.stop - chunk.start
+            m, dtime = _take(m, slice(0, keep)), np.asarray(dtime[:keep])
+            if on_chunk is not None:
+                on_chunk(chunk, m, dtime)
+        metrics_parts.append(m)
+        time_parts.append(dtime)
         if progress is not None:
-            progress(start + keep, total, time.perf_counter() - t0)
+            progress(chunk.stop, total, time.perf_counter() - t0)
     metrics = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *metrics_parts)
     return SweepResult(metrics, np.concatenate(time_parts), time.perf_counter() - t0, n_dev)

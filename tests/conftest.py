@@ -1,6 +1,17 @@
-import jax
-import numpy as np
-import pytest
+import os
+import tempfile
+
+# One persistent XLA compilation cache for the whole run, shared by the pytest-xdist workers
+# and the subprocesses the tests start (they inherit the environment): a test that builds a
+# program another test already compiled (a new closure over the same simulator) loads it
+# instead of compiling it again. Set FJSAC_TEST_CACHE to choose the folder.
+os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.environ.get("FJSAC_TEST_CACHE") or os.path.join(
+    tempfile.gettempdir(), f"fjsac-jax-test-xla-cache-{os.getuid()}"))
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
+
+import jax  # noqa: E402  (after the cache settings, which JAX reads at import)
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
 

@@ -8,7 +8,7 @@ from experiments import compare_tuners
 def test_quick_comparison_writes_valid_output_for_installed_methods(tmp_path):
     assert compare_tuners.main(["--quick", "--out", str(tmp_path)]) == 0
     data = json.loads((tmp_path / "compare.json").read_text())
-    expected = {"gradient", "random", "finite_difference"}
+    expected = {"gradient", "adam", "random", "finite_difference"}
     expected |= {m for m, pkg in (("cmaes", "cma"), ("optuna", "optuna")) if importlib.util.find_spec(pkg)}
     assert set(data["methods"]) == expected
     assert data["budget_seconds"] == 3.0

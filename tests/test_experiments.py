@@ -35,11 +35,12 @@ def test_calibrate_quick(tmp_path):
 def test_benchmark_quick_writes_valid_json(tmp_path):
     from experiments import benchmark
 
-    assert benchmark.main(["--quick", "--out", str(tmp_path)]) == 0
+    # One batch and one gradient size keep the compilations (most of the test's time) few.
+    assert benchmark.main(["--quick", "--batches", "2", "--grad-batches", "1", "--out", str(tmp_path)]) == 0
     data = json.loads((tmp_path / "bench.json").read_text())
     for dtype in ("float64", "float32"):
         assert data[dtype]["single"]["seconds"] > 0
-        assert set(data[dtype]["batched"]) == {"2", "4"}
+        assert set(data[dtype]["batched"]) == {"2"}
         assert data[dtype]["grad"]["1"]["ratio"] > 0
     assert data["grad_memory"]["remat_peak_rss_mb"] > 0
     assert data["numpy"]["speedup_single_float64"] > 0

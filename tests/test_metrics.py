@@ -7,10 +7,10 @@ from fjsac_jax.metrics import OVERSHOOT_WINDOW
 def _synthetic(square_offset=0.0):
     """A rollout that follows the desired square exactly, plus hand-placed overshoots."""
     traj = fj.square_trajectory()
-    from fjsac_jax.trajectory import desired_state
-
     t = 1e-3 * np.arange(60_000)
-    xrd = np.array([np.asarray(desired_state(traj, ti)[0]) for ti in t[::1]])
+    # The square's x_rd (SPEC §3), piecewise linear through the corners, written out independently.
+    times, corners = [0, 15, 30, 45, 60], np.array([(6.3, -6.3), (6.3, 6.3), (-6.3, 6.3), (-6.3, -6.3), (6.3, -6.3)])
+    xrd = np.stack([np.interp(t, times, corners[:, 0]), np.interp(t, times, corners[:, 1])], axis=1)
     pos = xrd.copy()
     # Corner 1 (t = 15 s, arriving upward): run 0.05 m past it at t = 15.2 s.
     pos[15_200, 1] += 0.05

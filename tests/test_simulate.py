@@ -130,7 +130,8 @@ def test_other_trajectories_through_the_same_interface():
     assert not bool(r.diverged)
     radius = np.linalg.norm(np.asarray(r.y[-1, :2]))
     assert abs(radius - 8.0) < 0.1
-    assert fj.corner_overshoots(r).shape == (119,)
+    # SPEC §7a: a closed-form path (the circle) has no corners, even at 3° per segment.
+    assert fj.corner_overshoots(r).shape == (0,)
 
 
 @pytest.mark.parametrize("controller", ["DSAC", "DMSAC"])

@@ -98,3 +98,43 @@ def test_sweep_cli_1d_grid_and_monte_carlo(tmp_path):
     mc = json.loads((out / "sweep.json").read_text())
     assert mc["axes"]["seed"] == 7 and (out / "monte_carlo.png").exists()
     assert sweep_cli.main(["--k-min", "-1", "--out", str(out)]) == 2
+
+
+_DISTRIBUTED = """
+import json, sys, jax
+jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_cpu_collectives_implementation", "gloo")
+rank, port = int(sys.argv[1]), sys.argv[2]
+jax.distributed.initialize(coordinator_address=f"127.0.0.1:{port}", num_processes=2, process_id=rank)
+import numpy as np, fjsac_jax as fj
+res = fj.sweep(fj.plant_batch(stiffness=np.linspace(80, 1200, 5)), fj.paper_gains(), fj.SimConfig(duration=16.0))
+print(json.dumps({"processes": jax.process_count(), "devices": res.devices,
+                  "metrics": {k: np.asarray(v, float).tolist() for k, v in res.metrics._asdict().items()}}))
+"""
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_sweep_over_two_processes_equals_one_process():
+    # Two processes on this machine through jax.distributed (CPU, gloo collectives): each must
+    # hold the whole result, equal to a single-process sweep.
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    port = str(_free_port())
+    procs = [subprocess.Popen([sys.executable, "-c", _DISTRIBUTED, str(rank), port], env=env,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for rank in (0, 1)]
+    outputs = [p.communicate(timeout=600) for p in procs]
+    for p, (_, err) in zip(procs, outputs, strict=True):
+        assert p.returncode == 0, err[-3000:]
+    results = [json.loads(out.strip().splitlines()[-1]) for out, _ in outputs]
+    single = fj.sweep(fj.plant_batch(stiffness=np.linspace(80, 1200, 5)), fj.paper_gains(), CFG.replace(duration=16.0))
+    for r in results:
+        assert r["processes"] == 2 and r["devices"] == 2
+        for name, value in single.metrics._asdict().items():
+            np.testing.assert_allclose(np.asarray(r["metrics"][name], float), np.asarray(value, float),
+                                       atol=SWEEP_TOL, err_msg=name)

@@ -164,12 +164,13 @@ def test_ctrl_c_saves_state_and_resume_continues(tmp_path):
 
     res = run_tuning(obj, iterations=5, checkpoint_dir=tmp_path, on_iteration=interrupt, progress=False,
                      on_checkpoint=saved.append)
-    assert res.interrupted and len(res.history) == 2
+    # The callback sees a finished step: iterations 0–2 are kept, nothing after them.
+    assert res.interrupted and [h["iteration"] for h in res.history] == [0, 1, 2]
     assert saved and saved[-1].interrupted
     assert (tmp_path / "checkpoint.npz").exists()
     resumed = run_tuning(obj, iterations=5, checkpoint_dir=tmp_path, resume=True, progress=False)
     assert [h["iteration"] for h in resumed.history] == [0, 1, 2, 3, 4]
-    assert resumed.history[0]["loss"] == res.history[0]["loss"]
+    assert [h["loss"] for h in resumed.history[:3]] == [h["loss"] for h in res.history]
 
 
 _SHARDED_OBJECTIVE = """
@@ -222,3 +223,15 @@ def test_objective_split_over_two_devices_equals_one_device():
         assert r["loss_diff"] < 1e-12, where
         assert r["member_diff"] < 1e-12, where
         assert r["grad_rel"] < 1e-9, where
+
+
+@pytest.mark.parametrize("method, name", [("population", "population_update"), ("adam", "adam_update")])
+def test_the_tuning_update_is_compiled_exactly_once(method, name):
+    from fjsac_jax.compilation import count_compilations
+
+    p = make_parametrization(fj.paper_gains(), "DSAC", tune=["gamma_pe", "k_v"])
+    obj = make_objective(p, fj.plant_batch(stiffness=[300.0]), fj.SimConfig(duration=3.0, save_every=10))
+    with count_compilations() as counts:
+        res = run_tuning(obj, iterations=5, method=method, chains=2, progress=False)
+    assert len(res.history) == 5
+    assert counts[name] == 1, dict(counts)

@@ -11,8 +11,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from fjsac_jax.metrics import OVERSHOOT_WINDOW, path_projections
+from fjsac_jax.metrics import OVERSHOOT_WINDOW, path_projections, segment_max, segment_sum
 from fjsac_jax.simulate import Rollout
+from fjsac_jax.trajectory import corner_indices
 
 #: Soft-max temperature of the overshoot [1/m]: the log-sum-exp overstates the max by at
 #: most ln(N)/T = 0.6 mm for the N = 500 rows of a 5 s window at 10 ms, far less in practice.
@@ -50,10 +51,13 @@ class LossTerms(NamedTuple):
     diverged: jax.Array  # () 1.0 if the rollout diverged
 
 
-def _soft_max(x: jax.Array, mask: jax.Array, temperature: float, axis: int = 0) -> jax.Array:
-    """Log-sum-exp over the masked entries (≥ the hard max, by at most ln(count)/T)."""
-    scaled = jnp.where(mask, temperature * x, -jnp.inf)
-    return jax.nn.logsumexp(scaled, axis=axis) / temperature
+def _segment_logsumexp(values: jax.Array, ids: jax.Array, count: int) -> jax.Array:
+    """``log Σ exp(values)`` per id in ``[0, count)`` (−inf where none; ids = ``count`` dropped)."""
+    peak = jax.lax.stop_gradient(segment_max(values, ids, count))
+    shift = jnp.where(jnp.isfinite(peak), peak, 0.0)
+    ids_safe = jnp.minimum(ids, max(count - 1, 0))
+    summed = segment_sum(jnp.exp(values - shift[ids_safe]), ids, count)
+    return jnp.where(summed > 0, jnp.log(jnp.where(summed > 0, summed, 1.0)) + shift, -jnp.inf)
 
 
 def soft_corner_overshoots(
@@ -61,18 +65,27 @@ def soft_corner_overshoots(
     temperature: float = OVERSHOOT_TEMPERATURE,
     overshoot_window: float = OVERSHOOT_WINDOW,
 ) -> jax.Array:
-    """Smooth corner overshoots (C,): softplus of a log-sum-exp over each window [m]."""
+    """Smooth corner overshoots (C,): softplus of a log-sum-exp over each window [m].
+
+    A corner the horizon never reaches (empty window) counts as zero.
+    """
     proj = path_projections(rollout.t, rollout.y[:, :2], rollout.trajectory, overshoot_window)
-    win, along = proj.corner_window, proj.along
-    # Guard corners the horizon never reaches (empty window): they count as zero.
-    any_row = jnp.any(win, axis=0)
-    peak = _soft_max(along, win | ~any_row, temperature)
-    peak = jnp.where(any_row, peak, -1.0)
+    count = corner_indices(rollout.trajectory).shape[0]
+    if count == 0:
+        return jnp.zeros((0,), rollout.y.dtype)
+    corner_ids, along = proj.overshoot_rows()
+    inside = corner_ids < count
+    lse = _segment_logsumexp(jnp.where(inside, temperature * along, -jnp.inf), corner_ids, count)
+    peak = jnp.where(jnp.isfinite(lse), lse / temperature, -1.0)
     return jax.nn.softplus(temperature * peak) / temperature
 
 
 def loss_terms(rollout: Rollout, torque_scale: jax.Array | float = 1.0) -> LossTerms:
     """All smooth terms of one rollout.
+
+    A path without corners has overshoot 0, and one whose segments are all shorter
+    than the settling time has oscillation 0; :func:`performance_loss` then drops
+    the term (its reference is 0 too).
 
     Args:
         rollout: a (possibly decimated) rollout.
@@ -80,13 +93,17 @@ def loss_terms(rollout: Rollout, torque_scale: jax.Array | float = 1.0) -> LossT
     """
     x_r, t = rollout.y[:, :2], rollout.t
     overshoots = soft_corner_overshoots(rollout)
-    overshoot = jax.nn.logsumexp(OVERSHOOT_TEMPERATURE * overshoots) / OVERSHOOT_TEMPERATURE
+    if overshoots.shape[0]:
+        overshoot = jax.nn.logsumexp(OVERSHOOT_TEMPERATURE * overshoots) / OVERSHOOT_TEMPERATURE
+    else:
+        overshoot = jnp.zeros((), x_r.dtype)
     tracking = jnp.sqrt(jnp.mean(jnp.sum((rollout.y_m[:, :2] - x_r) ** 2, axis=-1)) + 1e-12)
     path = jnp.sqrt(jnp.mean(jnp.sum((rollout.x_rd - x_r) ** 2, axis=-1)) + 1e-12)
     proj = path_projections(t, x_r, rollout.trajectory)
-    side, cross = proj.side_window, proj.cross
-    counts = jnp.sum(side, axis=0)
-    osc_sq = jnp.sum(jnp.where(side, cross**2, 0.0), axis=0) / jnp.maximum(counts, 1)
+    n_seg = rollout.trajectory.waypoints.shape[0] - 1
+    inside = proj.segment < n_seg
+    counts = segment_sum(inside.astype(x_r.dtype), proj.segment, n_seg)
+    osc_sq = segment_sum(jnp.where(inside, proj.cross**2, 0.0), proj.segment, n_seg) / jnp.maximum(counts, 1)
     oscillation = jnp.sum(jnp.sqrt(osc_sq + 1e-12) * (counts > 0)) / jnp.maximum(
         jnp.sum(counts > 0), 1
     )
@@ -105,8 +122,16 @@ def loss_terms(rollout: Rollout, torque_scale: jax.Array | float = 1.0) -> LossT
 
 
 def performance_loss(terms: LossTerms, reference: LossTerms, weights: LossWeights) -> jax.Array:
-    """Weighted performance of one member, each term normalised by the starting gains' value."""
-    ratio = lambda name: getattr(terms, name) / getattr(reference, name)  # noqa: E731
+    """Weighted performance of one member, each term normalised by the starting gains' value.
+
+    A term whose reference is 0 (no corners on the path, no segment long enough for a
+    residual window) is left out.
+    """
+
+    def ratio(name):
+        ref = getattr(reference, name)
+        return jnp.where(ref > 0, getattr(terms, name) / jnp.where(ref > 0, ref, 1.0), 0.0)
+
     return (
         weights.overshoot * ratio("overshoot")
         + weights.tracking * ratio("tracking")

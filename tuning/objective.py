@@ -114,12 +114,13 @@ def make_objective(
         terms = local_terms(parametrization.to_gains(theta), plants_, ts)
         return jax.tree_util.tree_map(lambda a: a[:n_members], terms)
 
-    theta0 = parametrization.init()
-    ones = jnp.ones(n_members)
-    terms_jit = jax.jit(batch_terms)  # one compilation serves both calls below
-    first = terms_jit(theta0, plants, ones)
-    torque_scale = first.peak_torque  # soft peak ≈ hard peak: a fine relative scale
-    reference = terms_jit(theta0, plants, torque_scale)
+    theta0 = np.asarray(parametrization.init())
+    terms_jit = jax.jit(batch_terms)
+    # Host arrays in both calls: a device output (sharded by shard_map) as the second call's
+    # input would compile the function again.
+    first = terms_jit(theta0, plants, np.ones(n_members, theta0.dtype))
+    torque_scale = np.asarray(first.peak_torque)  # soft peak ≈ hard peak: a fine relative scale
+    reference = jax.tree_util.tree_map(np.asarray, terms_jit(theta0, plants, torque_scale))
     if bool(jnp.any(reference.diverged > 0)):
         raise ValueError("the starting gains diverge on a train or guard stiffness; start from stable gains")
 

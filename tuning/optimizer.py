@@ -1,12 +1,16 @@
-"""The Optax loop: one jitted update, divergence-safe, checkpointed and resumable."""
+"""The tuning loops: a population of Adam chains (default) or one Adam chain.
+
+Both evaluate the loss and its gradient through the simulator in one jitted
+update that is compiled once per run (its inputs are host arrays of fixed
+type, so neither a changed step size nor a sharded output triggers a
+recompilation), checkpoint every few steps and on Ctrl-C, and can resume.
+"""
 
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import os
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -17,13 +21,29 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from fjsac_jax.progress import Progress
+
+from . import population as pop
+from .checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from .losses import LossTerms, LossWeights
 from .objective import Objective
 
-CHECKPOINT_NAME = "checkpoint.npz"
 #: An iterate whose loss exceeds this multiple of the best so far is treated like a diverged
 #: one: it has gone unstable (torques blowing up) without yet crossing the divergence bound.
 REJECT_FACTOR = 10.0
+#: Tuning methods: ``"population"`` (default) and ``"adam"`` (one chain, the earlier default).
+METHODS = ("population", "adam")
+#: Default peak learning rate (log-gain units) of each method.
+DEFAULT_LR = {"population": 0.6, "adam": 0.2}
+
+
+def schedule_factor(fraction: float, warmup: float) -> float:
+    """Step-size factor at ``fraction`` ∈ [0, 1] of the run: linear warmup from 0.1, then cosine to 0.05."""
+    fraction = min(max(fraction, 0.0), 1.0)
+    if fraction < warmup:
+        return 0.1 + 0.9 * fraction / warmup
+    phase = (fraction - warmup) / max(1.0 - warmup, 1e-12)
+    return 0.05 + 0.95 * 0.5 * (1.0 + math.cos(math.pi * phase))
 
 
 def make_schedule(lr: float, iterations: int) -> optax.Schedule:
@@ -35,29 +55,15 @@ def make_schedule(lr: float, iterations: int) -> optax.Schedule:
     )
 
 
-def make_optimizer(clip: float = 1.0) -> optax.GradientTransformation:
-    """Clip → Adam (learning rate injected per step), skipping non-finite updates."""
-    tx = optax.chain(optax.clip_by_global_norm(clip), optax.inject_hyperparams(optax.adam)(learning_rate=0.0))
-    return optax.apply_if_finite(tx, max_consecutive_errors=20)
-
-
-def _with_lr(opt_state, lr):
-    """Set the injected learning rate inside the (apply_if_finite ∘ chain) state."""
-    inner = opt_state.inner_state
-    hyper = inner[1]
-    hyper.hyperparams["learning_rate"] = jnp.asarray(lr, hyper.hyperparams["learning_rate"].dtype)
-    return opt_state
-
-
 @dataclasses.dataclass
 class TuneResult:
     """Outcome of :func:`run_tuning`.
 
     Attributes:
-        best_theta: θ of the lowest train loss among iterates with no diverged member.
+        best_theta: θ of the lowest train loss among evaluated points with no diverged member.
         best_loss: that loss.
-        history: one dict per evaluated iterate (loss, terms, gradient norm, time).
-        theta: the last iterate.
+        history: one dict per step (losses, terms of the best chain, gradient norm, time).
+        theta: the point the run would evaluate next (best chain's, for a population).
         interrupted: the loop stopped on Ctrl-C (everything so far is saved).
     """
 
@@ -68,86 +74,33 @@ class TuneResult:
     interrupted: bool = False
 
 
-def make_update(objective: Objective, optimizer: optax.GradientTransformation) -> Callable:
-    """The jitted step ``(theta, opt_state, weights, scale) -> (theta', state', loss, aux, |g|)``."""
-    param = objective.parametrization
-
-    @jax.jit
-    def update(theta, opt_state, weights, scale, lr):
-        opt_state = _with_lr(opt_state, lr)
-        (loss, aux), grad = jax.value_and_grad(objective.loss, has_aux=True)(theta, weights)
-        updates, new_state = optimizer.update(grad, opt_state, theta)
-        new_theta = param.project(theta + scale * updates)
-        return new_theta, new_state, loss, aux, optax.tree.norm(grad)
-
-    return update
+def _host(tree):
+    return jax.tree_util.tree_map(np.asarray, tree)
 
 
-def _record(it, loss, aux, gnorm, elapsed, scale) -> dict[str, Any]:
+def _terms_row(aux, index: int | None = None) -> dict[str, Any]:
     terms: LossTerms = aux[0]
-    row = {"iteration": it, "loss": float(loss), "grad_norm": float(gnorm), "time": elapsed,
-           "step_scale": scale, "member_loss": np.asarray(aux[1]).tolist()}
+    member = np.asarray(aux[1])
+    pick = (lambda a: np.asarray(a)) if index is None else (lambda a: np.asarray(a)[index])
+    row = {"member_loss": pick(member).tolist()}
     for name in LossTerms._fields:
-        row[name] = np.asarray(getattr(terms, name)).tolist()
+        row[name] = pick(getattr(terms, name)).tolist()
     return row
 
 
-def save_checkpoint(path: Path, state: dict[str, Any], opt_state) -> None:
-    """Atomically write the loop state and the flattened optimiser state."""
-    leaves = jax.tree_util.tree_leaves(opt_state)
-    tmp = path.with_suffix(".tmp.npz")
-    np.savez(
-        tmp,
-        theta=state["theta"], best_theta=state["best_theta"],
-        good_theta=state["good_theta"],
-        meta=np.array(json.dumps({k: state[k] for k in ("iteration", "best_loss", "scale")})),
-        history=np.array(json.dumps(state["history"])),
-        **{f"opt_{i}": np.asarray(x) for i, x in enumerate(leaves)},
-    )
-    os.replace(tmp, path)
-
-
-def load_checkpoint(path: Path, opt_template) -> tuple[dict[str, Any], Any]:
-    """Inverse of :func:`save_checkpoint`; ``opt_template`` gives the tree structure."""
-    data = np.load(path)
-    treedef = jax.tree_util.tree_structure(opt_template)
-    n = treedef.num_leaves
-    opt = jax.tree_util.tree_unflatten(treedef, [jnp.asarray(data[f"opt_{i}"]) for i in range(n)])
-    meta = json.loads(str(data["meta"]))
-    state = {
-        "theta": data["theta"], "best_theta": data["best_theta"], "good_theta": data["good_theta"],
-        "history": json.loads(str(data["history"])), **meta,
-    }
-    return state, opt
-
-
-def _progress(it: int, total: int, loss: float, best: float, gnorm: float, rate: float) -> None:
-    width = 24
-    filled = int(width * it / max(total, 1))
-    bar = "#" * filled + "." * (width - filled)
-    msg = f"\r[{bar}] {it:4d}/{total} loss {loss:8.4f} best {best:8.4f} |g| {gnorm:7.3f} {rate:5.2f} s/it"
-    print(msg, end="", file=sys.stderr, flush=True)
-
-
-def _backtrack(objective, weights, state, theta, opt_state, optimizer):
-    """After a diverged iterate: the largest fraction of the last step that stays stable."""
-    good = jnp.asarray(state["good_theta"])
-    delta = theta - good
-    for fraction in (0.5, 0.25, 0.125):
-        candidate = objective.parametrization.project(good + fraction * delta)
-        loss, aux = objective.loss_jit(candidate, weights)
-        stable = not bool(np.any(np.asarray(aux[0].diverged) > 0))
-        if math.isfinite(float(loss)) and stable and float(loss) <= REJECT_FACTOR * state["best_loss"]:
-            return candidate, opt_state
-    state["scale"] *= 0.5
-    return good, optimizer.init(good)
+def _invalid(losses: np.ndarray, diverged: np.ndarray, best: float) -> np.ndarray:
+    """Diverged, non-finite, or above ``REJECT_FACTOR`` × the best loss so far."""
+    return diverged | ~np.isfinite(losses) | (losses > REJECT_FACTOR * best)
 
 
 def run_tuning(
     objective: Objective,
     *,
     iterations: int,
-    lr: float = 0.05,
+    lr: float | None = None,
+    method: str = "population",
+    chains: int = 4,
+    seed: int = 0,
     weights: LossWeights = LossWeights(),
     checkpoint_dir: str | os.PathLike[str] | None = None,
     checkpoint_every: int = 5,
@@ -157,106 +110,278 @@ def run_tuning(
     time_budget: float | None = None,
     on_iteration: Callable[[dict[str, Any]], None] | None = None,
 ) -> TuneResult:
-    """Minimise the objective with Optax from the parametrisation's starting θ.
+    """Minimise the objective from the parametrisation's starting θ.
 
-    An iterate at which any member diverges (or whose loss exceeds
-    ``REJECT_FACTOR`` times the best so far) is rejected: the loop backtracks
-    from the last good iterate along the same step (½, ¼, ⅛ of it, checked with
-    forward runs only); if all of those diverge too it returns to the good
-    iterate, resets Adam's moments and halves the step scale. Each accepted
-    step grows the scale back by 1.5× up to 1. Every
-    ``checkpoint_every`` iterations (and on Ctrl-C) the state is saved and
-    ``on_checkpoint`` is called with the best result so far.
+    ``method="population"`` runs ``chains`` Adam chains from the start, with
+    peak step sizes on a ladder around ``lr`` (see :mod:`tuning.population`),
+    all evaluated in one vmapped update per step. ``method="adam"`` runs one
+    chain and, when an iterate diverges, backtracks along the last step (½, ¼,
+    ⅛, forward runs only) or returns to the last good point with reset moments
+    and half the step.
 
-    ``time_budget`` (seconds, compilation included) stops the loop early;
-    ``on_iteration`` receives each history row as it is made.
+    Both follow a warmup-cosine step-size schedule over ``iterations`` steps;
+    ``time_budget`` (seconds, compilation included) stops the run earlier.
+    Every ``checkpoint_every`` steps (and on Ctrl-C) the state is saved and
+    ``on_checkpoint`` is called with the best result so far; ``on_iteration``
+    receives each history row as it is made.
 
     Raises:
-        ValueError: for a non-positive iteration count or learning rate, or a
-            missing checkpoint with ``resume=True``.
+        ValueError: for a non-positive iteration count, learning rate or chain
+            count, an unknown method, or a missing or unreadable checkpoint with
+            ``resume=True``.
     """
-    if iterations < 1 or not lr > 0 or checkpoint_every < 1:
-        raise ValueError("iterations and checkpoint_every must be >= 1 and lr > 0")
-    optimizer = make_optimizer()
-    schedule = make_schedule(lr, iterations)
-    # The learning rate is injected, so one compiled update serves every run of this objective.
-    update = objective.cache.get("update")
-    if update is None:
-        update = objective.cache["update"] = make_update(objective, optimizer)
-    theta = objective.parametrization.init()
-    opt_state = optimizer.init(theta)
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    lr = DEFAULT_LR[method] if lr is None else lr
+    if iterations < 1 or not lr > 0 or checkpoint_every < 1 or chains < 1:
+        raise ValueError("iterations, chains and checkpoint_every must be >= 1 and lr > 0")
+    loop = _PopulationLoop if method == "population" else _AdamLoop
+    runner = loop(objective, lr=lr, chains=chains if method == "population" else 1, seed=seed,
+                  weights=weights, iterations=iterations, time_budget=time_budget)
     ckpt = Path(checkpoint_dir) / CHECKPOINT_NAME if checkpoint_dir is not None else None
-    state = {"iteration": 0, "best_loss": math.inf, "scale": 1.0, "history": [],
-             "theta": np.asarray(theta), "best_theta": np.asarray(theta),
-             "good_theta": np.asarray(theta)}
     if resume:
-        if ckpt is None or not ckpt.exists():
-            raise ValueError(f"--resume: no checkpoint at {ckpt}")
-        state, opt_state = load_checkpoint(ckpt, opt_state)
-        theta = jnp.asarray(state["theta"])
-    weights = LossWeights(*(jnp.asarray(w, theta.dtype) for w in weights))
-    t_start = time.perf_counter() - (state["history"][-1]["time"] if state["history"] else 0.0)
-
-    def result(interrupted=False) -> TuneResult:
-        return TuneResult(np.asarray(state["best_theta"]), state["best_loss"], state["history"],
-                          np.asarray(theta), interrupted)
+        if ckpt is None:
+            raise ValueError("resume=True needs a checkpoint_dir")
+        runner.restore(ckpt)
+    bar = Progress("tuning", iterations, enabled=progress)
 
     def checkpoint(interrupted=False) -> None:
-        state["theta"] = np.asarray(theta)
         if ckpt is not None:
-            save_checkpoint(ckpt, state, opt_state)
+            runner.save(ckpt)
         if on_checkpoint is not None:
-            on_checkpoint(result(interrupted))
+            on_checkpoint(runner.result(interrupted))
 
-    it = state["iteration"]
     try:
-        while it < iterations:
+        while runner.iteration < iterations:
             t0 = time.perf_counter()
-            new_theta, new_opt, loss, aux, gnorm = update(
-                theta, opt_state, weights, state["scale"], schedule(it)
-            )
-            loss = float(loss)
-            row = _record(it, loss, aux, gnorm, time.perf_counter() - t_start, state["scale"])
-            bad = (
-                not math.isfinite(loss)
-                or bool(np.any(np.asarray(aux[0].diverged) > 0))
-                or loss > REJECT_FACTOR * state["best_loss"]
-            )
-            row["rejected"] = bad
-            state["history"].append(row)
+            row = runner.step()
             if on_iteration is not None:
                 on_iteration(row)
-            if bad:
-                theta, opt_state = _backtrack(objective, weights, state, theta, opt_state, optimizer)
-            else:
-                if loss < state["best_loss"]:
-                    state["best_loss"], state["best_theta"] = loss, np.asarray(theta)
-                state["good_theta"] = np.asarray(theta)
-                theta, opt_state = new_theta, new_opt
-                state["scale"] = min(1.0, 1.5 * state["scale"])
-            it += 1
-            state["iteration"] = it
-            if progress:
-                _progress(it, iterations, loss, state["best_loss"], float(gnorm), time.perf_counter() - t0)
+            it = runner.iteration
+            bar.update(it, f"loss {row['loss']:.4f} best {runner.best_loss:.4f} {time.perf_counter() - t0:5.2f} s/step "
+                           f"invalid {runner.invalid}/{runner.evaluations}")
             if it % checkpoint_every == 0 or it == iterations:
                 checkpoint()
-            if time_budget is not None and time.perf_counter() - t_start > time_budget:
+            if time_budget is not None and runner.elapsed() > time_budget:
                 break
-        # The last update's output has not been evaluated yet: do it (forward only).
-        loss, aux = objective.loss_jit(theta, weights)
-        if math.isfinite(float(loss)) and not bool(np.any(np.asarray(aux[0].diverged) > 0)):
-            if float(loss) < state["best_loss"]:
-                state["best_loss"], state["best_theta"] = float(loss), np.asarray(theta)
+        runner.finish()
         checkpoint()
     except KeyboardInterrupt:
-        # Drop a half-done iteration so that the checkpoint is consistent.
-        del state["history"][it:]
-        state["iteration"] = it
+        runner.drop_partial()
         checkpoint(interrupted=True)
-        if progress:
-            print("\ninterrupted: state saved; continue with --resume", file=sys.stderr)
-        return result(interrupted=True)
-    finally:
-        if progress:
-            print(file=sys.stderr)
-    return result()
+        bar.close("interrupted: state saved; continue with --resume")
+        return runner.result(interrupted=True)
+    bar.close()
+    return runner.result()
+
+
+class _Loop:
+    """Shared bookkeeping: best point, history, timing, checkpoint metadata."""
+
+    name = ""
+
+    def __init__(self, objective: Objective, *, lr, chains, seed, weights, iterations, time_budget):
+        self.objective, self.lr, self.chains, self.seed = objective, float(lr), int(chains), int(seed)
+        self.iterations, self.time_budget = iterations, time_budget
+        theta0 = np.asarray(objective.parametrization.init())
+        self.weights = LossWeights(*(np.asarray(w, theta0.dtype) for w in weights))
+        self.iteration, self.best_loss, self.best_theta = 0, math.inf, theta0
+        self.history: list[dict[str, Any]] = []
+        self.invalid = self.evaluations = 0
+        self.t_start = time.perf_counter()
+
+    def elapsed(self) -> float:
+        """Seconds since the run started (resumed runs continue their clock)."""
+        return time.perf_counter() - self.t_start
+
+    def fraction(self) -> float:
+        """How far along the step-size schedule (over ``iterations`` steps) the run is."""
+        return self.iteration / self.iterations
+
+    def warmup(self) -> float:
+        return min(0.1, 10.0 / self.iterations)
+
+    def offer(self, loss: float, theta: np.ndarray) -> None:
+        if loss < self.best_loss:
+            self.best_loss, self.best_theta = float(loss), np.asarray(theta).copy()
+
+    def meta(self) -> dict[str, Any]:
+        return {"method": self.name, "chains": self.chains, "iteration": self.iteration, "best_loss": self.best_loss,
+                "seed": self.seed, "lr": self.lr, "invalid": self.invalid, "evaluations": self.evaluations}
+
+    def restore_meta(self, meta, history, arrays) -> None:
+        self.iteration, self.best_loss = int(meta["iteration"]), float(meta["best_loss"])
+        self.invalid, self.evaluations = int(meta["invalid"]), int(meta["evaluations"])
+        self.history = history[: self.iteration]
+        self.best_theta = np.asarray(arrays["best_theta"])
+        if self.history:
+            self.t_start = time.perf_counter() - self.history[-1]["time"]
+
+    def drop_partial(self) -> None:
+        del self.history[self.iteration:]
+
+    def finish(self) -> None:
+        """Hook after the last step (the single chain evaluates its last update)."""
+
+
+class _PopulationLoop(_Loop):
+    name = "population"
+
+    def __init__(self, objective, **kw):
+        super().__init__(objective, **kw)
+        self.optimizer = pop.make_optimizer()
+        key = ("population", self.chains)
+        if key not in objective.cache:
+            objective.cache[key] = pop.make_population_update(objective, self.optimizer)
+        self.update = objective.cache[key]
+        self.state = pop.initial_state(self.best_theta, self.optimizer, self.lr, self.chains, self.seed)
+
+    def step(self) -> dict[str, Any]:
+        it, state = self.iteration, self.state
+        factor = schedule_factor(self.fraction(), self.warmup())
+        steps = (state.lrs * factor).astype(state.thetas.dtype)
+        new, new_opt, loss, aux, gnorm = _host(self.update(state.thetas, state.opt_state, self.weights, steps))
+        diverged = np.asarray(aux[0].diverged).max(axis=1) > 0
+        bad = _invalid(loss, diverged, self.best_loss)
+        self.evaluations += len(bad)
+        self.invalid += int(bad.sum())
+        for k in np.flatnonzero(~bad):
+            self.offer(loss[k], state.thetas[k])
+        stale = np.where(bad, state.stale + 1, 0)
+        best, replace = pop.select(loss, bad, stale, it)
+        row_index = best if best is not None else int(np.argmin(loss))
+        row = {"iteration": it, "time": self.elapsed(), "loss": float(loss[row_index]),
+               "rejected": best is None, "chain_loss": loss.tolist(), "chain_rejected": bad.tolist(),
+               "chain_lr": state.lrs.tolist(), "step_scale": factor, "grad_norm": float(gnorm[row_index]),
+               "replaced": replace, **_terms_row(aux, row_index)}
+        nxt = pop.PopulationState(new, new_opt, state.lrs, stale)
+        if best is None:
+            # No valid chain: every chain restarts from the best point so far with fresh moments and
+            # half its step size (the population's analogue of a rejected iteration).
+            fresh = pop.initial_state(self.best_theta, self.optimizer, 1.0, self.chains, self.seed)
+            nxt = pop.PopulationState(fresh.thetas, fresh.opt_state, 0.5 * state.lrs, np.zeros_like(stale))
+        else:
+            nxt = pop.exploit(nxt, best, replace, self.seed, it)
+        self.state = nxt
+        self.history.append(row)
+        self.iteration += 1
+        return row
+
+    def save(self, path: Path) -> None:
+        s = self.state
+        save_checkpoint(path, {"thetas": s.thetas, "lrs": s.lrs, "stale": s.stale, "best_theta": self.best_theta},
+                        self.meta(), self.history, s.opt_state)
+
+    def restore(self, path: Path) -> None:
+        arrays, meta, history, opt = load_checkpoint(path, self.state.opt_state,
+                                                     {"method": self.name, "chains": self.chains})
+        try:
+            self.state = pop.PopulationState(np.asarray(arrays["thetas"]), opt, np.asarray(arrays["lrs"]),
+                                             np.asarray(arrays["stale"]))
+            if self.state.thetas.shape != self.state_shape():
+                raise KeyError("thetas")
+            self.restore_meta(meta, history, arrays)
+        except KeyError as exc:
+            raise ValueError(f"checkpoint {path} is corrupted (missing or mismatched {exc}); delete it to start "
+                             "again") from None
+
+    def state_shape(self) -> tuple[int, int]:
+        return self.chains, self.best_theta.shape[0]
+
+    def result(self, interrupted: bool = False) -> TuneResult:
+        return TuneResult(self.best_theta.copy(), self.best_loss, self.history, self.state.thetas[0].copy(),
+                          interrupted)
+
+
+class _AdamLoop(_Loop):
+    """One Adam chain with backtracking at diverged iterates (the earlier default method)."""
+
+    name = "adam"
+
+    def __init__(self, objective, **kw):
+        super().__init__(objective, **kw)
+        tx = optax.chain(optax.clip_by_global_norm(1.0), optax.scale_by_adam())
+        self.optimizer = optax.apply_if_finite(tx, max_consecutive_errors=20)
+        if "adam" not in objective.cache:
+            objective.cache["adam"] = _make_adam_update(objective, self.optimizer)
+        self.update = objective.cache["adam"]
+        self.theta = self.best_theta.copy()
+        self.good_theta = self.theta.copy()
+        self.opt_state = _host(self.optimizer.init(jnp.asarray(self.theta)))
+        self.scale = 1.0
+
+    def step(self) -> dict[str, Any]:
+        it = self.iteration
+        step = np.asarray(self.scale * self.lr * schedule_factor(self.fraction(), self.warmup()), self.theta.dtype)
+        new, new_opt, loss, aux, gnorm = _host(self.update(self.theta, self.opt_state, self.weights, step))
+        loss = float(loss)
+        bad = bool(_invalid(np.asarray([loss]), np.asarray([np.any(np.asarray(aux[0].diverged) > 0)]),
+                            self.best_loss)[0])
+        self.evaluations += 1
+        self.invalid += int(bad)
+        row = {"iteration": it, "time": self.elapsed(), "loss": loss, "rejected": bad, "step_scale": self.scale,
+               "grad_norm": float(gnorm), **_terms_row(aux)}
+        if bad:
+            self._backtrack()
+        else:
+            self.offer(loss, self.theta)
+            self.good_theta = self.theta
+            self.theta, self.opt_state = new, new_opt
+            self.scale = min(1.0, 1.5 * self.scale)
+        self.history.append(row)
+        self.iteration += 1
+        return row
+
+    def _backtrack(self) -> None:
+        """After an invalid iterate: the largest fraction of the last step that stays valid."""
+        delta = self.theta - self.good_theta
+        loss_fn = self.objective.loss_jit
+        for fraction in (0.5, 0.25, 0.125):
+            candidate = np.asarray(self.objective.parametrization.project(self.good_theta + fraction * delta))
+            loss, aux = loss_fn(candidate, self.weights)
+            diverged = np.asarray([np.any(np.asarray(aux[0].diverged) > 0)])
+            if not _invalid(np.asarray([float(loss)]), diverged, self.best_loss)[0]:
+                self.theta = candidate
+                return
+        self.scale *= 0.5
+        self.theta = self.good_theta
+        self.opt_state = _host(self.optimizer.init(jnp.asarray(self.theta)))
+
+    def finish(self) -> None:
+        # The last update's output has not been evaluated yet: do it (forward only).
+        loss, aux = self.objective.loss_jit(self.theta, self.weights)
+        if math.isfinite(float(loss)) and not bool(np.any(np.asarray(aux[0].diverged) > 0)):
+            self.offer(float(loss), self.theta)
+
+    def save(self, path: Path) -> None:
+        save_checkpoint(path, {"theta": self.theta, "good_theta": self.good_theta, "best_theta": self.best_theta,
+                               "scale": np.asarray(self.scale)}, self.meta(), self.history, self.opt_state)
+
+    def restore(self, path: Path) -> None:
+        arrays, meta, history, opt = load_checkpoint(path, self.opt_state, {"method": self.name})
+        try:
+            self.theta, self.good_theta = np.asarray(arrays["theta"]), np.asarray(arrays["good_theta"])
+            self.scale = float(arrays["scale"])
+            if self.theta.shape != self.best_theta.shape:
+                raise KeyError("theta")
+            self.opt_state = opt
+            self.restore_meta(meta, history, arrays)
+        except KeyError as exc:
+            raise ValueError(f"checkpoint {path} is corrupted (missing or mismatched {exc}); delete it to start "
+                             "again") from None
+
+    def result(self, interrupted: bool = False) -> TuneResult:
+        return TuneResult(self.best_theta.copy(), self.best_loss, self.history, self.theta.copy(), interrupted)
+
+
+def _make_adam_update(objective: Objective, optimizer: optax.GradientTransformation) -> Callable:
+    """Jitted ``(theta, opt_state, weights, step) -> (theta', state', loss, aux, |g|)`` of one chain."""
+    param = objective.parametrization
+    value_and_grad = jax.value_and_grad(objective.loss, has_aux=True)
+
+    def adam_update(theta, opt_state, weights, step):
+        (loss, aux), grad = value_and_grad(theta, weights)
+        updates, new_state = optimizer.update(grad, opt_state, theta)
+        return param.project(theta - step * updates), new_state, loss, aux, optax.tree.norm(grad)
+
+    return jax.jit(adam_update)

@@ -23,8 +23,13 @@ def save_figure(fig, path) -> None:
     plt.close(fig)
 
 
-def plot_tuning(path, history: list[dict[str, Any]], evaluation: dict[str, Any], rollout) -> None:
-    """Loss curve, overshoot/torque vs stiffness (paper vs tuned), tuned path over the square."""
+def plot_tuning(path, history: list[dict[str, Any]], evaluation: dict[str, Any], rollout, paper_rollout=None) -> None:
+    """Loss curve, held-out metrics (paper vs tuned), the tuned (and paper) path over the desired one.
+
+    The held-out panels run over stiffness for stiffness-only tuning and over the
+    held-out members (sorted by the paper gains' value) for ``--uncertain``; on a
+    path without corners the top panel shows the RMS path error instead.
+    """
     fig, axes = plt.subplots(2, 2, figsize=(12, 9))
     ax = axes[0, 0]
     good = [h for h in history if not h.get("rejected")]
@@ -40,26 +45,41 @@ def plot_tuning(path, history: list[dict[str, Any]], evaluation: dict[str, Any],
     ax.set_xlabel("iteration")
     ax.set_title("training loss and smooth terms (train batch)")
     ax.legend(fontsize=8)
-    ks = np.asarray(evaluation["stiffness"])
+    ks = np.asarray(evaluation["stiffness"], dtype=float)
+    by_member = ks.ndim > 1 or bool(evaluation.get("uncertain"))
+    corners = np.asarray(evaluation["paper"]["metrics"]["corner_overshoots"], dtype=float).shape[-1] > 0
+
+    def top(m):
+        if corners:
+            overs = np.asarray(m["corner_overshoots"], dtype=float)
+            return np.max(np.where(np.isnan(overs), -np.inf, overs), axis=1)
+        return np.asarray(m["path_error_rms"], dtype=float)
+
+    order = np.argsort(top(evaluation["paper"]["metrics"])) if by_member else np.arange(ks.shape[0])
+    xs = np.arange(order.size) if by_member else ks
     for key, style in (("paper", "o--"), ("tuned", "s-")):
         m = evaluation[key]["metrics"]
-        overs = np.asarray(m["corner_overshoots"], dtype=float)
-        axes[0, 1].plot(ks, np.nanmax(overs, axis=1), style, label=key)
-        axes[1, 0].plot(ks, m["torque_peak"], style, label=f"{key} peak torque")
-        axes[1, 0].plot(ks, np.asarray(m["model_error_rms"]) * 1e3, style, alpha=0.5,
+        axes[0, 1].plot(xs, top(m)[order], style, ms=3 if by_member else 6, label=key)
+        axes[1, 0].plot(xs, np.asarray(m["torque_peak"])[order], style, ms=3, label=f"{key} peak torque")
+        axes[1, 0].plot(xs, np.asarray(m["model_error_rms"])[order] * 1e3, style, ms=3, alpha=0.5,
                         label=f"{key} RMS model error [mm]")
-    for k in evaluation.get("train_k", []):
-        axes[0, 1].axvline(k, color="0.85", zorder=0)
-    axes[0, 1].set_xlabel("joint stiffness k [N·m/rad]")
-    axes[0, 1].set_ylabel("worst corner overshoot [m]")
-    axes[0, 1].set_title("held-out evaluation (grey: train k)")
+    xlabel = "held-out member (sorted by the paper gains' value)" if by_member else "joint stiffness k [N·m/rad]"
+    if not by_member:
+        for k in evaluation.get("train_k", []):
+            axes[0, 1].axvline(k, color="0.85", zorder=0)
+    axes[0, 1].set_xlabel(xlabel)
+    axes[0, 1].set_ylabel("worst corner overshoot [m]" if corners else "RMS path error [m] (no corners)")
+    axes[0, 1].set_title("held-out evaluation" + ("" if by_member else " (grey: train k)"))
     axes[0, 1].legend()
-    axes[1, 0].set_xlabel("joint stiffness k [N·m/rad]")
+    axes[1, 0].set_xlabel(xlabel)
     axes[1, 0].set_title("peak torque [N·m] and RMS model-following error")
     axes[1, 0].legend(fontsize=8)
     ax = axes[1, 1]
     wp = np.asarray(rollout.trajectory.waypoints)
     ax.plot(wp[:, 0], wp[:, 1], "k--", lw=1, label="desired")
+    if paper_rollout is not None:
+        ax.plot(np.asarray(paper_rollout.y[:, 0]), np.asarray(paper_rollout.y[:, 1]), "C0-", lw=0.9,
+                alpha=0.7, label="paper gains")
     ax.plot(np.asarray(rollout.y[:, 0]), np.asarray(rollout.y[:, 1]), "C1-", lw=1.2, label="tuned")
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")

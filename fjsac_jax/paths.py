@@ -1,0 +1,158 @@
+"""User paths: the ``--path`` option (square, circle or a CSV file) and the reach check.
+
+A CSV path has a header naming the columns ``t, x, y`` (any order) and one
+waypoint per row: the desired point moves along straight segments between
+them at constant speed and then rests on the last one (SPEC §3, §7a). Every
+waypoint, and every point of every segment, must lie inside the arm's reach
+with a margin from the singular (stretched or folded) configurations.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .params import PlantParams, default_plant
+from .trajectory import Trajectory, circle_trajectory, polyline_trajectory, square_trajectory
+
+#: Built-in paths of ``--path``.
+BUILTIN_PATHS = ("square", "circle")
+#: The square's speed along a side [m/s] (12.6 m in 15 s): the circle runs at it too.
+SQUARE_SPEED = 12.6 / 15.0
+#: Radius of the built-in circle [m].
+CIRCLE_RADIUS = 6.0
+#: Segments per turn of the built-in circle (0.5° each: no corners by the 1° rule, chord error 0.06 mm).
+CIRCLE_SEGMENTS = 720
+#: Smallest |sin q2| allowed on a path: the elbow stays 11.5° away from stretched and folded.
+SINGULARITY_MARGIN = 0.2
+
+
+def circle_path(duration: float, radius: float = CIRCLE_RADIUS, speed: float = SQUARE_SPEED) -> Trajectory:
+    """The built-in circle: ``radius`` about the base at ``speed``, as many turns as ``duration`` needs."""
+    period = 2.0 * math.pi * radius / speed
+    return circle_trajectory(radius=radius, period=period, segments=CIRCLE_SEGMENTS, turns=duration / period)
+
+
+def reach_problem(point: np.ndarray, plant: PlantParams, margin: float = SINGULARITY_MARGIN) -> str | None:
+    """Why ``point`` is not a safe end-effector position for ``plant`` (None if it is)."""
+    l1, l2 = (float(v) for v in np.asarray(plant.link_lengths))
+    r2 = float(np.dot(point, point))
+    cos_q2 = (r2 - l1**2 - l2**2) / (2.0 * l1 * l2)
+    if abs(cos_q2) > 1.0:
+        return f"out of the arm's reach (radius {math.sqrt(r2):.3f} m, reach {abs(l1 - l2):.3f}–{l1 + l2:.3f} m)"
+    if math.sqrt(1.0 - cos_q2**2) < margin:
+        return (f"too close to a singular configuration (radius {math.sqrt(r2):.3f} m gives |sin q2| = "
+                f"{math.sqrt(1.0 - cos_q2**2):.3f} < {margin})")
+    return None
+
+
+def _closest_to_base(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    d = b - a
+    s = np.clip(-np.dot(a, d) / max(np.dot(d, d), 1e-300), 0.0, 1.0)
+    return a + s * d
+
+
+def check_reach(trajectory: Trajectory, plant: PlantParams | None = None, margin: float = SINGULARITY_MARGIN,
+                rows: list[int] | None = None, source: str = "path") -> None:
+    """Refuse a path that leaves the safe workspace, naming the waypoint (or its file row).
+
+    The radius is largest at a segment's ends and smallest at its point closest
+    to the base, so the ends and that point are checked.
+
+    Raises:
+        ValueError: naming the first waypoint or segment that is out of reach.
+    """
+    plant = plant if plant is not None else default_plant()
+    wp = np.asarray(trajectory.waypoints, dtype=np.float64)
+
+    def where(i: int) -> str:
+        return f"{source} row {rows[i]}" if rows is not None else f"{source} waypoint {i}"
+
+    for i, point in enumerate(wp):
+        problem = reach_problem(point, plant, margin)
+        if problem:
+            raise ValueError(f"{where(i)} ({point[0]:g}, {point[1]:g}) is {problem}")
+    for i in range(len(wp) - 1):
+        near = _closest_to_base(wp[i], wp[i + 1])
+        problem = reach_problem(near, plant, margin)
+        if problem:
+            raise ValueError(f"the segment from {where(i)} to {where(i + 1)} passes "
+                             f"({near[0]:.3f}, {near[1]:.3f}), which is {problem}")
+
+
+def load_path_csv(path: str | Path, plant: PlantParams | None = None) -> Trajectory:
+    """A :class:`Trajectory` from a CSV file with columns ``t, x, y`` (a header row naming them).
+
+    Args:
+        path: the CSV file.
+        plant: the arm whose reach the path must respect (the SPEC §1 default).
+
+    Raises:
+        ValueError: naming the file and row for a malformed row, a non-increasing time,
+            a first time other than 0, fewer than two rows, or a point out of reach.
+    """
+    path = Path(path)
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.reader(fh))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"cannot read path file {path}: {exc}") from None
+    lines = [(n, r) for n, r in enumerate(rows, start=1) if any(cell.strip() for cell in r)]
+    if not lines:
+        raise ValueError(f"{path} is empty; it needs a header 't,x,y' and at least two rows")
+    header_line, header = lines[0]
+    names = [cell.strip().lower() for cell in header]
+    if sorted(names) != ["t", "x", "y"]:
+        raise ValueError(f"{path} row {header_line}: the header must name the columns t, x, y, got {header}")
+    order = [names.index(c) for c in ("t", "x", "y")]
+    values, numbers = [], []
+    for n, row in lines[1:]:
+        if len(row) != 3:
+            raise ValueError(f"{path} row {n}: expected 3 values (t, x, y), got {len(row)}: {row}")
+        try:
+            t, x, y = (float(row[i]) for i in order)
+        except ValueError:
+            raise ValueError(f"{path} row {n}: values must be numbers, got {row}") from None
+        if not all(math.isfinite(v) for v in (t, x, y)):
+            raise ValueError(f"{path} row {n}: values must be finite, got {row}")
+        if not values and t != 0.0:
+            raise ValueError(f"{path} row {n}: the first time must be 0, got {t:g}")
+        if values and t <= values[-1][0]:
+            raise ValueError(f"{path} row {n}: time {t:g} is not after the previous row's {values[-1][0]:g}")
+        if values and (x, y) == tuple(values[-1][1:]):
+            raise ValueError(f"{path} row {n}: the same point as the previous row (a segment needs length)")
+        values.append((t, x, y))
+        numbers.append(n)
+    if len(values) < 2:
+        raise ValueError(f"{path} needs at least two waypoints, got {len(values)}")
+    arr = np.asarray(values)
+    trajectory = polyline_trajectory(arr[:, 1:], arr[:, 0])
+    check_reach(trajectory, plant, rows=numbers, source=str(path))
+    return trajectory
+
+
+def path_from_option(text: str, duration: float, plant: PlantParams | None = None) -> Trajectory:
+    """The trajectory of a ``--path`` value: ``square``, ``circle`` or a CSV file name.
+
+    Raises:
+        ValueError: for an unknown name, a missing file or an invalid file.
+    """
+    if text == "square":
+        return square_trajectory()
+    if text == "circle":
+        return circle_path(duration)
+    if not Path(text).is_file():
+        raise ValueError(f"--path must be one of {BUILTIN_PATHS} or a CSV file with columns t,x,y; "
+                         f"{text!r} is neither")
+    return load_path_csv(text, plant)
+
+
+def add_path_option(parser) -> None:
+    """``--path square|circle|FILE.csv`` for a command-line tool."""
+    parser.add_argument("--path", default="square", metavar="square|circle|FILE.csv",
+                        help="desired path: the paper's square (default), a circle of radius 6 m at the square's "
+                        "speed, or a CSV file with a header t,x,y (waypoints joined by straight segments, times "
+                        "from 0 strictly increasing, inside the arm's reach)")

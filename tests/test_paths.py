@@ -1,0 +1,97 @@
+"""User paths (issue: tune for the user's own task): CSV input, reach checks, JAX vs NumPy."""
+
+import math
+
+import numpy as np
+import pytest
+
+import fjsac_jax as fj
+from fjsac_jax.numpy_reference import reference_overshoots, reference_simulate
+
+from .conftest import REFERENCE_TOL
+
+#: A user path: a polyline with two 90° turns (left, then right), inside the reach.
+POLYLINE_CSV = "t,x,y\n0,6.3,-6.3\n6,6.3,-1.26\n10.5,2.52,-1.26\n16.5,2.52,3.78\n"
+
+
+@pytest.fixture
+def polyline_file(tmp_path):
+    path = tmp_path / "user_path.csv"
+    path.write_text(POLYLINE_CSV)
+    return path
+
+
+def test_csv_path_loads_waypoints_times_and_corners(polyline_file):
+    traj = fj.load_path_csv(polyline_file)
+    np.testing.assert_allclose(traj.times, [0, 6, 10.5, 16.5])
+    np.testing.assert_allclose(traj.waypoints[2], [2.52, -1.26])
+    assert list(np.asarray(fj.trajectory.corner_indices(traj))) == [1, 2]  # both interior points turn > 1°
+
+
+@pytest.mark.parametrize("text, row, words", [
+    ("t,x,y\n0,6.3,-6.3\n1,oops,2\n", 3, "numbers"),
+    ("t,x,y\n0,6.3,-6.3\n2,6.3,0\n2,5,0\n", 4, "not after"),
+    ("t,x,y\n0,6.3,-6.3\n3,6.3,0\n4,20,0\n", 4, "out of the arm's reach"),
+    ("t,x,y\n0,6.3,-6.3\n3,6.3\n", 3, "expected 3 values"),
+    ("t,x,y\n0,6.3,-6.3\n3,0.3,0.1\n", 3, "singular"),
+    ("t,x,y\n0,6.3,-6.3\n3,12.55,0.0\n", 3, "singular"),
+])
+def test_bad_csv_rows_are_refused_by_row(tmp_path, text, row, words):
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    with pytest.raises(ValueError, match=f"row {row}.*{words}|{words}.*row {row}"):
+        fj.load_path_csv(path)
+
+
+def test_a_segment_through_the_base_is_refused(tmp_path):
+    path = tmp_path / "through.csv"
+    path.write_text("t,x,y\n0,6.3,-6.3\n10,-6.3,6.3\n")  # both ends in reach, the middle passes the base
+    with pytest.raises(ValueError, match="segment from .* row 2 to .* row 3"):
+        fj.load_path_csv(path)
+
+
+def test_unknown_path_option_is_refused():
+    with pytest.raises(ValueError, match="square.*circle"):
+        fj.path_from_option("no_such_file.csv", 60.0)
+
+
+def test_builtin_circle_runs_at_the_squares_speed():
+    traj = fj.circle_path(60.0)
+    wp, ts = np.asarray(traj.waypoints), np.asarray(traj.times)
+    np.testing.assert_allclose(np.hypot(wp[:, 0], wp[:, 1]), 6.0, rtol=1e-12)
+    speed = np.linalg.norm(np.diff(wp, axis=0), axis=1) / np.diff(ts)
+    # 60 s at 0.84 m/s on r = 6 m is 1.337 turns: 963 equal chords of about 0.5°, each in 60/963 s.
+    n = len(ts) - 1
+    assert n == round(720 * 60.0 * 0.84 / (2 * math.pi * 6.0))
+    step = 60.0 * 0.84 / 6.0 / n  # the angle of one chord [rad]
+    np.testing.assert_allclose(speed, 2 * 6.0 * math.sin(step / 2) / (60.0 / n), rtol=1e-9)
+    assert abs(speed[0] - 0.84) < 1e-5  # the chord speed is the arc speed to 3e-6
+    assert ts[-1] == pytest.approx(60.0)
+    assert len(fj.trajectory.corner_indices(traj)) == 0
+
+
+def _agree(traj, duration):
+    path = (np.asarray(traj.waypoints), np.asarray(traj.times))
+    ref = reference_simulate((350.0, 350.0), duration=duration, path=path)
+    r = fj.simulate(fj.default_plant(350.0), fj.paper_gains(), fj.SimConfig(duration=duration), trajectory=traj)
+    assert not bool(r.diverged)
+    for name in ("y", "y_m", "x_rd", "q", "q_m"):
+        np.testing.assert_allclose(np.asarray(getattr(r, name)), ref[name], atol=REFERENCE_TOL, err_msg=name)
+    np.testing.assert_allclose(np.asarray(r.tau), ref["tau"], atol=1e-4)
+    return r, ref, path
+
+
+def test_jax_matches_numpy_reference_on_a_csv_polyline(polyline_file):
+    r, ref, path = _agree(fj.load_path_csv(polyline_file), 20.0)
+    expected = reference_overshoots(ref, path)
+    assert expected.shape == (2,) and np.all(expected > 0)
+    np.testing.assert_allclose(fj.corner_overshoots(r), expected, atol=REFERENCE_TOL)
+
+
+def test_jax_matches_numpy_reference_on_the_circle():
+    r, ref, path = _agree(fj.circle_path(12.0), 12.0)
+    assert reference_overshoots(ref, path).shape == (0,)
+    assert fj.corner_overshoots(r).shape == (0,)
+    m = fj.compute_metrics(r)
+    rms = math.sqrt(np.mean(np.sum((ref["y_m"][:, :2] - ref["y"][:, :2]) ** 2, axis=1)))
+    assert float(m.model_error_rms) == pytest.approx(rms, abs=REFERENCE_TOL)

@@ -1,0 +1,141 @@
+"""Several uncertain plant parameters at once: ``--uncertain NAME=LO:HI ...``.
+
+A box of ranges over the plant (joint stiffness per joint or both, tip payload,
+motor inertia as a factor on the default) is sampled three ways: a seeded Latin
+hypercube for the train members (every range cut into N equal strata, one point
+in each, strata paired at random), the 2^d corners of the box for the guard
+members and the held-out check, and a fresh seeded uniform sample for the
+held-out evaluation.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from typing import Any
+
+import numpy as np
+
+from fjsac_jax.params import PlantParams
+
+#: What ``--uncertain`` can vary, and how each name maps onto the plant.
+UNCERTAIN_PARAMETERS = {
+    "k": "joint stiffness of both joints [N·m/rad]",
+    "k1": "joint-1 stiffness [N·m/rad]",
+    "k2": "joint-2 stiffness [N·m/rad]",
+    "payload": "tip payload mass [kg]",
+    "motor_inertia": "both motor inertias, as a factor on the default",
+    "motor_inertia1": "motor-1 inertia, as a factor on the default",
+    "motor_inertia2": "motor-2 inertia, as a factor on the default",
+}
+#: Names that set the same plant entry; at most one of each group may be given.
+_CLASHES = (("k", "k1"), ("k", "k2"), ("motor_inertia", "motor_inertia1"), ("motor_inertia", "motor_inertia2"))
+
+
+def parse_uncertain(items: list[str]) -> dict[str, tuple[float, float]]:
+    """``["k1=150:900", "payload=0:2"]`` → ``{"k1": (150, 900), "payload": (0, 2)}``.
+
+    Raises:
+        ValueError: for an unknown name, a malformed range, LO ≥ HI, a value out
+            of its physical range (stiffness and inertia factors > 0, payload ≥ 0),
+            a name given twice, or two names that set the same plant entry.
+    """
+    box: dict[str, tuple[float, float]] = {}
+    allowed = ", ".join(UNCERTAIN_PARAMETERS)
+    for item in items:
+        name, sep, text = item.partition("=")
+        name = name.strip()
+        if not sep or name not in UNCERTAIN_PARAMETERS:
+            raise ValueError(f"--uncertain takes NAME=LO:HI with NAME one of {allowed}; got {item!r}")
+        lo_text, colon, hi_text = text.partition(":")
+        try:
+            lo, hi = float(lo_text), float(hi_text)
+        except ValueError:
+            lo = hi = math.nan
+        if not colon or not (math.isfinite(lo) and math.isfinite(hi)):
+            raise ValueError(f"--uncertain {name}: the range must be LO:HI with two finite numbers, got {text!r}")
+        if not lo < hi:
+            raise ValueError(f"--uncertain {name}: LO must be below HI, got {lo:g}:{hi:g}")
+        if name == "payload" and lo < 0:
+            raise ValueError(f"--uncertain payload: the mass must be >= 0 kg, got {lo:g}")
+        if name != "payload" and lo <= 0:
+            raise ValueError(f"--uncertain {name}: values must be > 0, got {lo:g}")
+        if name in box:
+            raise ValueError(f"--uncertain {name} is given twice")
+        box[name] = (lo, hi)
+    for a, b in _CLASHES:
+        if a in box and b in box:
+            raise ValueError(f"--uncertain {a} and {b} both set the same plant entry; give one of them")
+    return box
+
+
+def latin_hypercube(n: int, dims: int, seed: int) -> np.ndarray:
+    """``n`` points in ``[0, 1)^dims``, one in each of the n strata of every axis (seeded)."""
+    if n < 1 or dims < 1:
+        raise ValueError(f"a Latin hypercube needs n >= 1 and dims >= 1, got {n}, {dims}")
+    rng = np.random.default_rng(seed)
+    strata = np.stack([rng.permutation(n) for _ in range(dims)], axis=1)
+    return (strata + rng.random((n, dims))) / n
+
+
+def uniform_sample(n: int, dims: int, seed: int) -> np.ndarray:
+    """``n`` independent uniform points in ``[0, 1)^dims`` (seeded)."""
+    if n < 1:
+        raise ValueError(f"the sample needs n >= 1, got {n}")
+    return np.random.default_rng(seed).random((n, dims))
+
+
+def box_corners(dims: int) -> np.ndarray:
+    """The 2^dims corners of the unit box, (2^dims, dims)."""
+    return np.asarray(list(itertools.product((0.0, 1.0), repeat=dims)))
+
+
+def scale(box: dict[str, tuple[float, float]], unit: np.ndarray) -> np.ndarray:
+    """Unit-box points mapped onto the ranges of ``box`` (columns in its order)."""
+    lo = np.array([r[0] for r in box.values()])
+    hi = np.array([r[1] for r in box.values()])
+    return lo + np.asarray(unit) * (hi - lo)
+
+
+def plants_at(base: PlantParams, box: dict[str, tuple[float, float]], points: np.ndarray) -> PlantParams:
+    """A batch of plants: ``base`` with the box's parameters set to each row of ``points``."""
+    points = np.atleast_2d(np.asarray(points, dtype=np.float64))
+    n = points.shape[0]
+    stiffness = np.tile(np.asarray(base.stiffness, np.float64), (n, 1))
+    inertia = np.tile(np.asarray(base.motor_inertias, np.float64), (n, 1))
+    payload = np.full(n, float(np.asarray(base.payload_mass)))
+    for column, name in enumerate(box):
+        v = points[:, column]
+        if name in ("k", "k1"):
+            stiffness[:, 0] = v
+        if name in ("k", "k2"):
+            stiffness[:, 1] = v
+        if name == "payload":
+            payload = v.copy()
+        if name in ("motor_inertia", "motor_inertia1"):
+            inertia[:, 0] = v * float(np.asarray(base.motor_inertias)[0])
+        if name in ("motor_inertia", "motor_inertia2"):
+            inertia[:, 1] = v * float(np.asarray(base.motor_inertias)[1])
+    fields = {name: np.tile(np.asarray(value, np.float64), (n,) + (1,) * np.ndim(value))
+              for name, value in base._asdict().items()}
+    fields.update(stiffness=stiffness, motor_inertias=inertia, payload_mass=payload)
+    return PlantParams(**fields)
+
+
+def samples(box: dict[str, tuple[float, float]], train: int, evaluate: int, seed: int) -> dict[str, Any]:
+    """The train (Latin hypercube), guard (box corners) and held-out (fresh uniform) points.
+
+    The held-out sample uses its own stream (``seed + 1``), so it never repeats
+    a train point; the box corners are held out too.
+    """
+    dims = len(box)
+    corners = scale(box, box_corners(dims))
+    return {
+        "names": list(box),
+        "box": {name: list(r) for name, r in box.items()},
+        "seed": seed,
+        "train": scale(box, latin_hypercube(train, dims, seed)).tolist(),
+        "guard": corners.tolist(),
+        "eval": np.concatenate([scale(box, uniform_sample(evaluate, dims, seed + 1)), corners]).tolist(),
+        "eval_corners": int(corners.shape[0]),
+    }
