@@ -119,8 +119,12 @@ def _probe_subprocess(batch: int, remat: bool, duration: float, dtype: str) -> f
     return json.loads(out.stdout.strip().splitlines()[-1])["peak_rss_mb"]
 
 
-def accuracy_table(duration: float) -> dict[str, Any]:
-    """Overshoot and path error of cheaper settings against float64 at dt = 0.1 ms."""
+def accuracy_table(duration: float, quick: bool = False) -> dict[str, Any]:
+    """Overshoot and path error of cheaper settings against float64 at dt = 0.1 ms.
+
+    ``quick`` (tests) checks only the dt = 1 ms settings, whose programs the
+    single-rollout timings already compiled.
+    """
     import fjsac_jax as fj
 
     plant, gains = fj.default_plant(200.0), fj.paper_gains()
@@ -132,7 +136,8 @@ def accuracy_table(duration: float) -> dict[str, Any]:
     log("accuracy of dt / float32 against float64, dt = 0.1 ms")
     ref_o, ref_y, ref_t = run_at(1e-4, "float64")
     table = {}
-    for dt, dtype in ((1e-3, "float64"), (1e-3, "float32"), (5e-4, "float64"), (1.5e-3, "float64")):
+    settings = ((1e-3, "float64"), (1e-3, "float32"))
+    for dt, dtype in settings if quick else (*settings, (5e-4, "float64"), (1.5e-3, "float64")):
         o, y, t = run_at(dt, dtype)
         stride = round(dt / 1e-4)
         n = min(y.shape[0], ref_y[::stride].shape[0])
@@ -194,7 +199,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                      "compile_grad_plus_first_s": compile_grad,
                                      "compile_forward_plus_first_s": compile_loss}
         result[dtype] = entry
-    result["accuracy"] = accuracy_table(duration)
+    result["accuracy"] = accuracy_table(duration, quick)
     mem_b = grad_batches[0] if quick else 16  # the issue's memory target is for B = 16
     log(f"peak memory of value_and_grad, batch {mem_b}, with and without jax.checkpoint (subprocesses)")
     result["grad_memory"] = {

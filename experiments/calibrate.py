@@ -162,7 +162,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         theta = new_theta
         print(f"\r  step {i + 1}/{iterations} loss {value:.5f} best {best[0]:.5f}", end="", file=sys.stderr)
     print(file=sys.stderr)
-    final = float(loss(theta))
+    loss_jit = jax.jit(loss)  # one compilation for the final value and the profiles
+    final = float(loss_jit(theta))
     if np.isfinite(final) and final < best[0]:
         best = (final, np.asarray(theta))
     theta_best = best[1]
@@ -173,7 +174,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     jtj = jac[:, :n_par].T @ jac[:, :n_par]
     eigval, eigvec = np.linalg.eigh(jtj)
     profile = {}
-    loss_jit = jax.jit(loss)
     factors = [0.5, 0.7, 1.0, 1.4, 2.0]
     for j, name in enumerate(names[:4]):
         profile[name] = [float(loss_jit(jnp.asarray(theta_best).at[j].add(np.log(f)))) for f in factors]

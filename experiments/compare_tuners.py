@@ -183,18 +183,25 @@ def run_finite_difference(evaluate, theta0, lower, upper, budget: Budget, seed: 
 
 
 def _measure_costs(objective, weights, members: int, chains: int = 4) -> dict[str, float]:
-    """Seconds (after compilation) of a forward batch, a gradient and a population step, in rollouts."""
+    """Seconds (after compilation) of a forward batch, a gradient and a population step, in rollouts.
+
+    The gradient is timed as one step of the single-chain method (a value_and_grad plus
+    Adam's few element-wise operations), with the same compiled updates the tuners use.
+    """
     import jax
 
-    from tuning.population import initial_state, make_optimizer, make_population_update
+    from tuning.optimizer import adam_update, population_update
+    from tuning.population import initial_state
 
     theta = np.asarray(objective.parametrization.init())
-    optimizer = make_optimizer()
+    weights = type(weights)(*(np.asarray(w, theta.dtype) for w in weights))  # as the tuners pass them
+    optimizer, update = population_update(objective, chains)
     state = initial_state(theta, optimizer, 0.5, chains, 0)
-    update = make_population_update(objective, optimizer)
+    adam, step = adam_update(objective)
+    adam_state = jax.tree_util.tree_map(np.asarray, adam.init(theta))
     calls = {
         "forward": lambda: objective.loss_jit(theta, weights),
-        "gradient": lambda: objective.value_and_grad(theta, weights),
+        "gradient": lambda: step(theta, adam_state, weights, np.asarray(0.1, theta.dtype)),
         "population": lambda: update(state.thetas, state.opt_state, weights, np.full(chains, 0.1)),
     }
     seconds = {}

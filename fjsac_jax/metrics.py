@@ -68,7 +68,7 @@ class PathProjections(NamedTuple):
     # Windows are closed, so where one ends on the next corner's time (a segment shorter than
     # 5 s) the row at that time belongs to both: ``corner_end`` is the earlier corner (C if none).
     corner_end: jax.Array  # (N,) int
-    along_end: jax.Array  # (N,) (x_r − C_k)·d_k for that earlier corner
+    along_end: jax.Array  # (N,) ``along`` for that earlier corner
 
     def overshoot_rows(self) -> tuple[jax.Array, jax.Array]:
         """``(corner ids, along)`` of every (row, window) pair, (2N,) each."""
@@ -76,10 +76,19 @@ class PathProjections(NamedTuple):
 
 
 def path_projections(
-    t: jax.Array, x_r: jax.Array, trajectory: Trajectory, overshoot_window: float = OVERSHOOT_WINDOW
+    t: jax.Array, x_r: jax.Array, trajectory: Trajectory, overshoot_window: float = OVERSHOOT_WINDOW,
+    x_rd: jax.Array | None = None,
 ) -> PathProjections:
-    """Window indices and projections of positions ``x_r`` (N, 2) at times ``t`` (N,) (SPEC §7, §7a)."""
-    wp, ts = trajectory.waypoints, trajectory.times
+    """Window indices and projections of positions ``x_r`` (N, 2) at times ``t`` (N,) (SPEC §7, §7a).
+
+    ``along`` is how far ``x_r`` is past the corner along the arriving direction d_k,
+    less how far the desired point ``x_rd`` (N, 2) itself is past it,
+    ``(x_r − C_k)·d_k − max(0, (x_rd − C_k)·d_k)``. On the square (and at any turn of
+    90° or more) the second term is 0 and this is SPEC §7's formula; at a shallower turn
+    the next segment itself runs on along d_k, and SPEC's formula would count that
+    progress as overshoot (3 m at a 45° turn). Without ``x_rd`` the second term is left out.
+    """
+    wp, ts = jnp.asarray(trajectory.waypoints), jnp.asarray(trajectory.times)  # traced rows index them
     n_seg = wp.shape[0] - 1
     seg = wp[1:] - wp[:-1]
     direction = seg / jnp.linalg.norm(seg, axis=-1, keepdims=True)
@@ -99,11 +108,17 @@ def path_projections(
         c = jnp.clip(jnp.searchsorted(t_c, t + eps, side="right") - 1, 0, n_corners - 1)
         in_window = (t >= t_c[c] - eps) & (t <= t_c[c] + window[c] + eps)
         corner = jnp.where(in_window, c, n_corners).astype(jnp.int32)
-        along = _project(x_r, wp[index][c], direction[index - 1][c])
+        def past(k):
+            ahead = _project(x_r, wp[index][k], direction[index - 1][k])
+            if x_rd is None:
+                return ahead
+            return ahead - jnp.maximum(_project(x_rd, wp[index][k], direction[index - 1][k]), 0.0)
+
+        along = past(c)
         p = jnp.maximum(c - 1, 0)
         closes_previous = (c > 0) & (t <= t_c[p] + window[p] + eps)
         corner_end = jnp.where(closes_previous, p, n_corners).astype(jnp.int32)
-        along_end = _project(x_r, wp[index][p], direction[index - 1][p])
+        along_end = past(p)
     return PathProjections(corner=corner, along=along, segment=jnp.where(in_side, s, n_seg).astype(jnp.int32),
                            cross=cross, corner_end=corner_end, along_end=along_end)
 
@@ -139,7 +154,7 @@ def metric_stats(
     overshoot_window: float = OVERSHOOT_WINDOW,
 ) -> MetricStats:
     """Partial statistics of rows ``t`` (N,), positions (N, 2), torques and deflections (N, 2)."""
-    proj = path_projections(t, x_r, trajectory, overshoot_window)
+    proj = path_projections(t, x_r, trajectory, overshoot_window, x_rd=x_rd)
     n_corners = corner_indices(trajectory).shape[0]
     n_seg = trajectory.waypoints.shape[0] - 1
     corner_ids, along = proj.overshoot_rows()

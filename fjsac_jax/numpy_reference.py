@@ -160,9 +160,10 @@ def reference_overshoots(rows: dict[str, np.ndarray], path=None) -> np.ndarray:
 
     The square's three corners when ``path`` is None; otherwise the interior
     waypoints of ``(waypoints, times)`` where the direction turns by more than 1°
-    (none for a fine circle), each over ``[t_k, t_k + min(5 s, t_{k+1} − t_k)]``.
+    (none for a fine circle), each over ``[t_k, t_k + min(5 s, t_{k+1} − t_k)]``,
+    less the desired point's own progress past the corner (see the README).
     """
-    t, pos = rows["t"], rows["y"][:, :2]
+    t, pos, desired = rows["t"], rows["y"][:, :2], rows["x_rd"]
     if path is None:
         corners = np.array([(6.3, 6.3), (-6.3, 6.3), (-6.3, -6.3)])
         arriving = np.array([(0.0, 1.0), (-1.0, 0.0), (0.0, -1.0)])
@@ -185,7 +186,10 @@ def reference_overshoots(rows: dict[str, np.ndarray], path=None) -> np.ndarray:
         tk = arrivals[k]
         end = tk + min(5.0, arrivals[k + 1] - tk)
         sel = (t >= tk - 1e-9) & (t <= end + 1e-9)
-        result.append(max(0.0, float(np.max((pos[sel] - points[k]) @ d_in))))
+        # Past the corner beyond the desired point's own progress along d_in (zero at turns of
+        # 90° or more; at a shallower turn the next segment itself runs on along d_in).
+        own = np.maximum((desired[sel] - points[k]) @ d_in, 0.0)
+        result.append(max(0.0, float(np.max((pos[sel] - points[k]) @ d_in - own))))
     return np.asarray(result)
 
 

@@ -22,6 +22,17 @@ def test_reproduce_reduced_settings(tmp_path):
     assert "does NOT hold" in (out / "report.md").read_text() or "holds" in (out / "report.md").read_text()
 
 
+def test_reproduce_on_a_user_path_reports_its_corners_without_the_papers_numbers(tmp_path):
+    path = tmp_path / "p.csv"
+    path.write_text("t,x,y\n0,6.3,-6.3\n4,6.3,-3\n8,3,-3\n")
+    out = tmp_path / "rep"
+    assert reproduce.main(["--out", str(out), "--duration", "9", "--no-beta-one", "--path", str(path)]) == 0
+    data = json.loads((out / "overshoots.json").read_text())
+    assert data["settings"]["path"] == str(path) and len(data["DSAC"]["500"]) == 1  # one corner
+    report = (out / "report.md").read_text()
+    assert "the paper flew the square" in report and "0.031, 0.030, 0.030" not in report
+
+
 def test_calibrate_quick(tmp_path):
     out = tmp_path / "cal"
     assert calibrate.main(["--quick", "--out", str(out)]) == 0

@@ -1,5 +1,6 @@
 """User paths (issue: tune for the user's own task): CSV input, reach checks, JAX vs NumPy."""
 
+import json
 import math
 
 import numpy as np
@@ -10,8 +11,9 @@ from fjsac_jax.numpy_reference import reference_overshoots, reference_simulate
 
 from .conftest import REFERENCE_TOL
 
-#: A user path: a polyline with two 90° turns (left, then right), inside the reach.
-POLYLINE_CSV = "t,x,y\n0,6.3,-6.3\n6,6.3,-1.26\n10.5,2.52,-1.26\n16.5,2.52,3.78\n"
+#: A user path inside the reach: a 90° turn left, a 90° turn right, then a shallow 45° turn
+#: (where the desired point's own progress along the arriving side must not count as overshoot).
+POLYLINE_CSV = "t,x,y\n0,6.3,-6.3\n6,6.3,-1.26\n10.5,2.52,-1.26\n16.5,2.52,3.78\n20,0.42,5.88\n"
 
 
 @pytest.fixture
@@ -23,9 +25,9 @@ def polyline_file(tmp_path):
 
 def test_csv_path_loads_waypoints_times_and_corners(polyline_file):
     traj = fj.load_path_csv(polyline_file)
-    np.testing.assert_allclose(traj.times, [0, 6, 10.5, 16.5])
+    np.testing.assert_allclose(traj.times, [0, 6, 10.5, 16.5, 20])
     np.testing.assert_allclose(traj.waypoints[2], [2.52, -1.26])
-    assert list(np.asarray(fj.trajectory.corner_indices(traj))) == [1, 2]  # both interior points turn > 1°
+    assert list(np.asarray(fj.trajectory.corner_indices(traj))) == [1, 2, 3]  # every interior point turns > 1°
 
 
 @pytest.mark.parametrize("text, row, words", [
@@ -82,9 +84,11 @@ def _agree(traj, duration):
 
 
 def test_jax_matches_numpy_reference_on_a_csv_polyline(polyline_file):
-    r, ref, path = _agree(fj.load_path_csv(polyline_file), 20.0)
+    r, ref, path = _agree(fj.load_path_csv(polyline_file), 22.0)
     expected = reference_overshoots(ref, path)
-    assert expected.shape == (2,) and np.all(expected > 0)
+    assert expected.shape == (3,) and np.all(expected[:2] > 0) and expected[2] >= 0
+    # The 45° corner: a real overshoot of centimetres, not the desired point's 2.1 m run along the side.
+    assert expected[2] < 0.3
     np.testing.assert_allclose(fj.corner_overshoots(r), expected, atol=REFERENCE_TOL)
 
 
@@ -95,3 +99,28 @@ def test_jax_matches_numpy_reference_on_the_circle():
     m = fj.compute_metrics(r)
     rms = math.sqrt(np.mean(np.sum((ref["y_m"][:, :2] - ref["y"][:, :2]) ** 2, axis=1)))
     assert float(m.model_error_rms) == pytest.approx(rms, abs=REFERENCE_TOL)
+
+
+def test_simulate_cli_runs_a_csv_path_and_spells_out_skipped_metrics(polyline_file, capsys):
+    from fjsac_jax import cli
+
+    assert cli.main(["--path", str(polyline_file), "--stiffness", "350", "--duration", "22", "--json"]) == 0
+    metrics = json.loads(capsys.readouterr().out)
+    assert len(metrics["corner_overshoots"]) == 3
+    assert cli.main(["--path", str(polyline_file) + ".missing"]) == 2
+    assert "square" in capsys.readouterr().err
+
+
+def test_sweep_cli_on_the_circle_writes_no_overshoot_columns(tmp_path):
+    import csv
+
+    from experiments import sweep as sweep_cli
+
+    out = tmp_path / "s"
+    assert sweep_cli.main(["--path", "circle", "--num", "2", "--duration", "3", "--out", str(out)]) == 0
+    with open(out / "sweep.csv") as fh:
+        header = next(csv.reader(fh))
+    assert not [h for h in header if h.startswith("overshoot")] and "path_error_rms" in header
+    data = json.loads((out / "sweep.json").read_text())
+    assert data["path"] == "circle"
+    assert data["gain_sets"]["paper DSAC"]["metrics"]["corner_overshoots"] == [[], []]

@@ -118,3 +118,18 @@ def test_traced_values_skip_value_checks_but_keep_shape_checks():
     # Under jit a value check steps aside instead of failing on the tracer.
     out = jax.jit(lambda k: fj.default_plant(stiffness=k).stiffness)(jnp.asarray(-1.0))
     np.testing.assert_array_equal(np.asarray(out), [-1.0, -1.0])
+
+
+def test_metrics_under_vmap_of_grad_as_in_the_readme_example():
+    # d(corner-1 overshoot)/dk at two stiffness values from one vmap(grad), as fjsac-sensitivity does
+    # (the metrics index the path with traced rows; a NumPy path must not leak into the trace).
+    cfg = fj.SimConfig(duration=16.0)
+
+    def overshoot(k):
+        return fj.corner_overshoots(fj.simulate(fj.default_plant(stiffness=k), fj.paper_gains(), cfg))[0]
+
+    ks = jnp.array([200.0, 500.0])
+    values, slopes = jax.jit(jax.vmap(jax.value_and_grad(overshoot)))(ks)
+    np.testing.assert_allclose(np.asarray(values), [float(overshoot(float(k))) for k in ks], rtol=1e-12)
+    fd = central_difference(overshoot, 200.0)
+    assert abs(float(slopes[0])) > 1e-9 and abs(float(slopes[0]) - fd) <= 1e-3 * abs(fd), (float(slopes[0]), fd)

@@ -78,14 +78,22 @@ def test_parametrization_roundtrip_freeze_bounds():
         make_parametrization(fj.paper_gains("DMSAC"), "DSAC")
 
 
-@pytest.mark.slow
-def test_grad_of_full_60s_loss_matches_finite_differences():
+@pytest.fixture(scope="module")
+def full_60s():
+    """The 60 s loss over two plants (every gain free, per-step checkpointing on) and its gradient."""
     p = make_parametrization(fj.paper_gains(), "DSAC")
     plants = fj.plant_batch(stiffness=[300.0, 700.0])
-    obj = make_objective(p, plants, fj.SimConfig(save_every=10), aggregate_method="mean")
+    cfg = fj.SimConfig(save_every=10)
+    obj = make_objective(p, plants, cfg, aggregate_method="mean", remat=True)
+    (value, _), grad = obj.value_and_grad(p.init(), LossWeights())
+    return p, plants, cfg, obj, value, grad
+
+
+@pytest.mark.slow
+def test_grad_of_full_60s_loss_matches_finite_differences(full_60s):
+    p, _, _, obj, value, grad = full_60s
     w = LossWeights()
     theta = p.init()
-    (value, _), grad = obj.value_and_grad(theta, w)
     names = p.names
     h = 1e-5
     checked = 0
@@ -100,13 +108,13 @@ def test_grad_of_full_60s_loss_matches_finite_differences():
     assert np.isfinite(float(value))
 
 
-def test_remat_does_not_change_the_gradient():
-    p = make_parametrization(fj.paper_gains(), "DSAC", tune=["gamma_pe", "k_v"])
-    plants = fj.plant_batch(stiffness=[400.0])
-    cfg = fj.SimConfig(duration=17.0, save_every=10)
-    g1 = make_objective(p, plants, cfg, remat=True).value_and_grad(p.init(), LossWeights())[1]
-    g2 = make_objective(p, plants, cfg, remat=False).value_and_grad(p.init(), LossWeights())[1]
-    np.testing.assert_allclose(g1, g2, rtol=1e-9, atol=1e-12)
+def test_remat_does_not_change_the_gradient(full_60s):
+    # The same 60 s objective without the per-step checkpoint: the gradient must not move.
+    p, plants, cfg, _, value, grad = full_60s
+    (value2, _), grad2 = make_objective(p, plants, cfg, aggregate_method="mean", remat=False).value_and_grad(
+        p.init(), LossWeights())
+    assert float(value2) == pytest.approx(float(value), rel=1e-12)
+    np.testing.assert_allclose(grad2, grad, rtol=1e-9, atol=1e-12)
 
 
 def test_quick_cli_run_lowers_loss_writes_files_and_resumes(tmp_path):
@@ -132,18 +140,31 @@ def test_quick_cli_run_lowers_loss_writes_files_and_resumes(tmp_path):
     assert hist2[4]["iteration"] == 4
 
 
-def test_diverging_iterates_are_rejected_and_never_saved():
+@pytest.mark.parametrize("method, update", [("population", "population_update"), ("adam", "adam_update")])
+def test_diverging_iterates_are_rejected_never_saved_and_the_update_compiles_once(method, update):
+    from fjsac_jax.compilation import count_compilations
+
     p = make_parametrization(fj.paper_gains(), "DSAC", span=1e4, bounds={"k_v": (1.0, 180.0)})
     plants = fj.plant_batch(stiffness=[200.0])
     cfg = fj.SimConfig(duration=16.0, save_every=10)
     obj = make_objective(p, plants, cfg)
-    res = run_tuning(obj, iterations=6, lr=3.0, progress=False)
-    rejected = [h for h in res.history if h["rejected"]]
-    assert rejected, "lr = 3 in log space should step into divergence"
+    with count_compilations() as counts:
+        res = run_tuning(obj, iterations=6, lr=3.0, method=method, chains=2, progress=False)
+    # One compiled update serves every step, rejected or not (the issue: it was compiled twice).
+    assert counts[update] == 1, dict(counts)
+    if method == "adam":
+        rejected = [h for h in res.history if h["rejected"]]
+        assert rejected, "lr = 3 in log space should step into divergence"
+        assert res.best_loss <= min(h["loss"] for h in res.history if not h["rejected"])
+    else:
+        bad = [b for h in res.history for b in h["chain_rejected"]]
+        assert any(bad), "lr = 3 in log space should take some chain into divergence"
+        valid = [loss for h in res.history for loss, b in zip(h["chain_loss"], h["chain_rejected"], strict=True)
+                 if not b]
+        assert res.best_loss <= min(valid)
     best = p.to_gains(jnp.asarray(res.best_theta))
     r = fj.simulate(fj.default_plant(200.0), best, cfg)
     assert not bool(r.diverged)
-    assert res.best_loss <= min(h["loss"] for h in res.history if not h["rejected"])
 
 
 def test_cli_bad_input():
@@ -162,13 +183,18 @@ def test_ctrl_c_saves_state_and_resume_continues(tmp_path):
         if row["iteration"] == 2:
             raise KeyboardInterrupt
 
-    res = run_tuning(obj, iterations=5, checkpoint_dir=tmp_path, on_iteration=interrupt, progress=False,
-                     on_checkpoint=saved.append)
+    from fjsac_jax.compilation import count_compilations
+
+    with count_compilations() as counts:
+        res = run_tuning(obj, iterations=5, checkpoint_dir=tmp_path, on_iteration=interrupt, progress=False,
+                         on_checkpoint=saved.append)
     # The callback sees a finished step: iterations 0–2 are kept, nothing after them.
     assert res.interrupted and [h["iteration"] for h in res.history] == [0, 1, 2]
     assert saved and saved[-1].interrupted
     assert (tmp_path / "checkpoint.npz").exists()
-    resumed = run_tuning(obj, iterations=5, checkpoint_dir=tmp_path, resume=True, progress=False)
+    with count_compilations() as again:
+        resumed = run_tuning(obj, iterations=5, checkpoint_dir=tmp_path, resume=True, progress=False)
+    assert counts["population_update"] == 1 and again["population_update"] == 0  # the resume reuses it
     assert [h["iteration"] for h in resumed.history] == [0, 1, 2, 3, 4]
     assert [h["loss"] for h in resumed.history[:3]] == [h["loss"] for h in res.history]
 
@@ -224,14 +250,3 @@ def test_objective_split_over_two_devices_equals_one_device():
         assert r["member_diff"] < 1e-12, where
         assert r["grad_rel"] < 1e-9, where
 
-
-@pytest.mark.parametrize("method, name", [("population", "population_update"), ("adam", "adam_update")])
-def test_the_tuning_update_is_compiled_exactly_once(method, name):
-    from fjsac_jax.compilation import count_compilations
-
-    p = make_parametrization(fj.paper_gains(), "DSAC", tune=["gamma_pe", "k_v"])
-    obj = make_objective(p, fj.plant_batch(stiffness=[300.0]), fj.SimConfig(duration=3.0, save_every=10))
-    with count_compilations() as counts:
-        res = run_tuning(obj, iterations=5, method=method, chains=2, progress=False)
-    assert len(res.history) == 5
-    assert counts[name] == 1, dict(counts)

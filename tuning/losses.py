@@ -69,7 +69,7 @@ def soft_corner_overshoots(
 
     A corner the horizon never reaches (empty window) counts as zero.
     """
-    proj = path_projections(rollout.t, rollout.y[:, :2], rollout.trajectory, overshoot_window)
+    proj = path_projections(rollout.t, rollout.y[:, :2], rollout.trajectory, overshoot_window, x_rd=rollout.x_rd)
     count = corner_indices(rollout.trajectory).shape[0]
     if count == 0:
         return jnp.zeros((0,), rollout.y.dtype)

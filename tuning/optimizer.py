@@ -229,11 +229,7 @@ class _PopulationLoop(_Loop):
 
     def __init__(self, objective, **kw):
         super().__init__(objective, **kw)
-        self.optimizer = pop.make_optimizer()
-        key = ("population", self.chains)
-        if key not in objective.cache:
-            objective.cache[key] = pop.make_population_update(objective, self.optimizer)
-        self.update = objective.cache[key]
+        self.optimizer, self.update = population_update(objective, self.chains)
         self.state = pop.initial_state(self.best_theta, self.optimizer, self.lr, self.chains, self.seed)
 
     def step(self) -> dict[str, Any]:
@@ -300,11 +296,7 @@ class _AdamLoop(_Loop):
 
     def __init__(self, objective, **kw):
         super().__init__(objective, **kw)
-        tx = optax.chain(optax.clip_by_global_norm(1.0), optax.scale_by_adam())
-        self.optimizer = optax.apply_if_finite(tx, max_consecutive_errors=20)
-        if "adam" not in objective.cache:
-            objective.cache["adam"] = _make_adam_update(objective, self.optimizer)
-        self.update = objective.cache["adam"]
+        self.optimizer, self.update = adam_update(objective)
         self.theta = self.best_theta.copy()
         self.good_theta = self.theta.copy()
         self.opt_state = _host(self.optimizer.init(jnp.asarray(self.theta)))
@@ -372,6 +364,24 @@ class _AdamLoop(_Loop):
 
     def result(self, interrupted: bool = False) -> TuneResult:
         return TuneResult(self.best_theta.copy(), self.best_loss, self.history, self.theta.copy(), interrupted)
+
+
+def population_update(objective: Objective, chains: int):
+    """The population method's ``(optimizer, jitted update)``, made once per objective and chain count."""
+    key = ("population", chains)
+    if key not in objective.cache:
+        optimizer = pop.make_optimizer()
+        objective.cache[key] = (optimizer, pop.make_population_update(objective, optimizer))
+    return objective.cache[key]
+
+
+def adam_update(objective: Objective):
+    """The single-chain method's ``(optimizer, jitted update)``, made once per objective."""
+    if "adam" not in objective.cache:
+        tx = optax.chain(optax.clip_by_global_norm(1.0), optax.scale_by_adam())
+        optimizer = optax.apply_if_finite(tx, max_consecutive_errors=20)
+        objective.cache["adam"] = (optimizer, _make_adam_update(objective, optimizer))
+    return objective.cache["adam"]
 
 
 def _make_adam_update(objective: Objective, optimizer: optax.GradientTransformation) -> Callable:

@@ -4,8 +4,9 @@ A box of ranges over the plant (joint stiffness per joint or both, tip payload,
 motor inertia as a factor on the default) is sampled three ways: a seeded Latin
 hypercube for the train members (every range cut into N equal strata, one point
 in each, strata paired at random), the 2^d corners of the box for the guard
-members and the held-out check, and a fresh seeded uniform sample for the
-held-out evaluation.
+members (constraint-only, as in :func:`tuning.objective.make_objective`) and
+the held-out check, and a fresh seeded uniform sample for the held-out
+evaluation.
 """
 
 from __future__ import annotations
