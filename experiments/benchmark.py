@@ -205,7 +205,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     result["grad_memory"] = {
         "batch": mem_b,
         "remat_peak_rss_mb": _probe_subprocess(mem_b, True, duration, "float64"),
-        "no_remat_peak_rss_mb": _probe_subprocess(mem_b, False, duration, "float64"),
+        # --quick (tests) probes the checkpointed gradient only: each probe is a fresh process
+        # that compiles a gradient, and the two run the same code path.
+        "no_remat_peak_rss_mb": None if quick else _probe_subprocess(mem_b, False, duration, "float64"),
     }
     if not args.no_numpy:
         log("NumPy reference, one rollout")
@@ -239,8 +241,9 @@ def _print_table(r: dict[str, Any]) -> None:
         row(f"value_and_grad / forward B={b}", lambda d, b=b: f"{r[d]['grad'][b]['ratio']:.2f}")
         row(f"compile + first grad B={b} [s]", lambda d, b=b: f"{r[d]['grad'][b]['compile_grad_plus_first_s']:.2f}")
     m = r["grad_memory"]
+    without = "not measured (--quick)" if m["no_remat_peak_rss_mb"] is None else f"{m['no_remat_peak_rss_mb']} MB"
     print(f"peak RSS of value_and_grad B={m['batch']}: with checkpoint {m['remat_peak_rss_mb']} MB, "
-          f"without {m['no_remat_peak_rss_mb']} MB")
+          f"without {without}")
     print("accuracy vs float64 at dt = 0.1 ms (DSAC, k = 200):")
     for name, v in r["accuracy"]["settings"].items():
         print(f"  {name:22s} max position error {v['max_position_error_m']:.2e} m, "

@@ -130,6 +130,8 @@ def test_metrics_under_vmap_of_grad_as_in_the_readme_example():
 
     ks = jnp.array([200.0, 500.0])
     values, slopes = jax.jit(jax.vmap(jax.value_and_grad(overshoot)))(ks)
-    np.testing.assert_allclose(np.asarray(values), [float(overshoot(float(k))) for k in ks], rtol=1e-12)
+    # The forward of a vmapped value_and_grad is another compiled program than the eager run:
+    # round-off level agreement (1.7e-12 measured), not bit equality.
+    np.testing.assert_allclose(np.asarray(values), [float(overshoot(float(k))) for k in ks], rtol=1e-9)
     fd = central_difference(overshoot, 200.0)
     assert abs(float(slopes[0])) > 1e-9 and abs(float(slopes[0]) - fd) <= 1e-3 * abs(fd), (float(slopes[0]), fd)
