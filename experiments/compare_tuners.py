@@ -309,7 +309,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     out = {"budget_seconds": budget_s, "seeds": seeds, "train_k": train_k, "guard_k": guard_k,
            "eval_k": eval_k, "duration": duration, "costs": costs, "gradient_cost_rollouts": costs["gradient"],
            "gradient_over_forward": costs["gradient_over_forward"], "methods": results,
-           "paper_heldout": paper_eval["summary"], "verdict": verdict, "versions": versions()}
+           "paper_heldout": paper_eval["summary"], "verdict": verdict, "cold_caches": not quick,
+           "versions": versions()}
     out["goals"] = goal_checks(out)
     path = Path(args.out)
     path.mkdir(parents=True, exist_ok=True)
@@ -404,10 +405,12 @@ def goal_checks(out: dict[str, Any]) -> dict[str, Any]:
 def _report(path: Path, out: dict[str, Any]) -> None:
     costs = out["costs"]
     methods = out["methods"]
+    caches = ("compilation included: every run starts with cold caches" if out["cold_caches"]
+              else "--quick: caches kept warm between runs")
     lines = ["# Gradient tuning vs black-box tuners", "",
              f"Same loss, train batch {out['train_k']} (+ guards {out['guard_k']}), start (paper gains), "
              f"parametrisation, bounds and simulator; {out['budget_seconds']:g} s per method and seed "
-             f"(compilation included: every run starts with cold caches), {out['seeds']} seeds, run seed by seed. "
+             f"({caches}), {out['seeds']} seeds, run seed by seed. "
              f"After compilation a gradient costs {costs['gradient_over_forward']:.2f} forward batches "
              f"({costs['gradient']:.1f} rollouts) and a population step of {costs['chains']} chains "
              f"{costs['population']:.1f} rollouts.", "",

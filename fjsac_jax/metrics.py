@@ -108,11 +108,13 @@ def path_projections(
         c = jnp.clip(jnp.searchsorted(t_c, t + eps, side="right") - 1, 0, n_corners - 1)
         in_window = (t >= t_c[c] - eps) & (t <= t_c[c] + window[c] + eps)
         corner = jnp.where(in_window, c, n_corners).astype(jnp.int32)
+        points, arriving = wp[index], direction[index - 1]
+
         def past(k):
-            ahead = _project(x_r, wp[index][k], direction[index - 1][k])
+            ahead = _project(x_r, points[k], arriving[k])
             if x_rd is None:
                 return ahead
-            return ahead - jnp.maximum(_project(x_rd, wp[index][k], direction[index - 1][k]), 0.0)
+            return ahead - jnp.maximum(_project(x_rd, points[k], arriving[k]), 0.0)
 
         along = past(c)
         p = jnp.maximum(c - 1, 0)

@@ -378,8 +378,7 @@ def population_update(objective: Objective, chains: int):
 def adam_update(objective: Objective):
     """The single-chain method's ``(optimizer, jitted update)``, made once per objective."""
     if "adam" not in objective.cache:
-        tx = optax.chain(optax.clip_by_global_norm(1.0), optax.scale_by_adam())
-        optimizer = optax.apply_if_finite(tx, max_consecutive_errors=20)
+        optimizer = optax.apply_if_finite(pop.make_optimizer(), max_consecutive_errors=20)
         objective.cache["adam"] = (optimizer, _make_adam_update(objective, optimizer))
     return objective.cache["adam"]
 

@@ -104,11 +104,11 @@ def exploit(state: PopulationState, best: int, replace: list[int], seed: int, it
     if not replace:
         return state
     rng = np.random.default_rng([seed, iteration])
-    thetas, lrs, stale = state.thetas.copy(), state.lrs.copy(), state.stale.copy()
+    lrs, stale = state.lrs.copy(), state.stale.copy()
     index = np.arange(len(lrs))
     index[replace] = best
     opt_state = jax.tree_util.tree_map(lambda a: np.asarray(a)[index], state.opt_state)
-    thetas = thetas[index]
+    thetas = state.thetas[index]
     for k in replace:
         lrs[k] = lrs[best] * rng.choice(PERTURB)
         stale[k] = 0

@@ -15,11 +15,11 @@ import numpy as np
 from fjsac_jax.devices import use_cpu_cores
 from fjsac_jax.paths import add_path_option
 
+from .optimizer import DEFAULT_LR
+
 DEFAULT_TRAIN_K = [200.0, 350.0, 500.0, 650.0, 800.0]
 #: Default optimiser steps per method (about 3 minutes of tuning on 2 CPU cores either way).
 DEFAULT_ITERATIONS = {"population": 60, "adam": 120}
-#: Default peak learning rate per method (log-gain units).
-DEFAULT_LR = {"population": 0.6, "adam": 0.2}
 DEFAULT_EVAL_K = "150:900:25"
 
 
