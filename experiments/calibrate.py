@@ -61,7 +61,7 @@ def make_residuals(duration: float, window: float, fit_beta: bool, save_every: i
 
     import fjsac_jax as fj
     from fjsac_jax.reference_model import ReferenceModel
-    from fjsac_jax.simulate import rollout, static_config
+    from fjsac_jax.simulate import rollout_batch, static_config
     from tuning.losses import soft_corner_overshoots
 
     traj = fj.square_trajectory()
@@ -70,17 +70,26 @@ def make_residuals(duration: float, window: float, fit_beta: bool, save_every: i
     mask = ~jnp.isnan(target)
     safe_target = jnp.where(mask, target, 1.0)
 
+    # One batched closed loop per controller (the controller is static): two scans, not three.
+    groups = {}
+    for row, (controller, k) in enumerate(FIT_CASES):
+        groups.setdefault(controller, []).append((row, k))
+
     def residuals(theta):
         masses, inertias = jnp.exp(theta[0:2]), jnp.exp(theta[2:4])
         beta = jax.nn.sigmoid(theta[4]) if fit_beta else theta[4]
         ref = ReferenceModel(10.0, 0.9, beta)
-        rows = []
-        for controller, k in FIT_CASES:
+        rows = [None] * len(FIT_CASES)
+        for controller, members in groups.items():
             cfg = fj.SimConfig(duration=duration, controller=controller, save_every=save_every)
-            plant = base._replace(link_masses=masses, motor_inertias=inertias, stiffness=jnp.array([k, k]))
-            r = rollout(plant, fj.paper_gains(controller), ref, traj, cfg.dt, cfg.divergence_bound,
-                        static_config(cfg, remat=True))
-            rows.append(soft_corner_overshoots(r, overshoot_window=window))
+            ks = jnp.array([[k, k] for _, k in members])
+            plants = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (len(members), *jnp.shape(a))),
+                                            base._replace(link_masses=masses, motor_inertias=inertias))
+            r = rollout_batch(plants._replace(stiffness=ks), fj.paper_gains(controller), ref, traj, cfg.dt,
+                              cfg.divergence_bound, static_config(cfg, remat=True))
+            over = jax.vmap(lambda r: soft_corner_overshoots(r, overshoot_window=window))(r)
+            for i, (row, _) in enumerate(members):
+                rows[row] = over[i]
         pred = jnp.stack(rows)
         return jnp.where(mask, (pred - safe_target) / RESIDUAL_SCALE, 0.0).ravel()
 
@@ -168,7 +177,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         best = (final, np.asarray(theta))
     theta_best = best[1]
     log("curvature (Gauss-Newton) and profiles")
-    jac = np.asarray(jax.jacfwd(residuals)(jnp.asarray(theta_best)))
+    jac = np.asarray(jax.jit(jax.jacfwd(residuals))(jnp.asarray(theta_best)))  # one program, not op by op
     n_par = 5 if args.fit_beta else 4
     names = PARAM_NAMES + (["beta_logit"] if args.fit_beta else [])
     jtj = jac[:, :n_par].T @ jac[:, :n_par]

@@ -48,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=60.0, help="horizon in s")
     p.add_argument("--eval-k", default="150:900:25", help="held-out stiffness values ('A:B:N' or a list)")
     p.add_argument("--out", default="results/compare", help="output folder")
-    p.add_argument("--quick", action="store_true", help="tiny run for tests (16 s horizon, 1 seed, 3 s budget)")
+    p.add_argument("--quick", action="store_true", help="tiny run for tests (16 s horizon, 1 seed, 1.5 s budget)")
     add_cpu_devices_option(p)
     return p
 
@@ -182,7 +182,7 @@ def run_finite_difference(evaluate, theta0, lower, upper, budget: Budget, seed: 
         theta = np.clip(theta + np.asarray(updates), lower, upper)
 
 
-def _measure_costs(objective, weights, members: int, chains: int = 4) -> dict[str, float]:
+def _measure_costs(objective, weights, members: int, chains: int = 4, repeats: int = 3) -> dict[str, float]:
     """Seconds (after compilation) of a forward batch, a gradient and a population step, in rollouts.
 
     The gradient is timed as one step of the single-chain method (a value_and_grad plus
@@ -208,7 +208,7 @@ def _measure_costs(objective, weights, members: int, chains: int = 4) -> dict[st
     for name, call in calls.items():
         jax.block_until_ready(call())
         times = []
-        for _ in range(3):
+        for _ in range(repeats):
             t0 = time.perf_counter()
             jax.block_until_ready(call())
             times.append(time.perf_counter() - t0)
@@ -240,7 +240,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     quick = args.quick
     duration = 16.0 if quick else args.duration
-    budget_s = 3.0 if quick else args.budget_seconds
+    budget_s = 1.5 if quick else args.budget_seconds
     seeds = 1 if quick else args.seeds
     train_k = [200.0, 500.0] if quick else DEFAULT_TRAIN_K
     guard_k = [] if quick else [0.6 * min(train_k), 1.4 * max(train_k)]
@@ -266,7 +266,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     theta0 = np.asarray(param.init())
     lower, upper = np.log(param.lower[param.free]), np.log(param.upper[param.free])
     evaluate = _batched_loss(objective, weights)
-    costs = _measure_costs(objective, weights, members)
+    costs = _measure_costs(objective, weights, members, repeats=1 if quick else 3)
     log(f"a gradient costs {costs['gradient_over_forward']:.2f} forward batches ({costs['gradient']:.1f} rollouts); "
         f"a population step of {costs['chains']} chains {costs['population'] / members:.2f} "
         f"({costs['population']:.1f} rollouts)")

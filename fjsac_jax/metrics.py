@@ -7,6 +7,7 @@ inside its scan and land on the same numbers as a full rollout.
 
 from __future__ import annotations
 
+import functools
 from typing import Any, NamedTuple
 
 import jax
@@ -264,8 +265,16 @@ def compute_metrics(rollout: Rollout, overshoot_window: float = OVERSHOOT_WINDOW
         >>> float(m.torque_peak) > 0
         True
     """
+    return _metrics_jit(rollout, overshoot_window, batch_dims=np.ndim(rollout.t) - 1)
+
+
+@functools.partial(jax.jit, static_argnames=("batch_dims",))
+def _metrics_jit(rollout: Rollout, overshoot_window: float, batch_dims: int) -> Metrics:
+    # One program per rollout shape: evaluated op by op, the metrics compile about a hundred
+    # small programs on their first call (4 s on 2 CPU cores), jitted one (0.3 s). Inside a
+    # caller's jit / vmap / grad this is inlined like any other function.
     fn = _single
-    for _ in range(np.ndim(rollout.t) - 1):
+    for _ in range(batch_dims):
         fn = jax.vmap(fn, in_axes=(0, None))
     return fn(rollout, overshoot_window)
 

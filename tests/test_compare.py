@@ -11,7 +11,7 @@ def test_quick_comparison_writes_valid_output_for_installed_methods(tmp_path):
     expected = {"gradient", "adam", "random", "finite_difference"}
     expected |= {m for m, pkg in (("cmaes", "cma"), ("optuna", "optuna")) if importlib.util.find_spec(pkg)}
     assert set(data["methods"]) == expected
-    assert data["budget_seconds"] == 3.0
+    assert data["budget_seconds"] == 1.5  # --quick's budget
     for method, entry in data["methods"].items():
         assert len(entry["curves"]) == 1 and entry["curves"][0], method  # one seed, non-empty curve
         for seconds, best, rollouts in entry["curves"][0]:

@@ -140,14 +140,20 @@ def test_quick_cli_run_lowers_loss_writes_files_and_resumes(tmp_path):
     assert hist2[4]["iteration"] == 4
 
 
+@pytest.fixture(scope="module")
+def wide_bounds_objective():
+    """One member, bounds wide enough (span 1e4) for large steps to diverge; shared by both methods."""
+    p = make_parametrization(fj.paper_gains(), "DSAC", span=1e4, bounds={"k_v": (1.0, 180.0)})
+    cfg = fj.SimConfig(duration=16.0, save_every=10)
+    return p, cfg, make_objective(p, fj.plant_batch(stiffness=[200.0]), cfg)
+
+
 @pytest.mark.parametrize("method, update", [("population", "population_update"), ("adam", "adam_update")])
-def test_diverging_iterates_are_rejected_never_saved_and_the_update_compiles_once(method, update):
+def test_diverging_iterates_are_rejected_never_saved_and_the_update_compiles_once(method, update,
+                                                                                  wide_bounds_objective):
     from fjsac_jax.compilation import count_compilations
 
-    p = make_parametrization(fj.paper_gains(), "DSAC", span=1e4, bounds={"k_v": (1.0, 180.0)})
-    plants = fj.plant_batch(stiffness=[200.0])
-    cfg = fj.SimConfig(duration=16.0, save_every=10)
-    obj = make_objective(p, plants, cfg)
+    p, cfg, obj = wide_bounds_objective
     with count_compilations() as counts:
         res = run_tuning(obj, iterations=6, lr=3.0, method=method, chains=2, progress=False)
     # One compiled update serves every step, rejected or not (the issue: it was compiled twice).

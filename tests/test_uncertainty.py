@@ -61,6 +61,14 @@ def test_cli_refuses_uncertain_with_train_k(capsys):
     assert "--uncertain sets the train" in capsys.readouterr().err
 
 
+def test_uncertain_tuning_weighs_the_overshoot_twice_unless_the_user_sets_it():
+    parse = tune.build_parser().parse_args
+    assert tune._settings(parse(["--uncertain", "payload=0:2"]))["weights"]["overshoot"] == 2.0
+    mine = tune._settings(parse(["--uncertain", "payload=0:2", "--loss", "overshoot=0.5"]))["weights"]
+    assert mine["overshoot"] == 0.5 and mine["tracking"] == 1.0
+    assert tune._settings(parse([]))["weights"]["overshoot"] == 1.0  # stiffness-only tuning is unchanged
+
+
 def test_quick_uncertain_run_on_the_circle_records_samples_and_writes_markdown(tmp_path):
     out = tmp_path / "tune"
     args = ["--quick", "--uncertain", "k1=200:500", "payload=0:1", "--train-samples", "2", "--eval-samples", "3",
@@ -74,6 +82,7 @@ def test_quick_uncertain_run_on_the_circle_records_samples_and_writes_markdown(t
     assert len(ev["tuned"]["metrics"]["model_error_rms"]) == 3 + 4  # fresh sample + box corners
     assert ev["tuned"]["metrics"]["corner_overshoots"][0] == []  # the circle has no corners
     assert "worst_overshoot" not in ev["comparison"]["checks"]
+    assert ev["comparison"]["goal"]["model_error_rms"] == 0.5  # the several-parameter goal, not 0.12
     md = (out / "evaluation.md").read_text()
     assert "| worst corner overshoot [mm] | n/a | n/a |" in md
     assert "| gamma_pe[0] |" in md and "fresh seeded uniform sample" in md

@@ -14,12 +14,19 @@ from fjsac_jax.params import PlantParams, default_plant, plant_batch
 from fjsac_jax.sweep import sweep
 from fjsac_jax.trajectory import Trajectory
 
-#: The issue's goal for tuned vs paper gains on the held-out stiffness values.
+#: The goal for tuned vs paper gains on the held-out stiffness values (stiffness-only tuning).
 GOAL = {
     "worst_overshoot": 0.10,  # at most 0.10× the paper's worst corner overshoot
     "model_error_rms": 0.12,  # at most 0.12× the paper's (worst-over-k) RMS model-following error
     "torque_peak": 1.0,  # peak torque no higher than the paper's
     "residual_oscillation": 1.0,  # residual oscillation no worse
+}
+#: The goal with several uncertain parameters (``--uncertain``): a wider box, a looser target.
+GOAL_UNCERTAIN = {
+    "worst_overshoot": 0.3,
+    "model_error_rms": 0.5,
+    "torque_peak": 1.0,
+    "residual_oscillation": 1.0,
 }
 
 
@@ -92,18 +99,18 @@ def _ratio(tuned: float, paper: float) -> float:
     return tuned / paper if paper != 0 else (float("inf") if tuned > 0 else 1.0)
 
 
-def compare_to_goal(paper: dict[str, Any], tuned: dict[str, Any]) -> dict[str, Any]:
-    """Ratios tuned / paper of the summary numbers and whether each goal holds."""
+def compare_to_goal(paper: dict[str, Any], tuned: dict[str, Any], goal: dict[str, float] = GOAL) -> dict[str, Any]:
+    """Ratios tuned / paper of the summary numbers and whether each goal (:data:`GOAL` by default) holds."""
     ratios = {
         name: _ratio(tuned["summary"][name], paper["summary"][name])
         for name in ("worst_overshoot", "mean_overshoot", "model_error_rms", "path_error_rms",
                      "torque_peak", "torque_rms", "residual_oscillation", "deflection_peak")
     }
     # A metric that does not apply to the path (NaN for both gain sets) is not checked.
-    checks = {name: bool(ratios[name] <= limit) for name, limit in GOAL.items()
+    checks = {name: bool(ratios[name] <= limit) for name, limit in goal.items()
               if not (np.isnan(paper["summary"][name]) and np.isnan(tuned["summary"][name]))}
     checks["no_divergence"] = tuned["summary"]["diverged_count"] == 0
-    return {"ratios": ratios, "goal": GOAL, "checks": checks, "goal_met": all(checks.values())}
+    return {"ratios": ratios, "goal": dict(goal), "checks": checks, "goal_met": all(checks.values())}
 
 
 #: Rows of ``evaluation.md``: summary key, label, unit scale, unit.

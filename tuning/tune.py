@@ -46,11 +46,18 @@ def parse_k_list(text: str) -> list[float]:
     return values
 
 
-def parse_weights(items: list[str]):
-    """``["overshoot=1", "peak_torque=20"]`` → :class:`LossWeights`."""
+#: With ``--uncertain``, the overshoot weight unless ``--loss`` sets it: over a box that
+#: includes the payload the worst overshoot (at the heaviest corners) is the binding goal
+#: (0.3× the paper's, against 0.5× for the RMS model error), and weight 1 stopped at
+#: 0.32× with the RMS error at 0.32× (see ``docs/tuner_research.md``).
+UNCERTAIN_OVERSHOOT_WEIGHT = 2.0
+
+
+def parse_weights(items: list[str], defaults: dict[str, float] | None = None):
+    """``["overshoot=1", "peak_torque=20"]`` → :class:`LossWeights` (unnamed ones: ``defaults``, else the class's)."""
     from .losses import LossWeights
 
-    values = LossWeights()._asdict()
+    values = LossWeights(**(defaults or {}))._asdict()
     for item in items or []:
         for part in item.split(","):
             if not part:
@@ -121,7 +128,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="tune robustly over several parameters at once instead of stiffness alone, e.g. "
                    "k1=150:900 k2=150:900 payload=0:2 motor_inertia=0.8:1.2 (names: k, k1, k2, payload [kg], "
                    "motor_inertia, motor_inertia1, motor_inertia2 [factor on the default]); train members by a "
-                   "seeded Latin hypercube, guard members at the box corners")
+                   "seeded Latin hypercube, guard members at the box corners; the overshoot weight defaults to "
+                   f"{UNCERTAIN_OVERSHOOT_WEIGHT:g} (--loss overshoot=W sets it)")
     p.add_argument("--train-samples", type=int, default=8,
                    help="train members of --uncertain (Latin hypercube, default 8)")
     p.add_argument("--eval-samples", type=int, default=64,
@@ -138,7 +146,8 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
         "train_k": parse_k_list(args.train_k) if args.train_k else ([200.0, 500.0] if quick else DEFAULT_TRAIN_K),
         "eval_k": parse_k_list(args.eval_k or ("180:850:3" if quick else DEFAULT_EVAL_K)),
         "guard_k": _guard_k(args.guard_k, args.train_k, quick),
-        "weights": parse_weights(args.loss)._asdict(),
+        "weights": parse_weights(args.loss, {"overshoot": UNCERTAIN_OVERSHOOT_WEIGHT} if args.uncertain
+                                 else None)._asdict(),
         "aggregate": args.aggregate,
         "cvar_alpha": args.cvar_alpha,
         "softmax_temperature": args.softmax_temperature,
@@ -209,7 +218,7 @@ def run(settings: dict[str, Any], out: Path, resume: bool) -> dict[str, Any]:
     import fjsac_jax as fj
     from fjsac_jax.gains import write_json_atomic
 
-    from .evaluate import compare_to_goal, evaluate_gains, write_evaluation_markdown
+    from .evaluate import GOAL, GOAL_UNCERTAIN, compare_to_goal, evaluate_gains, write_evaluation_markdown
     from .losses import LossWeights
     from .objective import make_objective
     from .optimizer import TuneResult, run_tuning
@@ -281,7 +290,8 @@ def run(settings: dict[str, Any], out: Path, resume: bool) -> dict[str, Any]:
         "path": settings.get("path", "square"), "uncertain": settings.get("uncertain"),
         "samples": settings.get("samples"), "seed": settings["seed"],
         "start_gains": "paper" if not settings["init_gains"] else settings["init_gains"],
-        "paper": paper_eval, "tuned": tuned_eval, "comparison": compare_to_goal(paper_eval, tuned_eval),
+        "paper": paper_eval, "tuned": tuned_eval, "comparison": compare_to_goal(paper_eval, tuned_eval,
+                                      GOAL_UNCERTAIN if eval_plants is not None else GOAL),
         "tune_seconds": tune_seconds,
         "iterations_done": len(result.history),
     }
