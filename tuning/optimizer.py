@@ -93,6 +93,16 @@ def _invalid(losses: np.ndarray, diverged: np.ndarray, best: float) -> np.ndarra
     return diverged | ~np.isfinite(losses) | (losses > REJECT_FACTOR * best)
 
 
+def _any_diverged(aux) -> bool:
+    """Whether any member of one evaluation (the loss's ``aux``) diverged."""
+    return bool(np.any(np.asarray(aux[0].diverged) > 0))
+
+
+def _invalid_one(loss: float, aux, best: float) -> bool:
+    """:func:`_invalid` of a single chain's evaluation."""
+    return bool(_invalid(np.asarray([float(loss)]), np.asarray([_any_diverged(aux)]), best)[0])
+
+
 def run_tuning(
     objective: Objective,
     *,
@@ -307,8 +317,7 @@ class _AdamLoop(_Loop):
         step = np.asarray(self.scale * self.lr * schedule_factor(self.fraction(), self.warmup()), self.theta.dtype)
         new, new_opt, loss, aux, gnorm = _host(self.update(self.theta, self.opt_state, self.weights, step))
         loss = float(loss)
-        bad = bool(_invalid(np.asarray([loss]), np.asarray([np.any(np.asarray(aux[0].diverged) > 0)]),
-                            self.best_loss)[0])
+        bad = _invalid_one(loss, aux, self.best_loss)
         self.evaluations += 1
         self.invalid += int(bad)
         row = {"iteration": it, "time": self.elapsed(), "loss": loss, "rejected": bad, "step_scale": self.scale,
@@ -331,8 +340,7 @@ class _AdamLoop(_Loop):
         for fraction in (0.5, 0.25, 0.125):
             candidate = np.asarray(self.objective.parametrization.project(self.good_theta + fraction * delta))
             loss, aux = loss_fn(candidate, self.weights)
-            diverged = np.asarray([np.any(np.asarray(aux[0].diverged) > 0)])
-            if not _invalid(np.asarray([float(loss)]), diverged, self.best_loss)[0]:
+            if not _invalid_one(loss, aux, self.best_loss):
                 self.theta = candidate
                 return
         self.scale *= 0.5
@@ -342,7 +350,7 @@ class _AdamLoop(_Loop):
     def finish(self) -> None:
         # The last update's output has not been evaluated yet: do it (forward only).
         loss, aux = self.objective.loss_jit(self.theta, self.weights)
-        if math.isfinite(float(loss)) and not bool(np.any(np.asarray(aux[0].diverged) > 0)):
+        if math.isfinite(float(loss)) and not _any_diverged(aux):
             self.offer(float(loss), self.theta)
 
     def save(self, path: Path) -> None:
