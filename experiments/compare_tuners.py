@@ -48,7 +48,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=60.0, help="horizon in s")
     p.add_argument("--eval-k", default="150:900:25", help="held-out stiffness values ('A:B:N' or a list)")
     p.add_argument("--out", default="results/compare", help="output folder")
-    p.add_argument("--quick", action="store_true", help="tiny run for tests (16 s horizon, 1 seed, 1.5 s budget)")
+    p.add_argument("--quick", action="store_true",
+                   help="tiny run for tests (fjsac-tune --quick's 20 s horizon and train k, 1 seed, 1.5 s budget)")
     add_cpu_devices_option(p)
     return p
 
@@ -239,7 +240,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from tuning.tune import DEFAULT_TRAIN_K, parse_k_list
 
     quick = args.quick
-    duration = 16.0 if quick else args.duration
+    duration = 20.0 if quick else args.duration
     budget_s = 1.5 if quick else args.budget_seconds
     seeds = 1 if quick else args.seeds
     train_k = [200.0, 500.0] if quick else DEFAULT_TRAIN_K

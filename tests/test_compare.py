@@ -2,9 +2,14 @@ import importlib.util
 import json
 import math
 
+import pytest
+
 from experiments import compare_tuners
 
 
+# Same objective as fjsac-tune --quick (20 s, k = 200 and 500): on one worker, the second of the
+# two loads the compiled gradient, population update and held-out sweep from the cache.
+@pytest.mark.xdist_group("quick_tuning")
 def test_quick_comparison_writes_valid_output_for_installed_methods(tmp_path):
     assert compare_tuners.main(["--quick", "--out", str(tmp_path)]) == 0
     data = json.loads((tmp_path / "compare.json").read_text())

@@ -12,6 +12,9 @@ import pytest
 
 import fjsac_jax as fj
 
+# One worker runs the whole module, so the module fixture (a compiled gradient) is built once.
+pytestmark = pytest.mark.xdist_group("transforms")
+
 CFG = fj.SimConfig(duration=1.0, save_every=10)
 #: Relative agreement of jax.grad with central differences.
 FD_RTOL = 1e-5

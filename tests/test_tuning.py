@@ -20,13 +20,14 @@ GRAD_RTOL = 1e-4
 def test_soft_overshoot_within_1mm_of_hard_metric():
     r = fj.simulate(fj.default_plant(200.0), fj.paper_gains())
     hard = np.asarray(fj.corner_overshoots(r))
-    soft = np.asarray(soft_corner_overshoots(r))
+    soft_overshoots = jax.jit(soft_corner_overshoots)  # one program, not a hundred eager ones
+    soft = np.asarray(soft_overshoots(r))
     assert hard.min() > 0.05  # a typical rollout with cm-level overshoots
     assert np.all(soft >= hard - 1e-12)  # log-sum-exp never understates
     assert np.abs(soft - hard).max() < 1e-3
     # Same on the tuner's decimated sampling.
     r10 = fj.simulate(fj.default_plant(200.0), fj.paper_gains(), fj.SimConfig(save_every=10))
-    assert np.abs(np.asarray(soft_corner_overshoots(r10)) - hard).max() < 1e-3
+    assert np.abs(np.asarray(soft_overshoots(r10)) - hard).max() < 1e-3
 
 
 def test_aggregates():
@@ -90,6 +91,7 @@ def full_60s():
 
 
 @pytest.mark.slow
+@pytest.mark.xdist_group("full_60s")  # with the remat check: the 60 s gradient is computed once
 def test_grad_of_full_60s_loss_matches_finite_differences(full_60s):
     p, _, _, obj, value, grad = full_60s
     w = LossWeights()
@@ -108,6 +110,7 @@ def test_grad_of_full_60s_loss_matches_finite_differences(full_60s):
     assert np.isfinite(float(value))
 
 
+@pytest.mark.xdist_group("full_60s")
 def test_remat_does_not_change_the_gradient(full_60s):
     # The same 60 s objective without the per-step checkpoint: the gradient must not move.
     p, plants, cfg, _, value, grad = full_60s
@@ -117,6 +120,7 @@ def test_remat_does_not_change_the_gradient(full_60s):
     np.testing.assert_allclose(grad2, grad, rtol=1e-9, atol=1e-12)
 
 
+@pytest.mark.xdist_group("quick_tuning")  # shares its programs with fjsac-compare --quick (test_compare.py)
 def test_quick_cli_run_lowers_loss_writes_files_and_resumes(tmp_path):
     out = tmp_path / "tune"
     assert tune.main(["--quick", "--pareto", "2", "--out", str(out)]) == 0
@@ -148,6 +152,7 @@ def wide_bounds_objective():
     return p, cfg, make_objective(p, fj.plant_batch(stiffness=[200.0]), cfg)
 
 
+@pytest.mark.xdist_group("wide_bounds")  # both methods on one worker: the fixture is built once
 @pytest.mark.parametrize("method, update", [("population", "population_update"), ("adam", "adam_update")])
 def test_diverging_iterates_are_rejected_never_saved_and_the_update_compiles_once(method, update,
                                                                                   wide_bounds_objective):

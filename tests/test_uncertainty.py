@@ -72,7 +72,7 @@ def test_uncertain_tuning_weighs_the_overshoot_twice_unless_the_user_sets_it():
 def test_quick_uncertain_run_on_the_circle_records_samples_and_writes_markdown(tmp_path):
     out = tmp_path / "tune"
     args = ["--quick", "--uncertain", "k1=200:500", "payload=0:1", "--train-samples", "2", "--eval-samples", "3",
-            "--path", "circle", "--seed", "3", "--out", str(out)]
+            "--path", "circle", "--seed", "3", "--duration", "8", "--out", str(out)]  # no corners to wait for
     assert tune.main(args) == 0
     run = json.loads((out / "run.json").read_text())["settings"]
     ev = json.loads((out / "evaluation.json").read_text())
