@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import argparse
 import platform
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from fjsac_jax.compilation import use_compilation_cache
 
 #: SPEC §8: the paper's published corner overshoots [m] (DMSAC at k = 500 not printed).
 PAPER_OVERSHOOTS = {
@@ -40,15 +44,19 @@ def versions() -> dict[str, str]:
     }
 
 
-def run_cli(prog: str, parser, run, argv: list[str] | None, show: str | None = None) -> int:
+def run_cli(prog: str, parser, run, argv: list[str] | None, show: str | None = None,
+            cache: Callable[[argparse.Namespace], bool] | None = None) -> int:
     """Parse ``argv``, turn on float64, call ``run(args)``; a ``ValueError`` exits 2, Ctrl-C 130.
 
-    ``show`` names a file under ``args.out`` to print after a successful run.
+    ``show`` names a file under ``args.out`` to print after a successful run. The
+    persistent compilation cache is on unless ``cache(args)`` says otherwise.
     """
     args = parser.parse_args(argv)
     import jax
 
     jax.config.update("jax_enable_x64", True)
+    if cache is None or cache(args):
+        use_compilation_cache()
     try:
         if getattr(args, "cpu_devices", None) is not None:
             from fjsac_jax.devices import use_cpu_cores

@@ -1,11 +1,13 @@
 """``fjsac-compare``: gradient tuning head-to-head with the black-box tuners.
 
-Every method minimises the same loss (``tuning.make_objective``: same train
-stiffness batch, guards, weights and aggregation), from the same starting gains,
-in the same log-space parametrisation and bounds, on the same jitted, vmapped
-simulator, under the same wall-clock budget (compilation included). Cost is
-counted in closed-loop rollouts of the full horizon; a gradient counts as its
-measured cost ``(t_grad / t_forward) × batch``.
+Every method minimises ``fjsac-tune``'s default loss for the controller (the
+same train and guard members, weights and aggregation, built by
+:func:`tuning.members.build_members`), from the same starting gains, in the same
+log-space parametrisation and bounds, on the same jitted, vmapped simulator,
+under the same wall-clock budget (compilation included; the gradient methods
+run their step-size schedule over the budget, so every method uses all of
+it). Cost is counted in closed-loop rollouts of the full horizon; a gradient
+counts as its measured cost ``(t_grad / t_forward) × batch``.
 """
 
 from __future__ import annotations
@@ -25,9 +27,9 @@ from .common import add_cpu_devices_option, jsonable, log, run_cli, versions
 METHODS = ("gradient", "adam", "cmaes", "optuna", "random", "finite_difference")
 #: What each method key runs (the report's legend).
 METHOD_DESCRIPTIONS = {
-    "gradient": "fjsac-tune's default: a population of Adam chains on gradients through the simulator",
-    "adam": "one Adam chain with backtracking (fjsac-tune --method adam, the default before)",
-    "cmaes": "CMA-ES (pycma), each population evaluated as one vmapped batch",
+    "gradient": "a population of Adam chains on gradients through the simulator (fjsac-tune --method population)",
+    "adam": "one Adam chain with backtracking (fjsac-tune --method adam)",
+    "cmaes": "CMA-ES (pycma), each generation one vmapped batch (fjsac-tune --method cmaes)",
     "optuna": "Optuna TPE, one trial at a time",
     "random": "Gaussian random search around the start, batches of 16",
     "finite_difference": "forward-difference gradients feeding the same Adam",
@@ -48,6 +50,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=60.0, help="horizon in s")
     p.add_argument("--eval-k", default="150:900:25", help="held-out stiffness values ('A:B:N' or a list)")
     p.add_argument("--out", default="results/compare", help="output folder")
+    p.add_argument("--warm", action="store_true",
+                   help="keep the persistent compilation cache on (a repeat run's warm start); by default every "
+                   "method and seed starts with cold caches and pays its own compilation")
     p.add_argument("--quick", action="store_true",
                    help="tiny run for tests (fjsac-tune --quick's 20 s horizon and train k, 1 seed, 1.5 s budget)")
     add_cpu_devices_option(p)
@@ -82,53 +87,40 @@ class Budget:
 
 
 def _batched_loss(objective, weights):
-    import jax
+    """``evaluate(thetas) -> (losses, valid)`` on the program CMA-ES in ``fjsac-tune`` uses too."""
+    from tuning.optimizer import batched_loss
 
-    fn = jax.jit(jax.vmap(lambda th: objective.loss(th, weights)))
+    dtype = np.asarray(objective.parametrization.init()).dtype
+    host = type(weights)(*(np.asarray(w, dtype) for w in weights))  # as the tuning loops pass them
 
     def evaluate(thetas: np.ndarray):
-        loss, (terms, _member) = fn(np.asarray(thetas))
+        # Looked up on every call: a cold run clears the objective's cache and compiles it again.
+        loss, (terms, _member) = batched_loss(objective)(np.asarray(thetas, dtype), host)
         diverged = np.asarray(terms.diverged).reshape(len(thetas), -1).max(axis=1) > 0
         return np.asarray(loss, float), ~diverged
 
     return evaluate
 
 
-def run_gradient(objective, weights, budget: Budget, seed: int, method: str, cost: float) -> None:
-    """A gradient tuner of :func:`tuning.run_tuning` (``method`` "population" or "adam") under the budget.
+def run_tuner(objective, weights, budget: Budget, seed: int, method: str, cost: float) -> None:
+    """A method of :func:`tuning.run_tuning` ("population", "adam" or "cmaes") under the budget.
 
-    Exactly ``fjsac-tune``'s default run of that method (its step count and schedule), stopped by the
-    budget if that comes first; ``cost`` is one step's cost in rollouts.
+    Exactly as ``fjsac-tune --method M --time-budget B`` runs it: the gradient methods'
+    step-size schedule spans the budget. ``cost`` is one step's cost in rollouts.
     """
     from tuning.optimizer import run_tuning
-    from tuning.tune import DEFAULT_ITERATIONS
 
     def on_iteration(row):
         losses = np.asarray(row.get("chain_loss", [row["loss"]]), float)
         valid = ~np.asarray(row.get("chain_rejected", [row["rejected"]]), bool)
         budget.report(losses, np.full((len(losses), 1), np.nan), cost, valid)
 
-    res = run_tuning(objective, iterations=DEFAULT_ITERATIONS[method], method=method, seed=seed, weights=weights,
-                     progress=False, time_budget=budget.seconds, on_iteration=on_iteration)
+    res = run_tuning(objective, iterations=10**6, method=method, seed=seed, weights=weights, progress=False,
+                     time_budget=budget.seconds, timed_schedule=method != "cmaes", on_iteration=on_iteration)
     budget.best_theta = res.best_theta
     if res.best_loss < budget.best:  # the single chain's last update, evaluated after the loop
         budget.best = res.best_loss
         budget.curve.append([budget.elapsed(), budget.best, budget.rollouts])
-
-
-def run_cmaes(evaluate, theta0, lower, upper, budget: Budget, seed: int, members: int) -> None:
-    """Pycma CMA-ES, each population evaluated as one vmapped batch."""
-    import cma
-
-    es = cma.CMAEvolutionStrategy(np.asarray(theta0), 0.3, {"bounds": [lower, upper], "seed": seed + 1,
-                                                            "verbose": -9})
-    losses, valid = evaluate(np.asarray(theta0)[None])
-    budget.report(losses, np.asarray(theta0)[None], members, valid)
-    while not budget.done() and not es.stop():
-        pop = np.array(es.ask())
-        losses, valid = evaluate(pop)
-        es.tell(list(pop), list(np.where(np.isfinite(losses), losses, 1e12)))
-        budget.report(losses, pop, members * len(pop), valid)
 
 
 def run_optuna(evaluate, theta0, lower, upper, budget: Budget, seed: int, members: int) -> None:
@@ -233,19 +225,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
     import fjsac_jax as fj
     from fjsac_jax.gains import gains_to_dict, write_json_atomic
-    from tuning.evaluate import evaluate_gains
+    from tuning.evaluate import compare_held_out, held_out_metrics
     from tuning.losses import LossWeights
+    from tuning.members import build_members
     from tuning.objective import make_objective
-    from tuning.parametrization import make_parametrization
-    from tuning.tune import DEFAULT_TRAIN_K, parse_k_list
+    from tuning.tune import _settings, build_parametrization
+    from tuning.tune import build_parser as tune_parser
 
     quick = args.quick
-    duration = 20.0 if quick else args.duration
     budget_s = 1.5 if quick else args.budget_seconds
     seeds = 1 if quick else args.seeds
-    train_k = [200.0, 500.0] if quick else DEFAULT_TRAIN_K
-    guard_k = [] if quick else [0.6 * min(train_k), 1.4 * max(train_k)]
-    eval_k = parse_k_list("180:850:3" if quick else args.eval_k)
     if budget_s <= 0 or seeds < 1:
         raise ValueError("--budget-seconds must be > 0 and --seeds >= 1")
     available = {"cmaes": "cma", "optuna": "optuna"}
@@ -256,33 +245,41 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             continue
         methods.append(m)
     controller = args.controller
+    # fjsac-tune's default loss for this controller: its members, weights, parametrisation and bounds.
+    tune_args = ["--controller", controller, "--duration", str(args.duration)] + (["--quick"] if quick else [])
+    settings = _settings(tune_parser().parse_args(tune_args))
     start = fj.paper_gains(controller)
     base = fj.default_plant()
-    cfg = fj.SimConfig(duration=duration, controller=controller, save_every=10)
-    param = make_parametrization(start, controller, motor_inertias=base.motor_inertias, dt=cfg.dt)
-    guards = fj.plant_batch(base, stiffness=guard_k) if guard_k else None
-    objective = make_objective(param, fj.plant_batch(base, stiffness=train_k), cfg, guards=guards)
-    members = len(train_k) + len(guard_k)
-    weights = LossWeights(*(jax.numpy.asarray(w, float) for w in LossWeights()))
+    cfg = fj.SimConfig(duration=settings["duration"], controller=controller, save_every=settings["save_every"])
+    param = build_parametrization(settings, start, base, cfg.dt)
+    members = build_members(settings, base)
+    objective = make_objective(param, members.train, cfg, guards=members.guards, alpha=settings["cvar_alpha"])
+    n_members = len(members.table)
+    weights = LossWeights(*(jax.numpy.asarray(w, float) for w in LossWeights(**settings["weights"])))
     theta0 = np.asarray(param.init())
-    lower, upper = np.log(param.lower[param.free]), np.log(param.upper[param.free])
+    lower, upper = param.theta_bounds()
     evaluate = _batched_loss(objective, weights)
-    costs = _measure_costs(objective, weights, members, repeats=1 if quick else 3)
-    log(f"a gradient costs {costs['gradient_over_forward']:.2f} forward batches ({costs['gradient']:.1f} rollouts); "
-        f"a population step of {costs['chains']} chains {costs['population'] / members:.2f} "
-        f"({costs['population']:.1f} rollouts)")
+    costs = _measure_costs(objective, weights, n_members, repeats=1 if quick else 3)
+    log(f"{n_members} members; a gradient costs {costs['gradient_over_forward']:.2f} forward batches "
+        f"({costs['gradient']:.1f} rollouts); a population step of {costs['chains']} chains "
+        f"{costs['population'] / n_members:.2f} ({costs['population']:.1f} rollouts)")
     runners = {
-        "gradient": lambda b, s: run_gradient(objective, weights, b, s, "population", costs["population"]),
-        "adam": lambda b, s: run_gradient(objective, weights, b, s, "adam", costs["gradient"]),
-        "cmaes": lambda b, s: run_cmaes(evaluate, theta0, lower, upper, b, s, members),
-        "optuna": lambda b, s: run_optuna(evaluate, theta0, lower, upper, b, s, members),
-        "random": lambda b, s: run_random(evaluate, theta0, lower, upper, b, s, members),
-        "finite_difference": lambda b, s: run_finite_difference(evaluate, theta0, lower, upper, b, s, members),
+        "gradient": lambda b, s: run_tuner(objective, weights, b, s, "population", costs["population"]),
+        "adam": lambda b, s: run_tuner(objective, weights, b, s, "adam", costs["gradient"]),
+        "cmaes": lambda b, s: run_tuner(objective, weights, b, s, "cmaes", n_members * _cma_popsize(theta0.size)),
+        "optuna": lambda b, s: run_optuna(evaluate, theta0, lower, upper, b, s, n_members),
+        "random": lambda b, s: run_random(evaluate, theta0, lower, upper, b, s, n_members),
+        "finite_difference": lambda b, s: run_finite_difference(evaluate, theta0, lower, upper, b, s, n_members),
     }
-    results: dict[str, Any] = {m: {"curves": [], "final_gains": [], "final_loss": []} for m in methods}
-    # Seed-major order spreads the VM's drift in speed evenly over the methods; every run starts
-    # cold (jax.clear_caches()), so each pays its own compilation inside its budget, as a fresh
-    # fjsac-tune would. --quick (a smoke test of the outputs) keeps the caches warm.
+    cold = not (quick or args.warm)
+    if cold:  # nothing from an earlier process either
+        jax.config.update("jax_enable_compilation_cache", False)
+    results: dict[str, Any] = {m: {"curves": [], "final_gains": [], "final_loss": [], "seconds_used": []}
+                               for m in methods}
+    # Seed-major order spreads the VM's drift in speed evenly over the methods. Every run starts
+    # with empty in-memory caches (jax.clear_caches()), so it traces and compiles (cold) or loads
+    # from the persistent cache (--warm) inside its budget, as a fresh fjsac-tune would. --quick
+    # (a smoke test of the outputs) keeps the caches.
     for seed in range(seeds):
         for method in methods:
             log(f"{method}, seed {seed}: {budget_s:g} s budget")
@@ -296,28 +293,51 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             results[method]["curves"].append(budget.curve)
             results[method]["final_gains"].append(gains_to_dict(gains, controller))
             results[method]["final_loss"].append(budget.best)
-            log(f"  best loss {budget.best:.4f} after {budget.rollouts:.0f} rollouts")
-    log("held-out evaluation of every final gain set")
-    paper_eval = evaluate_gains(start, eval_k, cfg.replace(save_every=1))
+            results[method]["seconds_used"].append(budget.curve[-1][0] if budget.curve else 0.0)
+            log(f"  best loss {budget.best:.4f} after {budget.rollouts:.0f} rollouts; first point after "
+                f"{budget.curve[0][0] if budget.curve else float('nan'):.1f} s")
+    log("held-out check of every final gain set (held-out stiffness values and paths)")
+    eval_cfg = cfg.replace(save_every=1)
+    held = members.held_out
+    paper_per = held_out_metrics(start, held, eval_cfg)
+    paper_summary = None
     for method, entry in results.items():
         evals = []
         for g in entry["final_gains"]:
             gains, _ = fj.gains_from_dict(g)
-            evals.append(evaluate_gains(gains, eval_k, cfg.replace(save_every=1))["summary"])
-        entry["heldout"] = {"per_seed": evals, "median": {k: float(np.median([e[k] for e in evals]))
-                                                          for k in evals[0]}}
+            checked = compare_held_out(paper_per, held_out_metrics(gains, held, eval_cfg), held)
+            paper_summary = {p["path"]: p["paper"]["summary"] for p in checked["paths"]}
+            evals.append({p["path"]: {"summary": p["tuned"]["summary"], "ratios": p["ratios"],
+                                      "stable_from": p["tuned"]["edge"]["stable_from"]} for p in checked["paths"]})
+        entry["heldout"] = {"per_seed": evals, "median": _median_heldout(evals)}
     verdict = _verdict(results)
-    out = {"budget_seconds": budget_s, "seeds": seeds, "train_k": train_k, "guard_k": guard_k,
-           "eval_k": eval_k, "duration": duration, "costs": costs, "gradient_cost_rollouts": costs["gradient"],
-           "gradient_over_forward": costs["gradient_over_forward"], "methods": results,
-           "paper_heldout": paper_eval["summary"], "verdict": verdict, "cold_caches": not quick,
-           "versions": versions()}
-    out["goals"] = goal_checks(out)
+    out = {"budget_seconds": budget_s, "seeds": seeds, "loss": {"paths": settings["paths"],
+           "train_k": settings["train_k"], "guard_k": settings["guard_k"], "tie": settings["tie"],
+           "weights": settings["weights"], "members": n_members}, "eval_paths": held.paths,
+           "eval_k": settings["eval_k"], "duration": settings["duration"], "costs": costs,
+           "gradient_cost_rollouts": costs["gradient"], "gradient_over_forward": costs["gradient_over_forward"],
+           "methods": results, "paper_heldout": paper_summary, "verdict": verdict, "cold_caches": cold,
+           "warm_cache": bool(args.warm), "versions": versions()}
     path = Path(args.out)
     path.mkdir(parents=True, exist_ok=True)
     write_json_atomic(path / "compare.json", jsonable(out))
     _plot(path / "compare.png", results)
     _report(path / "report.md", out)
+    return out
+
+
+def _cma_popsize(n: int) -> int:
+    """The default population size of pycma for n parameters, 4 + ⌊3 ln n⌋."""
+    return 4 + int(3 * math.log(n))
+
+
+def _median_heldout(evals: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per path, the median over seeds of each summary value and ratio."""
+    out = {}
+    for path in evals[0]:
+        out[path] = {}
+        for part in ("summary", "ratios"):
+            out[path][part] = {k: float(np.median([e[path][part][k] for e in evals])) for k in evals[0][path][part]}
     return out
 
 
@@ -379,54 +399,42 @@ def _median_final(out: dict[str, Any], method: str) -> float:
     return float(np.median(out["methods"][method]["final_loss"]))
 
 
-def goal_checks(out: dict[str, Any]) -> dict[str, Any]:
-    """The issue's goals for the default gradient tuner against CMA-ES and the paper gains."""
-    from tuning.evaluate import GOAL
-
-    checks: dict[str, Any] = {}
-    methods = out["methods"]
-    if "gradient" in methods and "cmaes" in methods:
-        target = _median_final(out, "cmaes")
-        reach = float(np.median([time_to_reach(c, target) for c in methods["gradient"]["curves"]]))
-        checks["final_loss_at_or_below_cmaes"] = _median_final(out, "gradient") <= target
-        checks["reaches_cmaes_final_within_a_third"] = reach <= out["budget_seconds"] / 3
-        checks["seconds_to_cmaes_final"] = reach
-    if "gradient" in methods:
-        paper = out["paper_heldout"]
-        held = methods["gradient"]["heldout"]["median"]
-        for name in ("worst_overshoot", "model_error_rms", "torque_peak"):
-            ratio = held[name] / paper[name]
-            checks[f"heldout_{name}_ratio"] = ratio
-            checks[f"heldout_{name}_ok"] = ratio <= GOAL[name]
-        per_seed = methods["gradient"]["heldout"]["per_seed"]
-        checks["heldout_no_divergence"] = all(e["diverged_count"] == 0 for e in per_seed)
-    return checks
+def _worst_ratio(median: dict[str, Any], key: str) -> float:
+    values = [p["ratios"][key] for p in median.values() if not np.isnan(p["ratios"][key])]
+    return max(values) if values else float("nan")
 
 
 def _report(path: Path, out: dict[str, Any]) -> None:
     costs = out["costs"]
     methods = out["methods"]
-    caches = ("compilation included: every run starts with cold caches" if out["cold_caches"]
+    loss = out["loss"]
+    caches = ("every run starts with cold caches and pays its compilation" if out["cold_caches"] else
+              "warm persistent compilation cache (--warm): each run loads its programs" if out["warm_cache"]
               else "--quick: caches kept warm between runs")
     lines = ["# Gradient tuning vs black-box tuners", "",
-             f"Same loss, train batch {out['train_k']} (+ guards {out['guard_k']}), start (paper gains), "
-             f"parametrisation, bounds and simulator; {out['budget_seconds']:g} s per method and seed "
-             f"({caches}), {out['seeds']} seeds, run seed by seed. "
-             f"After compilation a gradient costs {costs['gradient_over_forward']:.2f} forward batches "
-             f"({costs['gradient']:.1f} rollouts) and a population step of {costs['chains']} chains "
-             f"{costs['population']:.1f} rollouts.", "",
-             "| method | median final loss (range) | median rollouts used | held-out worst overshoot (m) | "
-             "held-out RMS model error (m) | held-out peak torque (N·m) | diverged |", "|---|---|---|---|---|---|---|"]
+             f"fjsac-tune's default loss for the controller: paths {', '.join(loss['paths'])}, train k "
+             f"{[round(k, 1) for k in loss['train_k']]} (+ guards {[round(k, 1) for k in loss['guard_k']]}), "
+             f"{loss['members']} members, tie {loss['tie'] or 'none'}; the same start (paper gains), "
+             f"parametrisation, bounds and simulator; {out['budget_seconds']:g} s per method and seed, compilation "
+             f"included ({caches}), {out['seeds']} seeds, run seed by seed. The gradient methods run their "
+             f"step-size schedule over the budget. After compilation a gradient costs "
+             f"{costs['gradient_over_forward']:.2f} forward batches ({costs['gradient']:.1f} rollouts) and a "
+             f"population step of {costs['chains']} chains {costs['population']:.1f} rollouts.", "",
+             f"Held out: {', '.join(out['eval_paths'])}, each at {len(out['eval_k'])} stiffness values; ratios are "
+             "tuned / paper gains, the worst over the paths (median over seeds).", "",
+             "| method | median final loss (range) | first point [s] | budget used [s] | median rollouts | "
+             "held-out worst overshoot | held-out worst RMS model error | held-out worst peak torque | "
+             "seeds with a held-out divergence |", "|---|---|---|---|---|---|---|---|---|"]
     for method, entry in methods.items():
-        h = entry["heldout"]["median"]
+        med = entry["heldout"]["median"]
         rollouts = np.median([c[-1][2] if c else 0 for c in entry["curves"]])
+        first = np.median([c[0][0] if c else np.nan for c in entry["curves"]])
         finals = entry["final_loss"]
-        lines.append(f"| {method} | {np.median(finals):.4f} ({min(finals):.4f}–{max(finals):.4f}) | {rollouts:.0f} | "
-                     f"{h['worst_overshoot']:.4f} | {h['model_error_rms']:.4f} | {h['torque_peak']:.2f} | "
-                     f"{h['diverged_count']:.0f} |")
-    p = out["paper_heldout"]
-    lines.append(f"| paper gains | — | — | {p['worst_overshoot']:.4f} | {p['model_error_rms']:.4f} | "
-                 f"{p['torque_peak']:.2f} | {p['diverged_count']} |")
+        diverged = sum(any(p["summary"]["diverged_count"] for p in e.values()) for e in entry["heldout"]["per_seed"])
+        lines.append(f"| {method} | {np.median(finals):.4f} ({min(finals):.4f}–{max(finals):.4f}) | {first:.1f} | "
+                     f"{np.median(entry['seconds_used']):.0f} | {rollouts:.0f} | "
+                     f"{_worst_ratio(med, 'worst_overshoot'):.3f}× | {_worst_ratio(med, 'model_error_rms'):.3f}× | "
+                     f"{_worst_ratio(med, 'torque_peak'):.3f}× | {diverged} of {len(finals)} |")
     lines += ["", "Methods: " + "; ".join(f"**{m}**: {METHOD_DESCRIPTIONS[m]}" for m in methods) + ".", ""]
     ranked = sorted(methods, key=lambda m: _median_final(out, m))
     lines += ["## Verdict", "",
@@ -441,24 +449,6 @@ def _report(path: Path, out: dict[str, Any]) -> None:
             lines.append(f"- vs **{method}**: the gradient tuner did **not** reach its median final loss "
                          f"{v['their_median_final_loss']:.4f} within the budget (gradient: "
                          f"{v['gradient_final_loss']:.4f}).")
-    checks = out.get("goals", {})
-    if checks:
-        lines += ["", "## Goals (issue: make gradient tuning beat CMA-ES)", ""]
-        if "final_loss_at_or_below_cmaes" in checks:
-            yes = "yes" if checks["final_loss_at_or_below_cmaes"] else "no"
-            lines.append(f"- median final loss at or below CMA-ES's: **{yes}**")
-            yes = "yes" if checks["reaches_cmaes_final_within_a_third"] else "no"
-            lines.append(f"- reaches CMA-ES's median final loss within a third of the budget "
-                         f"({out['budget_seconds'] / 3:.0f} s): **{yes}** "
-                         f"({checks['seconds_to_cmaes_final']:.1f} s)")
-        for name, limit in (("worst_overshoot", 0.10), ("model_error_rms", 0.12), ("torque_peak", 1.0)):
-            key = f"heldout_{name}_ratio"
-            if key in checks:
-                yes = "yes" if checks[f"heldout_{name}_ok"] else "no"
-                lines.append(f"- held-out {name.replace('_', ' ')}: {checks[key]:.3f}× the paper gains' "
-                             f"(goal ≤ {limit:g}×): **{yes}**")
-        if "heldout_no_divergence" in checks:
-            lines.append(f"- no held-out divergence: **{'yes' if checks['heldout_no_divergence'] else 'no'}**")
     if "gradient" in methods:
         lines += ["", "The gradient row is gradient-only: no black-box phase; its selection step only decides "
                   "which Adam chains continue (see `tuning/population.py`)."]
@@ -474,7 +464,8 @@ def _margin(out: dict[str, Any], ranked: list[str]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
-    return run_cli("fjsac-compare", build_parser(), run, argv, show="report.md")
+    return run_cli("fjsac-compare", build_parser(), run, argv, show="report.md",
+                   cache=lambda args: args.warm or args.quick)
 
 
 if __name__ == "__main__":

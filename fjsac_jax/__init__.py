@@ -41,6 +41,12 @@ from .paths import circle_path as circle_path
 from .paths import load_path_csv as load_path_csv
 from .paths import path_from_option as path_from_option
 from .reference_model import ReferenceModel as ReferenceModel
+from .scenario import Scenario as Scenario
+from .scenario import concat_scenarios as concat_scenarios
+from .scenario import member_path as member_path
+from .scenario import scenario_grid as scenario_grid
+from .scenario import scenario_size as scenario_size
+from .scenario import take_members as take_members
 from .simulate import Rollout as Rollout
 from .simulate import simulate as simulate
 from .simulate import simulate_batch as simulate_batch
@@ -50,8 +56,11 @@ from .sweep import device_mesh as device_mesh
 from .sweep import sweep as sweep
 from .trajectory import Trajectory as Trajectory
 from .trajectory import circle_trajectory as circle_trajectory
+from .trajectory import pad_trajectory as pad_trajectory
 from .trajectory import polyline_trajectory as polyline_trajectory
+from .trajectory import reverse_trajectory as reverse_trajectory
 from .trajectory import square_trajectory as square_trajectory
+from .trajectory import stack_trajectories as stack_trajectories
 
 try:
     __version__ = version("fjsac-jax")

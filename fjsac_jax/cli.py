@@ -9,6 +9,7 @@ import sys
 import numpy as np
 
 from . import metrics as _metrics
+from .compilation import use_compilation_cache
 from .config import SimConfig
 from .gains import CONTROLLERS, load_gains, paper_gains
 from .params import default_plant
@@ -62,6 +63,7 @@ def main(argv: list[str] | None = None) -> int:
 
     if not args.float32:
         jax.config.update("jax_enable_x64", True)
+    use_compilation_cache()
     try:
         if len(args.stiffness) not in (1, 2):
             raise ValueError("--stiffness takes one or two values")

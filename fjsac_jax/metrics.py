@@ -92,11 +92,15 @@ def path_projections(
     wp, ts = jnp.asarray(trajectory.waypoints), jnp.asarray(trajectory.times)  # traced rows index them
     n_seg = wp.shape[0] - 1
     seg = wp[1:] - wp[:-1]
-    direction = seg / jnp.linalg.norm(seg, axis=-1, keepdims=True)
+    length = jnp.sqrt(seg[:, 0] ** 2 + seg[:, 1] ** 2)
+    moving = length > 0  # a zero-length segment is a rest (padding): no direction, no residual window
+    direction = seg / jnp.where(moving, length, 1.0)[:, None]
     normal = jnp.stack([-direction[:, 1], direction[:, 0]], axis=-1)
-    eps = 1e-9 * (1.0 + ts[-1])  # t_n = n·dt may land a rounding error off a window edge
+    # t_n = n·dt may land a rounding error off a window edge (the end of the path sets the scale:
+    # a padded path's last time is a rest far beyond it).
+    eps = 1e-9 * (1.0 + jnp.max(jnp.where(jnp.concatenate([moving[:1], moving]), ts, 0.0)))
     s = jnp.clip(jnp.searchsorted(ts, t + eps, side="right") - 1, 0, n_seg - 1)
-    in_side = (t >= ts[s] + SETTLE_TIME - eps) & (t < ts[s + 1] - eps)
+    in_side = (t >= ts[s] + SETTLE_TIME - eps) & (t < ts[s + 1] - eps) & moving[s]
     cross = _project(x_r, wp[s], normal[s])
     index = corner_indices(trajectory)
     n_corners = index.shape[0]
@@ -104,8 +108,9 @@ def path_projections(
         corner, along = jnp.zeros(t.shape, jnp.int32), jnp.zeros_like(t)
         corner_end, along_end = corner, along
     else:
-        t_c = ts[index]
-        window = jnp.minimum(overshoot_window, ts[index + 1] - t_c)
+        # An empty corner slot (index 0, padding) gets an infinite time: no row falls in its window.
+        t_c = jnp.where(index > 0, ts[index], jnp.inf)
+        window = jnp.where(index > 0, jnp.minimum(overshoot_window, ts[index + 1] - ts[index]), 0.0)
         c = jnp.clip(jnp.searchsorted(t_c, t + eps, side="right") - 1, 0, n_corners - 1)
         in_window = (t >= t_c[c] - eps) & (t <= t_c[c] + window[c] + eps)
         corner = jnp.where(in_window, c, n_corners).astype(jnp.int32)

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .params import PlantParams, default_plant
-from .trajectory import Trajectory, circle_trajectory, polyline_trajectory, square_trajectory
+from .trajectory import Trajectory, circle_trajectory, polyline_trajectory, reverse_trajectory, square_trajectory
 
 #: Built-in paths of ``--path``.
 BUILTIN_PATHS = ("square", "circle")
@@ -134,25 +134,43 @@ def load_path_csv(path: str | Path, plant: PlantParams | None = None) -> Traject
     return trajectory
 
 
+#: Suffix of a ``--path`` value that runs the path backwards (``square:reversed`` is the square clockwise).
+REVERSED = ":reversed"
+
+
 def path_from_option(text: str, duration: float, plant: PlantParams | None = None) -> Trajectory:
     """The trajectory of a ``--path`` value: ``square``, ``circle`` or a CSV file name.
+
+    Each may be followed by ``:reversed``: the same path run backwards in the same time.
 
     Raises:
         ValueError: for an unknown name, a missing file or an invalid file.
     """
+    if text.endswith(REVERSED):
+        return reverse_trajectory(path_from_option(text[: -len(REVERSED)], duration, plant))
     if text == "square":
         return square_trajectory()
     if text == "circle":
         return circle_path(duration)
     if not Path(text).is_file():
-        raise ValueError(f"--path must be one of {BUILTIN_PATHS} or a CSV file with columns t,x,y; "
-                         f"{text!r} is neither")
+        raise ValueError(f"--path must be one of {BUILTIN_PATHS} or a CSV file with columns t,x,y (each optionally "
+                         f"followed by {REVERSED}); {text!r} is neither")
     return load_path_csv(text, plant)
 
 
-def add_path_option(parser) -> None:
-    """``--path square|circle|FILE.csv`` for a command-line tool."""
-    parser.add_argument("--path", default="square", metavar="square|circle|FILE.csv",
-                        help="desired path: the paper's square (default), a circle of radius 6 m at the square's "
-                        "speed, or a CSV file with a header t,x,y (waypoints joined by straight segments, times "
-                        "from 0 strictly increasing, inside the arm's reach)")
+_PATH_HELP = ("the paper's square (counter-clockwise), a circle of radius 6 m at the square's speed, or a CSV file "
+              "with a header t,x,y (waypoints joined by straight segments, times from 0 strictly increasing, inside "
+              f"the arm's reach); append {REVERSED} to run any of them backwards (square{REVERSED} is the square "
+              "clockwise)")
+
+
+def add_path_option(parser, *, multiple: bool = False, default: str | list[str] = "square") -> None:
+    """``--path square|circle|FILE.csv[:reversed]`` for a command-line tool (repeatable with ``multiple``)."""
+    metavar = f"square|circle|FILE.csv[{REVERSED}]"
+    if multiple:
+        parser.add_argument("--path", action="append", default=None, metavar=metavar,
+                            help=f"desired path to tune on, repeatable (several paths are tuned for at once; "
+                            f"default: {' '.join(default) if isinstance(default, list) else default}): {_PATH_HELP}")
+    else:
+        parser.add_argument("--path", default=default, metavar=metavar, help=f"desired path: {_PATH_HELP} "
+                            "(default square)")

@@ -17,8 +17,9 @@ from .dynamics import RK4_STAGE, inverse_kinematics, kinematic_terms, plant_deri
 from .gains import Gains, validate_gains
 from .params import PlantParams, validate_plant
 from .reference_model import ReferenceModel, reference_derivative, reference_from_config, validate_reference
+from .scenario import Scenario, as_scenario
 from .stability import check_step_size
-from .trajectory import Trajectory, desired_state, square_trajectory, validate_trajectory
+from .trajectory import Trajectory, desired_state, is_batched, square_trajectory, validate_trajectory
 
 #: A state entry above this magnitude counts as divergence (keeps frozen states finite).
 STATE_BOUND = 1e6
@@ -202,12 +203,15 @@ def run_loop(
     *,
     batched: bool = False,
     gains_batched: bool = False,
+    paths_batched: bool = False,
 ):
     """Run ``num_rows * save_every`` steps from step index ``start``.
 
     Returns ``(final_state, t, u_m, packed)``: the times (num_rows,) and
     commands (num_rows, 4) of the recorded rows, and the packed rows
     (num_rows, F) with the fields of :data:`ROW_FIELDS` (then K if recorded).
+    With ``paths_batched`` (a batch whose members have their own paths, the
+    trajectory batch-last) the commands are per member, (num_rows, 4, B).
 
     One row is recorded every ``save_every`` steps (the first of each block).
     ``static.remat`` applies ``jax.checkpoint``: per step with a policy that
@@ -226,7 +230,9 @@ def run_loop(
             fn = make_step(plant_, gains_, reference, trajectory, dt, bound, static.controller, static.record_gains)
             return fn(state_, inputs_)
 
-        vstep = jax.vmap(member_step, in_axes=(-1, -1 if gains_batched else None, -1, None), out_axes=(-1, -1))
+        input_axes = (None, -1) if paths_batched else None
+        vstep = jax.vmap(member_step, in_axes=(-1, -1 if gains_batched else None, -1, input_axes),
+                         out_axes=(-1, -1))
 
         def step(carry, inputs_):
             return vstep(plant, gains, carry, inputs_)
@@ -241,8 +247,12 @@ def run_loop(
     skip = se - 1
     # t_n = n·dt as a product (SPEC §6), and the desired state, for every step at once.
     t = (start + jnp.arange(num_rows * se)).astype(state.x.dtype) * dt
-    x_rd, xd_rd = jax.vmap(desired_state, in_axes=(None, 0))(trajectory, t)
-    inputs = (t.reshape(num_rows, se), jnp.concatenate([x_rd, xd_rd], axis=-1).reshape(num_rows, se, 4))
+    desired = jax.vmap(desired_state, in_axes=(None, 0))
+    if paths_batched:  # one path per member: commands (steps, 4, B)
+        desired = jax.vmap(desired, in_axes=(-1, None), out_axes=-1)
+    x_rd, xd_rd = desired(trajectory, t)
+    u_m = jnp.concatenate([x_rd, xd_rd], axis=1)
+    inputs = (t.reshape(num_rows, se), u_m.reshape((num_rows, se) + u_m.shape[1:]))
 
     def block(carry, blk):
         t_blk, u_blk = blk
@@ -267,7 +277,8 @@ def row_field(packed: jax.Array, name: str) -> jax.Array:
     return jax.lax.slice_in_dim(packed, lo, hi, axis=1)
 
 
-def _rows_to_rollout(final, t, u_m, packed, trajectory, static: _Static, batched: bool) -> Rollout:
+def _rows_to_rollout(final, t, u_m, packed, trajectory, static: _Static, batched: bool,
+                     paths_batched: bool = False) -> Rollout:
     """A :class:`Rollout` from :func:`run_loop`'s output (batch-first if ``batched``)."""
     fields = {name: row_field(packed, name) for name in ROW_FIELDS}
     k = None
@@ -279,10 +290,14 @@ def _rows_to_rollout(final, t, u_m, packed, trajectory, static: _Static, batched
         fields = {name: jnp.moveaxis(v, -1, 0) for name, v in fields.items()}
         k = None if k is None else jnp.moveaxis(k, -1, 0)
         t = jnp.broadcast_to(t, (size,) + t.shape)
-        x_rd = jnp.broadcast_to(x_rd, (size,) + x_rd.shape)
         final = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, -1, 0), final)
-        # Every field leads with the batch, the shared trajectory too (as under jax.vmap).
-        trajectory = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (size,) + a.shape), trajectory)
+        # Every field leads with the batch, a shared trajectory too (as under jax.vmap).
+        if paths_batched:
+            x_rd = jnp.moveaxis(x_rd, -1, 0)
+            trajectory = jax.tree_util.tree_map(lambda a: jnp.moveaxis(a, -1, 0), trajectory)
+        else:
+            x_rd = jnp.broadcast_to(x_rd, (size,) + x_rd.shape)
+            trajectory = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (size,) + a.shape), trajectory)
     if k is not None:
         k = k.reshape(k.shape[:-1] + (-1, 4))
     return Rollout(
@@ -332,14 +347,16 @@ def batch_last(tree):
 
 
 def prepare_batch(plants, gains, reference, trajectory, dt, bound, static: _Static, gains_batched: bool):
-    """:func:`prepare_member` for a batch; plants, gains (if batched) and states come out batch-last."""
-    fn = functools.partial(prepare_member, reference=reference, trajectory=trajectory, dt=dt, bound=bound,
-                           static=static)
+    """:func:`prepare_member` for a batch; plants, gains and paths (those batched) and states come out batch-last."""
+    fn = functools.partial(prepare_member, reference=reference, dt=dt, bound=bound, static=static)
     g_axis = 0 if gains_batched else None
+    p_axis = 0 if is_batched(trajectory) else None
     plants, gains, reference, trajectory, dt, bound, states = jax.vmap(
-        fn, in_axes=(0, g_axis), out_axes=(0, g_axis, None, None, None, None, 0)
-    )(plants, gains)
+        lambda plant, gain, path: fn(plant, gain, trajectory=path), in_axes=(0, g_axis, p_axis),
+        out_axes=(0, g_axis, None, p_axis, None, None, 0),
+    )(plants, gains, trajectory)
     gains = batch_last(gains) if gains_batched else gains
+    trajectory = batch_last(trajectory) if p_axis is not None else trajectory
     return batch_last(plants), gains, reference, trajectory, dt, bound, batch_last(states)
 
 
@@ -353,24 +370,25 @@ def rollout_batch(
     static: _Static,
     gains_batched: bool = False,
 ) -> Rollout:
-    """Unchecked, un-jitted batched rollout; ``plants`` (and ``gains`` if batched) lead with B.
+    """Unchecked, un-jitted batched rollout; ``plants`` (and ``gains`` and ``trajectory`` if batched) lead with B.
 
     The same closed loop as :func:`rollout`, vmapped over the members inside the
     scan with the batch on the last axis (see :func:`run_loop`); the returned
     :class:`Rollout` is batch-first, like ``jax.vmap(rollout)``.
     """
+    paths_batched = is_batched(trajectory)
     if np.shape(plants.stiffness)[0] == 1:  # one member: the unbatched loop is faster
         squeeze = functools.partial(jax.tree_util.tree_map, lambda a: a[0])
-        one = rollout(squeeze(plants), squeeze(gains) if gains_batched else gains, reference, trajectory, dt,
-                      bound, static)
+        one = rollout(squeeze(plants), squeeze(gains) if gains_batched else gains, reference,
+                      squeeze(trajectory) if paths_batched else trajectory, dt, bound, static)
         return jax.tree_util.tree_map(lambda a: a[None], one)
     TRACE_COUNT[0] += 1
     plants, gains, reference, trajectory, dt, bound, states = prepare_batch(
         plants, gains, reference, trajectory, dt, bound, static, gains_batched
     )
     out = run_loop(plants, gains, reference, trajectory, dt, bound, states, static, static.num_rows,
-                   batched=True, gains_batched=gains_batched)
-    return _rows_to_rollout(*out, trajectory, static, batched=True)
+                   batched=True, gains_batched=gains_batched, paths_batched=paths_batched)
+    return _rows_to_rollout(*out, trajectory, static, batched=True, paths_batched=paths_batched)
 
 
 _rollout_jit = jax.jit(rollout, static_argnames=("static",))
@@ -398,15 +416,22 @@ def prepare(
     reference = validate_reference(reference if reference is not None else reference_from_config(config))
     if batch and np.ndim(plant.stiffness) != 2:
         raise ValueError("simulate_batch needs plants with a leading batch axis (e.g. from plant_batch)")
+    if is_batched(trajectory):
+        size = np.shape(plant.stiffness)[0] if batch else None
+        if size is None or np.shape(trajectory.waypoints)[0] != size:
+            raise ValueError(f"a batched trajectory needs one path per batch member: {size} members, "
+                             f"{np.shape(trajectory.waypoints)[0]} paths")
     # Checks that need values run on whatever is concrete; under a transformation they step aside.
     if not is_traced(plant, gains):
         check_step_size(plant, gains, config.dt)
     if not is_traced(plant.link_lengths, trajectory):
         l_sum = np.sum(np.asarray(plant.link_lengths), axis=-1)
         l_diff = np.abs(np.diff(np.asarray(plant.link_lengths), axis=-1))[..., 0]
-        r0 = float(np.linalg.norm(np.asarray(trajectory.waypoints)[0]))
-        if np.any(r0 > l_sum) or np.any(r0 < l_diff):
-            raise ValueError(f"the first waypoint (radius {r0:.3f} m) is out of the arm's reach")
+        r0 = np.linalg.norm(np.asarray(trajectory.waypoints)[..., 0, :], axis=-1)
+        bad = (r0 > l_sum) | (r0 < l_diff)
+        if np.any(bad):
+            raise ValueError(f"the first waypoint (radius {float(np.max(np.where(bad, r0, 0))):.3f} m) is out "
+                             "of the arm's reach")
     return plant, gains, trajectory, reference
 
 
@@ -447,7 +472,7 @@ def simulate(
 
 
 def simulate_batch(
-    plants: PlantParams,
+    plants: PlantParams | Scenario,
     gains: Gains,
     config: SimConfig = SimConfig(),
     *,
@@ -458,10 +483,12 @@ def simulate_batch(
     """:func:`simulate` vmapped over a leading batch axis of ``plants``.
 
     Args:
-        plants: batched plant parameters (see :func:`plant_batch`).
+        plants: batched plant parameters (see :func:`plant_batch`), or a :class:`Scenario`
+            (a plant and a path per member).
         gains: one gain set for all members, or batched with ``gains_batched=True``.
         config: as for :func:`simulate`.
-        trajectory: as for :func:`simulate` (shared by all members).
+        trajectory: as for :func:`simulate` (shared by all members), or batched (one per member,
+            see :func:`stack_trajectories`).
         reference: as for :func:`simulate` (shared by all members).
         gains_batched: whether ``gains`` carry the same leading batch axis.
 
@@ -474,6 +501,7 @@ def simulate_batch(
         >>> fj.simulate_batch(batch, fj.paper_gains()).y.shape[0]
         2
     """
+    plants, trajectory = as_scenario(plants, trajectory)
     plants, gains, trajectory, reference = prepare(
         plants, gains, config, trajectory, reference, batch=True, gains_batched=gains_batched
     )

@@ -25,8 +25,9 @@ from .gains import Gains
 from .metrics import Metrics, empty_stats, finalize_stats, merge_stats, metric_stats
 from .params import PlantParams
 from .reference_model import ReferenceModel
+from .scenario import Scenario, as_scenario
 from .simulate import prepare, prepare_batch, row_field, run_loop, static_config
-from .trajectory import Trajectory
+from .trajectory import Trajectory, is_batched
 
 
 class SweepResult(NamedTuple):
@@ -63,16 +64,17 @@ def sweep_batch(
     The batch runs batch-last inside the scan (see :func:`fjsac_jax.simulate.run_loop`);
     the metrics of each time chunk are vmapped over the members and merged.
     """
+    paths = -1 if is_batched(trajectory) else None
     plants, gains, reference, trajectory, dt, bound, states = prepare_batch(
         plants, gains, reference, trajectory, dt, bound, static, gains_batched
     )
-    stats_of = jax.vmap(metric_stats, in_axes=(None, -1, -1, None, -1, -1, None), out_axes=-1)
+    stats_of = jax.vmap(metric_stats, in_axes=(None, -1, -1, paths, -1, -1, paths), out_axes=-1)
 
     def chunk(carry, index):
         states, stats = carry
         states, t, u_m, packed = run_loop(
             plants, gains, reference, trajectory, dt, bound, states, static, time_chunk, index * time_chunk,
-            batched=True, gains_batched=gains_batched,
+            batched=True, gains_batched=gains_batched, paths_batched=paths is not None,
         )
         y, y_m = row_field(packed, "y")[:, :2], row_field(packed, "y_m")[:, :2]
         deflection = row_field(packed, "q") - row_field(packed, "q_m")
@@ -138,7 +140,7 @@ def _gather(tree):
 
 
 def sweep(
-    plants: PlantParams,
+    plants: PlantParams | Scenario,
     gains: Gains,
     config: SimConfig = SimConfig(),
     *,
@@ -155,10 +157,12 @@ def sweep(
     """SPEC §7 metrics and divergence of every member of a plant batch.
 
     Args:
-        plants: batched plants (leading axis B; see :func:`plant_batch`).
+        plants: batched plants (leading axis B; see :func:`plant_batch`), or a :class:`Scenario`
+            (plants and paths, one per member).
         gains: one gain set, or batched (B, ...) with ``gains_batched=True``.
         config: simulation settings (``save_every`` is ignored: metrics use every step).
-        trajectory: desired path (the square by default).
+        trajectory: desired path (the square by default), or one per member (a batched
+            :class:`Trajectory`, see :func:`stack_trajectories`).
         reference: traced reference model (default from ``config``).
         gains_batched: whether gains carry the batch axis.
         chunk_size: members per compiled call (rounded up to a multiple of the devices).
@@ -185,6 +189,7 @@ def sweep(
     if not isinstance(chunk_size, int) or chunk_size < 1 or not isinstance(time_chunk, int) or time_chunk < 1:
         raise ValueError(f"chunk_size and time_chunk must be integers >= 1, got {chunk_size}, {time_chunk}")
     config = config.replace(save_every=1, record_gains=False)
+    plants, trajectory = as_scenario(plants, trajectory)
     plants, gains, trajectory, reference = prepare(
         plants, gains, config, trajectory, reference, batch=True, gains_batched=gains_batched
     )
@@ -206,7 +211,8 @@ def sweep(
             idx = np.minimum(np.arange(chunk.start, chunk.start + size), total - 1)  # pad with the last member
             chunk_plants = jax.device_put(_take(plants, idx), shard)
             chunk_gains = jax.device_put(_take(gains, idx), shard) if gains_batched else gains
-            m, dtime = _sweep_chunk(chunk_plants, chunk_gains, reference, trajectory, config.dt,
+            chunk_paths = jax.device_put(_take(trajectory, idx), shard) if is_batched(trajectory) else trajectory
+            m, dtime = _sweep_chunk(chunk_plants, chunk_gains, reference, chunk_paths, config.dt,
                                     config.divergence_bound, static, tc, config.num_steps // tc, gains_batched)
             m, dtime = _gather((m, dtime))
             keep = chunk.stop - chunk.start

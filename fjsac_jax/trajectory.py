@@ -13,6 +13,8 @@ from ._validate import as_array, is_traced
 
 #: An interior waypoint is a corner when the path turns there by more than this (SPEC §7a) [deg].
 CORNER_ANGLE_DEG = 1.0
+#: Time between the rest waypoints that :func:`pad_trajectory` appends after a path's end [s].
+PAD_INTERVAL = 1e6
 
 
 class Trajectory(NamedTuple):
@@ -20,7 +22,13 @@ class Trajectory(NamedTuple):
 
     Between waypoints the desired point moves at constant velocity; after the
     last time it rests on the last waypoint. ``corners`` lists the interior
-    waypoints that are corners of the SPEC §7 metrics (None: all of them).
+    waypoints that are corners of the SPEC §7 metrics (None: all of them); an
+    entry 0 is an empty slot (waypoint 0 is never a corner).
+
+    With a leading batch axis on every field (see :func:`stack_trajectories`)
+    each member of a batch has its own path: shorter paths are padded with
+    rests (repeated last waypoints) and empty corner slots, which the desired
+    state, the metrics and the losses treat like the time after the path's end.
     """
 
     waypoints: jax.Array  # (K+1, 2) positions [m]
@@ -29,10 +37,66 @@ class Trajectory(NamedTuple):
 
 
 def corner_indices(trajectory: Trajectory):
-    """Indices of the corner waypoints, (C,) (all interior waypoints when ``corners`` is None)."""
+    """Indices of the corner waypoints, (C,) (all interior waypoints when ``corners`` is None); 0 = empty slot."""
     if trajectory.corners is None:
         return np.arange(1, trajectory.waypoints.shape[0] - 1, dtype=np.int32)
     return trajectory.corners
+
+
+def is_batched(trajectory: Trajectory) -> bool:
+    """Whether ``trajectory`` carries one path per batch member (a leading batch axis)."""
+    return np.ndim(trajectory.waypoints) == 3
+
+
+def pad_trajectory(trajectory: Trajectory, num_waypoints: int, num_corners: int) -> Trajectory:
+    """The same path with ``num_waypoints`` waypoints and ``num_corners`` corner slots.
+
+    The extra waypoints repeat the last one, :data:`PAD_INTERVAL` seconds apart (a
+    rest: zero velocity, no direction, no residual-oscillation window); the extra
+    corner slots are 0 (empty). Every SPEC §7 metric of the padded path equals the
+    original's, with NaN in the extra corner and segment entries.
+
+    Raises:
+        ValueError: if the path already has more waypoints or corners than asked for.
+    """
+    wp, ts = np.asarray(trajectory.waypoints, np.float64), np.asarray(trajectory.times, np.float64)
+    corners = np.asarray(corner_indices(trajectory), np.int32)
+    extra, extra_c = num_waypoints - wp.shape[0], num_corners - corners.shape[0]
+    if extra < 0 or extra_c < 0:
+        raise ValueError(f"cannot pad a path of {wp.shape[0]} waypoints and {corners.shape[0]} corners to "
+                         f"{num_waypoints} and {num_corners}")
+    return Trajectory(
+        waypoints=np.concatenate([wp, np.repeat(wp[-1:], extra, axis=0)]),
+        times=np.concatenate([ts, ts[-1] + PAD_INTERVAL * np.arange(1, extra + 1)]),
+        corners=np.concatenate([corners, np.zeros(extra_c, np.int32)]),
+    )
+
+
+def stack_trajectories(trajectories: list[Trajectory]) -> Trajectory:
+    """One batched :class:`Trajectory` from paths of any lengths (padded, see :func:`pad_trajectory`).
+
+    Example:
+        >>> both = stack_trajectories([square_trajectory(), circle_trajectory(segments=8)])
+        >>> both.waypoints.shape
+        (2, 9, 2)
+    """
+    trajectories = [validate_trajectory(t) for t in trajectories]
+    if not trajectories or any(is_batched(t) for t in trajectories):
+        raise ValueError("stack_trajectories needs a non-empty list of single (unbatched) paths")
+    n_wp = max(t.waypoints.shape[0] for t in trajectories)
+    n_c = max(np.shape(corner_indices(t))[0] for t in trajectories)
+    padded = [pad_trajectory(t, n_wp, n_c) for t in trajectories]
+    return Trajectory(*(np.stack(leaves) for leaves in zip(*padded, strict=True)))
+
+
+def member_trajectory(trajectory: Trajectory, index: int) -> Trajectory:
+    """Member ``index`` of a batched trajectory, its padding removed (a shared one is returned as is)."""
+    if not is_batched(trajectory):
+        return trajectory
+    wp, ts = np.asarray(trajectory.waypoints[index]), np.asarray(trajectory.times[index])
+    corners = np.asarray(trajectory.corners[index])
+    keep = 1 + int(np.sum(np.any(np.diff(wp, axis=0) != 0, axis=1)))
+    return Trajectory(wp[:keep], ts[:keep], corners[corners > 0])
 
 
 def _turning_corners(wp: np.ndarray) -> np.ndarray:
@@ -133,6 +197,24 @@ def circle_trajectory(radius: ArrayLike = 6.3, period: ArrayLike = 60.0, segment
     return polyline_trajectory(pts, xp.asarray(period, dtype=float) * fraction, corners="none")
 
 
+def reverse_trajectory(trajectory: Trajectory) -> Trajectory:
+    """The same path run backwards in the same time (the square clockwise, a circle the other way).
+
+    Waypoint ``i`` becomes waypoint ``K − i``, reached at ``T − t_i``; a corner stays a corner.
+
+    Example:
+        >>> reverse_trajectory(square_trajectory()).waypoints[1].tolist()
+        [-6.3, -6.3]
+    """
+    trajectory = validate_trajectory(trajectory)
+    if is_batched(trajectory):
+        raise ValueError("reverse_trajectory takes a single path, not a batch")
+    wp, ts = np.asarray(trajectory.waypoints), np.asarray(trajectory.times)
+    last = wp.shape[0] - 1
+    corners = np.sort(last - np.asarray(corner_indices(trajectory))).astype(np.int32)
+    return Trajectory(waypoints=wp[::-1].copy(), times=(ts[-1] - ts[::-1]).copy(), corners=corners)
+
+
 def desired_state(trajectory: Trajectory, t: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Desired position and velocity ``(x_rd(t), ẋ_rd(t))``, each (2,).
 
@@ -150,8 +232,50 @@ def desired_state(trajectory: Trajectory, t: jax.Array) -> tuple[jax.Array, jax.
 
 
 def validate_trajectory(trajectory: Trajectory) -> Trajectory:
-    """Re-check a user-built :class:`Trajectory` (skipped when traced)."""
+    """Re-check a user-built :class:`Trajectory` (values skipped when traced).
+
+    A batched trajectory (from :func:`stack_trajectories`) gets its shapes, finite
+    values and increasing times checked per member; its padding rests are allowed.
+    """
     if not isinstance(trajectory, Trajectory):
         raise ValueError(f"trajectory must be a Trajectory, got {type(trajectory).__name__}")
+    if is_batched(trajectory):
+        return _validate_batched(trajectory)
+    if _is_padded(trajectory):  # from pad_trajectory: its rests and empty corner slots are allowed
+        one = _validate_batched(jax.tree_util.tree_map(lambda a: a[None], trajectory))
+        return jax.tree_util.tree_map(lambda a: a[0], one)
     corners = "all" if trajectory.corners is None else trajectory.corners
     return polyline_trajectory(trajectory.waypoints, trajectory.times, corners=corners)
+
+
+def _is_padded(trajectory: Trajectory) -> bool:
+    """A concrete path that ends in rests or has empty (0) corner slots, as :func:`pad_trajectory` makes."""
+    if is_traced(trajectory.waypoints, trajectory.corners) or trajectory.corners is None:
+        return False
+    wp = np.asarray(trajectory.waypoints)
+    rests = wp.ndim == 2 and wp.shape[0] > 2 and np.array_equal(wp[-1], wp[-2])
+    return bool(rests or np.any(np.asarray(trajectory.corners) == 0))
+
+
+def _validate_batched(trajectory: Trajectory) -> Trajectory:
+    wp, ts = as_array("waypoints", trajectory.waypoints), as_array("times", trajectory.times)
+    size = wp.shape[0]
+    if wp.shape[1] < 2 or wp.shape[2] != 2 or ts.shape != wp.shape[:2]:
+        raise ValueError(f"batched waypoints must be (B, K+1, 2) and times (B, K+1), got {tuple(wp.shape)} "
+                         f"and {tuple(ts.shape)}")
+    corners = trajectory.corners
+    if corners is None:
+        corners = np.broadcast_to(np.arange(1, wp.shape[1] - 1, dtype=np.int32), (size, wp.shape[1] - 2))
+    if np.ndim(corners) != 2 or np.shape(corners)[0] != size:
+        raise ValueError(f"batched corners must be (B, C) with B = {size}, got {tuple(np.shape(corners))}")
+    if not is_traced(wp, ts):
+        if not (np.all(np.isfinite(wp)) and np.all(np.isfinite(ts))):
+            raise ValueError("waypoints and times must be finite")
+        if np.any(ts[:, 0] != 0.0) or np.any(np.diff(ts, axis=1) <= 0):
+            raise ValueError("every member's times must start at 0 and strictly increase")
+    if not is_traced(corners):
+        corners = np.asarray(corners)
+        if corners.size and (corners.min() < 0 or corners.max() > wp.shape[1] - 2):
+            raise ValueError(f"corner indices must be interior waypoints in [1, {wp.shape[1] - 2}] (0 = empty)")
+        corners = corners.astype(np.int32)
+    return Trajectory(waypoints=wp, times=ts, corners=corners)

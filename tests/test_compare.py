@@ -24,7 +24,8 @@ def test_quick_comparison_writes_valid_output_for_installed_methods(tmp_path):
         bests = [point[1] for point in entry["curves"][0]]
         assert bests == sorted(bests, reverse=True), method  # best-so-far never increases
         assert entry["final_gains"][0]["controller"] == "DSAC"
-        assert "worst_overshoot" in entry["heldout"]["median"]
+        assert set(entry["heldout"]["median"]) == set(data["eval_paths"]) == {"square", "square:reversed"}
+        assert "worst_overshoot" in entry["heldout"]["median"]["square:reversed"]["ratios"]
     assert (tmp_path / "compare.png").exists()
     report = (tmp_path / "report.md").read_text()
     assert "Verdict" in report and "gradient" in report

@@ -97,7 +97,8 @@ def test_corrupted_tuning_files_are_refused_and_left_untouched(tmp_path, capsys)
 
     out = tmp_path / "tune"
     out.mkdir()
-    settings = {"controller": "DSAC", "train_k": [300.0], "eval_k": [300.0], "iterations": 2, "weights": {}}
+    settings = {"controller": "DSAC", "train_k": [300.0], "eval_k": [300.0], "iterations": 2, "weights": {},
+                "paths": ["square"], "eval_paths": [], "method": "population"}
     files = {
         "run.json": json.dumps({"settings": settings}),
         "history.json": json.dumps({"history": []}),

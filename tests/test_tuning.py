@@ -185,9 +185,16 @@ def test_cli_bad_input():
         tune.parse_k_list("1:2")
 
 
-def test_ctrl_c_saves_state_and_resume_continues(tmp_path):
+@pytest.fixture(scope="module")
+def short_objective():
+    """A 16 s objective over one plant, tuning Γ_Pe and K_v (shared by the resume tests)."""
     p = make_parametrization(fj.paper_gains(), "DSAC", tune=["gamma_pe", "k_v"])
-    obj = make_objective(p, fj.plant_batch(stiffness=[300.0]), fj.SimConfig(duration=16.0, save_every=10))
+    return make_objective(p, fj.plant_batch(stiffness=[300.0]), fj.SimConfig(duration=16.0, save_every=10))
+
+
+@pytest.mark.xdist_group("short_objective")
+def test_ctrl_c_saves_state_and_resume_continues(tmp_path, short_objective):
+    obj = short_objective
     saved = []
 
     def interrupt(row):
@@ -261,3 +268,43 @@ def test_objective_split_over_two_devices_equals_one_device():
         assert r["member_diff"] < 1e-12, where
         assert r["grad_rel"] < 1e-9, where
 
+
+
+@pytest.mark.xdist_group("short_objective")
+def test_cmaes_lowers_the_loss_checkpoints_and_resumes_to_the_uninterrupted_run(tmp_path, short_objective):
+    pytest.importorskip("cma")
+    obj = short_objective
+    whole = run_tuning(obj, iterations=5, method="cmaes", seed=4, progress=False)
+    assert whole.best_loss < min(whole.history[0]["chain_loss"])  # later generations improve on the first
+    assert len(whole.history[0]["chain_loss"]) == 4 + int(3 * np.log(6))  # pycma's default population
+
+    def interrupt(row):
+        if row["iteration"] == 2:
+            raise KeyboardInterrupt
+
+    part = run_tuning(obj, iterations=5, method="cmaes", seed=4, checkpoint_dir=tmp_path, on_iteration=interrupt,
+                      progress=False)
+    assert part.interrupted and len(part.history) == 3
+    resumed = run_tuning(obj, iterations=5, method="cmaes", seed=4, checkpoint_dir=tmp_path, resume=True,
+                         progress=False)
+    # The replayed strategy asks the same candidates as the uninterrupted run: same losses, same best.
+    assert [h["chain_loss"] for h in resumed.history] == [h["chain_loss"] for h in whole.history]
+    np.testing.assert_array_equal(resumed.best_theta, whole.best_theta)
+    with pytest.raises(ValueError, match="seed"):
+        run_tuning(obj, iterations=6, method="cmaes", seed=5, checkpoint_dir=tmp_path, resume=True, progress=False)
+
+
+@pytest.mark.xdist_group("short_objective")
+def test_cmaes_without_pycma_names_the_extra(monkeypatch, short_objective):
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_cma(name, *args, **kwargs):
+        if name == "cma":
+            raise ImportError("no cma here")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_cma)
+    with pytest.raises(ValueError, match=r"fjsac-jax\[compare\]"):
+        run_tuning(short_objective, iterations=1, method="cmaes", progress=False)

@@ -72,17 +72,26 @@ def test_uncertain_tuning_weighs_the_overshoot_twice_unless_the_user_sets_it():
 def test_quick_uncertain_run_on_the_circle_records_samples_and_writes_markdown(tmp_path):
     out = tmp_path / "tune"
     args = ["--quick", "--uncertain", "k1=200:500", "payload=0:1", "--train-samples", "2", "--eval-samples", "3",
-            "--path", "circle", "--seed", "3", "--duration", "8", "--out", str(out)]  # no corners to wait for
+            "--path", "circle", "--seed", "3", "--duration", "8", "--require", "model_error=0.5x,torque=1x",
+            "--out", str(out)]  # no corners to wait for
     assert tune.main(args) == 0
-    run = json.loads((out / "run.json").read_text())["settings"]
+    saved = json.loads((out / "run.json").read_text())
+    run, loss = saved["settings"], saved["loss"]
     ev = json.loads((out / "evaluation.json").read_text())
-    assert run["seed"] == 3 and run["path"] == "circle"
+    assert run["seed"] == 3 and run["paths"] == ["circle"]
     assert len(run["samples"]["train"]) == 2 and len(run["samples"]["guard"]) == 4
+    # The two train plants sit on opposite faces of the box (a Latin hypercube touching every face).
+    train = np.asarray(run["samples"]["train"])
+    assert sorted(train[:, 0]) == [200.0, 500.0] and sorted(train[:, 1]) == [0.0, 1.0]
+    assert [m["role"] for m in loss["members"]] == ["train"] * 2 + ["guard"] * 4
     assert ev["samples"] == run["samples"]
     assert len(ev["tuned"]["metrics"]["model_error_rms"]) == 3 + 4  # fresh sample + box corners
     assert ev["tuned"]["metrics"]["corner_overshoots"][0] == []  # the circle has no corners
-    assert "worst_overshoot" not in ev["comparison"]["checks"]
-    assert ev["comparison"]["goal"]["model_error_rms"] == 0.5  # the several-parameter goal, not 0.12
+    circle = ev["held_out"]["paths"][0]
+    assert circle["path"] == "circle" and circle["tuned_on"]
+    assert set(circle["checks"]) == {"model_error", "torque", "no_divergence"}  # no corners: no overshoot check
+    assert ev["held_out"]["paths"][1]["path"] == "circle:reversed"
     md = (out / "evaluation.md").read_text()
-    assert "| worst corner overshoot [mm] | n/a | n/a |" in md
+    assert "worst corner overshoot" not in md  # neither path has a corner
     assert "| gamma_pe[0] |" in md and "fresh seeded uniform sample" in md
+    assert "Your requirements: RMS model-following error ≤ 0.5× the paper gains'" in md

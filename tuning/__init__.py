@@ -5,9 +5,12 @@ from .losses import LossTerms as LossTerms
 from .losses import LossWeights as LossWeights
 from .losses import loss_terms as loss_terms
 from .losses import soft_corner_overshoots as soft_corner_overshoots
+from .members import Members as Members
+from .members import build_members as build_members
 from .objective import Objective as Objective
 from .objective import make_objective as make_objective
 from .optimizer import TuneResult as TuneResult
 from .optimizer import run_tuning as run_tuning
 from .parametrization import GainParametrization as GainParametrization
+from .parametrization import joint_damping_floor as joint_damping_floor
 from .parametrization import make_parametrization as make_parametrization

@@ -1,7 +1,16 @@
-"""Held-out evaluation of gain sets with the exact SPEC §7 metrics, and the goal check."""
+"""Held-out evaluation of gain sets with the exact SPEC §7 metrics, on the tuned and on other paths.
+
+The held-out members are one :class:`~fjsac_jax.Scenario`: for every path (the
+ones tuned on and the held-out ones), the held-out plants, and a log sweep of
+the joint stiffness that finds where each gain set stops being stable (its
+*stable stiffness edge*). Both gain sets run the same members in one sweep
+each (one compiled program for all paths).
+"""
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from pathlib import Path
 from typing import Any
 
@@ -10,54 +19,27 @@ import numpy as np
 from fjsac_jax.config import SimConfig
 from fjsac_jax.gains import Gains
 from fjsac_jax.metrics import metrics_to_dict
-from fjsac_jax.params import PlantParams, default_plant, plant_batch
+from fjsac_jax.params import PlantParams, plant_batch
+from fjsac_jax.scenario import Scenario, concat_scenarios, scenario_grid, scenario_size
 from fjsac_jax.sweep import sweep
 from fjsac_jax.trajectory import Trajectory
 
-#: The goal for tuned vs paper gains on the held-out stiffness values (stiffness-only tuning).
-GOAL = {
-    "worst_overshoot": 0.10,  # at most 0.10× the paper's worst corner overshoot
-    "model_error_rms": 0.12,  # at most 0.12× the paper's (worst-over-k) RMS model-following error
-    "torque_peak": 1.0,  # peak torque no higher than the paper's
-    "residual_oscillation": 1.0,  # residual oscillation no worse
+#: Summary metrics a requirement (``--require NAME=...``) can name: key, label, display unit and scale.
+REQUIREMENTS = {
+    "overshoot": ("worst_overshoot", "worst corner overshoot", "mm", 1e3),
+    "model_error": ("model_error_rms", "RMS model-following error", "mm", 1e3),
+    "path_error": ("path_error_rms", "RMS path error", "mm", 1e3),
+    "oscillation": ("residual_oscillation", "residual oscillation", "mm", 1e3),
+    "torque": ("torque_peak", "peak joint torque", "N·m", 1.0),
+    "deflection": ("deflection_peak", "peak joint deflection", "mrad", 1e3),
 }
-#: The goal with several uncertain parameters (``--uncertain``): a wider box, a looser target.
-GOAL_UNCERTAIN = {
-    "worst_overshoot": 0.3,
-    "model_error_rms": 0.5,
-    "torque_peak": 1.0,
-    "residual_oscillation": 1.0,
-}
+#: The log sweep of the stable stiffness edge: range [N·m/rad] and points.
+EDGE_SWEEP = (10.0, 10000.0, 31)
 
 
-def evaluate_gains(
-    gains: Gains,
-    stiffness: np.ndarray | None,
-    config: SimConfig,
-    *,
-    base: PlantParams | None = None,
-    plants: PlantParams | None = None,
-    trajectory: Trajectory | None = None,
-    chunk: int = 64,
-) -> dict[str, Any]:
-    """Exact metrics of ``gains`` at each stiffness (every step, reduced inside the scan).
-
-    ``plants`` (a batch) replaces ``base`` with one stiffness per member, for
-    several uncertain parameters at once; ``trajectory`` is the path (the square
-    by default).
-
-    Returns:
-        ``{"stiffness": [...], "metrics": {name: per-member values}, "summary": {...}}``.
-    """
-    if plants is None:
-        stiffness = np.asarray(stiffness, dtype=np.float64)
-        base = base if base is not None else default_plant()
-        plants = plant_batch(base, stiffness=stiffness)
-    result = sweep(plants, gains, config, trajectory=trajectory, chunk_size=chunk)
-    per = metrics_to_dict(result.metrics)
+def _shown_stiffness(plants: PlantParams) -> list:
     k = np.asarray(plants.stiffness)
-    shown = k[:, 0] if np.all(k[:, 0] == k[:, 1]) else k
-    return {"stiffness": shown.tolist(), "metrics": per, "summary": summarize(per)}
+    return (k[:, 0] if np.all(k[:, 0] == k[:, 1]) else k).tolist()
 
 
 def _nan_reduce(fn, values: np.ndarray) -> float:
@@ -75,10 +57,12 @@ def summarize(per: dict[str, list]) -> dict[str, Any]:
     """
     overs = np.asarray(per["corner_overshoots"], dtype=float)
     osc = np.asarray(per["residual_oscillation"], dtype=float)
-    if overs.ndim < 2 or overs.shape[1] == 0:
+    if overs.ndim < 2 or overs.shape[1] == 0 or np.all(np.isnan(overs)):
         worst = float("nan")
     else:
         worst = float(np.nanmax(overs)) if np.isfinite(overs).any() else float("inf")
+    if np.any(per["diverged"]):
+        worst = float("inf") if not math.isnan(worst) else worst
     per_member_osc = [_nan_reduce(np.mean, row) for row in osc.reshape(osc.shape[0], -1)]
     return {
         "worst_overshoot": worst,
@@ -96,21 +80,181 @@ def summarize(per: dict[str, list]) -> dict[str, Any]:
 def _ratio(tuned: float, paper: float) -> float:
     if np.isnan(tuned) or np.isnan(paper):
         return float("nan")
+    if np.isinf(tuned):
+        return float("inf")
     return tuned / paper if paper != 0 else (float("inf") if tuned > 0 else 1.0)
 
 
-def compare_to_goal(paper: dict[str, Any], tuned: dict[str, Any], goal: dict[str, float] = GOAL) -> dict[str, Any]:
-    """Ratios tuned / paper of the summary numbers and whether each goal (:data:`GOAL` by default) holds."""
-    ratios = {
-        name: _ratio(tuned["summary"][name], paper["summary"][name])
-        for name in ("worst_overshoot", "mean_overshoot", "model_error_rms", "path_error_rms",
-                     "torque_peak", "torque_rms", "residual_oscillation", "deflection_peak")
-    }
-    # A metric that does not apply to the path (NaN for both gain sets) is not checked.
-    checks = {name: bool(ratios[name] <= limit) for name, limit in goal.items()
-              if not (np.isnan(paper["summary"][name]) and np.isnan(tuned["summary"][name]))}
-    checks["no_divergence"] = tuned["summary"]["diverged_count"] == 0
-    return {"ratios": ratios, "goal": dict(goal), "checks": checks, "goal_met": all(checks.values())}
+#: Summary metrics whose tuned / paper ratio is reported.
+RATIO_KEYS = ("worst_overshoot", "mean_overshoot", "model_error_rms", "path_error_rms", "torque_peak", "torque_rms",
+              "residual_oscillation", "deflection_peak")
+
+
+def summary_ratios(paper: dict[str, Any], tuned: dict[str, Any]) -> dict[str, float]:
+    """Tuned / paper of each summary metric (NaN where the metric does not apply to the path)."""
+    return {name: _ratio(tuned[name], paper[name]) for name in RATIO_KEYS}
+
+
+def parse_requirements(items: list[str]) -> dict[str, dict[str, Any]]:
+    """``["overshoot=0.1x", "torque=30"]`` → ``{"overshoot": {"ratio": 0.1}, "torque": {"limit": 30.0}}``.
+
+    ``NAME=Rx`` bounds the tuned / paper ratio; ``NAME=V`` the value itself, in the
+    metric's display unit (mm, N·m or mrad; see :data:`REQUIREMENTS`).
+
+    Raises:
+        ValueError: for an unknown name, a malformed or non-positive value.
+    """
+    out: dict[str, dict[str, Any]] = {}
+    for item in items or []:
+        for part in item.split(","):
+            if not part.strip():
+                continue
+            name, sep, text = part.strip().partition("=")
+            if not sep or name not in REQUIREMENTS:
+                raise ValueError(f"--require takes NAME=VALUE or NAME=RATIOx with NAME one of "
+                                 f"{', '.join(REQUIREMENTS)}; got {part!r}")
+            text = text.strip().lower()
+            ratio = text.endswith("x")
+            unit = REQUIREMENTS[name][2].lower()
+            number = text[:-1] if ratio else text.removesuffix(unit.replace("·", "")).removesuffix(unit)
+            try:
+                value = float(number)
+            except ValueError:
+                value = math.nan
+            if not math.isfinite(value) or value <= 0:
+                raise ValueError(f"--require {name}: need a number > 0 ({REQUIREMENTS[name][2]}) or a ratio to "
+                                 f"the paper gains like 0.5x, got {text!r}")
+            out[name] = {"ratio": value} if ratio else {"limit": value}
+    return out
+
+
+def check_requirements(paper: dict[str, Any], tuned: dict[str, Any],
+                       requirements: dict[str, dict[str, Any]]) -> dict[str, bool]:
+    """Which requirements the tuned summary meets (a metric that does not apply is left out)."""
+    checks = {}
+    for name, req in requirements.items():
+        key, _, _, scale = REQUIREMENTS[name]
+        value = tuned[key]
+        if np.isnan(value):
+            continue
+        if "ratio" in req:
+            checks[name] = bool(_ratio(value, paper[key]) <= req["ratio"])
+        else:
+            checks[name] = bool(value * scale <= req["limit"])
+    if requirements:
+        checks["no_divergence"] = tuned["diverged_count"] == 0
+    return checks
+
+
+def stable_edge(stiffness: np.ndarray, diverged: np.ndarray) -> dict[str, Any]:
+    """Where a log sweep of the stiffness stays stable.
+
+    Returns:
+        ``stable_from``: the lowest swept k from which every higher swept value is
+        stable (None if the highest diverged); ``diverged_below``: the swept value just
+        under it (None if nothing below diverged); ``diverged_above``: swept values above
+        ``stable_from``... never, by construction, so instead ``unstable_within``: any
+        diverged swept values above the lowest stable one (islands of divergence).
+    """
+    k = np.asarray(stiffness, float)
+    bad = np.asarray(diverged, bool)
+    order = np.argsort(k)
+    k, bad = k[order], bad[order]
+    if bad[-1]:
+        start = None
+    else:
+        last_bad = np.flatnonzero(bad)
+        start = 0 if last_bad.size == 0 else int(last_bad[-1]) + 1
+    stable_from = None if start is None else float(k[start])
+    below = None if start in (None, 0) else float(k[start - 1])
+    first_good = np.flatnonzero(~bad)
+    islands = [] if first_good.size == 0 else k[first_good[0]:][bad[first_good[0]:]].tolist()
+    return {"stable_from": stable_from, "diverged_below": below, "swept": [float(k[0]), float(k[-1]), int(k.size)],
+            "unstable_within": islands}
+
+
+@dataclasses.dataclass
+class HeldOutSet:
+    """The held-out members of a tuning run: for every path, held-out plants and an edge sweep.
+
+    Attributes:
+        members: all members, one :class:`Scenario` (path-major: path 0's plants, its edge
+            sweep, then path 1's, ...).
+        paths: the path labels (``--path`` values), the tuned ones first.
+        tuned: for each path, whether it was tuned on.
+        slices: for each path, ``(held-out plants, edge sweep)`` as slices into the members.
+        edge_k: the stiffness values of the edge sweep.
+    """
+
+    members: Scenario
+    paths: list[str]
+    tuned: list[bool]
+    slices: list[tuple[slice, slice]]
+    edge_k: np.ndarray
+
+
+def held_out_set(paths: dict[str, Trajectory], tuned: list[str], plants: PlantParams, base: PlantParams,
+                 edge_sweep: tuple[float, float, int] = EDGE_SWEEP) -> HeldOutSet:
+    """The held-out members for ``paths`` (label → path; ``tuned`` names the ones tuned on)."""
+    edge_k = np.geomspace(*edge_sweep[:2], edge_sweep[2])
+    edges = plant_batch(base, stiffness=edge_k)
+    n_held, n_edge = scenario_size(Scenario(plants, None)), edge_k.size
+    parts, slices, start = [], [], 0
+    for path in paths.values():
+        parts += [scenario_grid(plants, [path]), scenario_grid(edges, [path])]
+        slices.append((slice(start, start + n_held), slice(start + n_held, start + n_held + n_edge)))
+        start += n_held + n_edge
+    return HeldOutSet(concat_scenarios(parts), list(paths), [p in tuned for p in paths], slices, edge_k)
+
+
+def _subset(per: dict[str, list], part: slice) -> dict[str, list]:
+    out = {}
+    for name, values in per.items():
+        values = values[part]
+        if name in ("corner_overshoots", "residual_oscillation") and values:
+            # Padding (shorter paths in the same batch) shows as trailing NaN columns: drop them.
+            arr = np.asarray(values, float)
+            keep = ~np.all(np.isnan(arr), axis=0) if arr.ndim == 2 else slice(None)
+            values = arr[:, keep].tolist() if arr.ndim == 2 else values
+        out[name] = values
+    return out
+
+
+def held_out_metrics(gains: Gains, held: HeldOutSet, config: SimConfig) -> dict[str, list]:
+    """Exact metrics of ``gains`` on every held-out member (one sweep)."""
+    return metrics_to_dict(sweep(held.members, gains, config, chunk_size=256).metrics)
+
+
+def compare_held_out(paper: dict[str, list], tuned: dict[str, list], held: HeldOutSet,
+                     requirements: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
+    """Per path: both gain sets' metrics and summaries, the ratios, requirement checks and stable edges."""
+    requirements = requirements or {}
+    stiffness = _shown_stiffness(held.members.plant)
+    paths = []
+    for name, tuned_on, (part, edge) in zip(held.paths, held.tuned, held.slices, strict=True):
+        entry: dict[str, Any] = {"path": name, "tuned_on": tuned_on, "stiffness": stiffness[part]}
+        for label, per in (("paper", paper), ("tuned", tuned)):
+            sub = _subset(per, part)
+            entry[label] = {"metrics": sub, "summary": summarize(sub),
+                            "edge": stable_edge(held.edge_k, per["diverged"][edge])}
+        entry["ratios"] = summary_ratios(entry["paper"]["summary"], entry["tuned"]["summary"])
+        entry["checks"] = check_requirements(entry["paper"]["summary"], entry["tuned"]["summary"], requirements)
+        paths.append(entry)
+    met = [all(p["checks"].values()) for p in paths if p["checks"]]
+    return {"paths": paths, "requirements": requirements, "requirements_met": all(met) if met else None}
+
+
+def evaluate_held_out(paper_gains: Gains, tuned_gains: Gains, held: HeldOutSet, config: SimConfig,
+                      requirements: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
+    """Paper vs tuned gains on every path of ``held``: metrics, ratios, requirement checks, stable edges."""
+    return compare_held_out(held_out_metrics(paper_gains, held, config), held_out_metrics(tuned_gains, held, config),
+                            held, requirements)
+
+
+def worst_over_paths(held: dict[str, Any], key: str, which: str = "ratios") -> float:
+    """The largest tuned / paper ratio of ``key`` over the paths (``which="ratios"``), NaN-skipping."""
+    values = [p[which][key] for p in held["paths"] if not np.isnan(p[which][key])]
+    return max(values) if values else float("nan")
 
 
 #: Rows of ``evaluation.md``: summary key, label, unit scale, unit.
@@ -131,36 +275,85 @@ def _cell(value: float, factor: float) -> str:
     return "∞ (diverged)" if np.isinf(value) else f"{value * factor:.3f}"
 
 
+def _edge_text(edge: dict[str, Any]) -> str:
+    if edge["stable_from"] is None:
+        return "diverges at the top of the sweep"
+    lo, hi, _ = edge["swept"]
+    if edge["diverged_below"] is None:
+        text = f"stable over the whole sweep ({lo:g}–{hi:g})"
+    else:
+        text = f"stable from {edge['stable_from']:.3g} (diverges at {edge['diverged_below']:.3g})"
+    if edge["unstable_within"]:
+        text += f"; also diverges at {', '.join(f'{k:.3g}' for k in edge['unstable_within'])}"
+    return text
+
+
+def requirement_text(requirements: dict[str, dict[str, Any]]) -> str:
+    """``overshoot ≤ 0.1× the paper gains', torque ≤ 30 N·m`` (empty without requirements)."""
+    parts = []
+    for name, req in requirements.items():
+        _, label, unit, _ = REQUIREMENTS[name]
+        parts.append(f"{label} ≤ {req['ratio']:g}× the paper gains'" if "ratio" in req else
+                     f"{label} ≤ {req['limit']:g} {unit}")
+    return ", ".join(parts)
+
+
 def write_evaluation_markdown(path, evaluation: dict[str, Any], paper_gains: Gains, tuned_gains: Gains) -> None:
-    """``evaluation.md``: the held-out table (paper vs tuned) and the two gain sets side by side."""
+    """``evaluation.md``: one held-out table per path (paper vs tuned), stable edges, the two gain sets."""
     from fjsac_jax.gains import gains_to_dict
 
     controller = evaluation["controller"]
-    paper, tuned = evaluation["paper"]["summary"], evaluation["tuned"]["summary"]
-    comp = evaluation["comparison"]
-    members = len(evaluation["stiffness"])
+    held = evaluation["held_out"]
+    first = held["paths"][0]
+    members = len(first["stiffness"])
     if evaluation.get("uncertain"):
         box = ", ".join(f"{k} ∈ [{lo:g}, {hi:g}]" for k, (lo, hi) in evaluation["uncertain"].items())
-        held_out = (f"{members} held-out members: a fresh seeded uniform sample of {box} plus the box corners "
-                    f"(seed {evaluation.get('seed')})")
+        plants = (f"{members} held-out plants: a fresh seeded uniform sample of {box} plus the box corners "
+                  f"(seed {evaluation.get('seed')})")
     else:
-        ks = evaluation["stiffness"]
-        held_out = f"{members} held-out stiffness values in [{min(ks):g}, {max(ks):g}] N·m/rad"
+        ks = first["stiffness"]
+        plants = (f"{members} held-out stiffness values in [{min(ks):.4g}, {max(ks):.4g}] N·m/rad, none of them a "
+                  "train value")
+    tuned_paths = [p["path"] for p in held["paths"] if p["tuned_on"]]
+    other = [p["path"] for p in held["paths"] if not p["tuned_on"]]
     lines = [f"# Held-out evaluation: {controller}, paper gains vs tuned", "",
-             f"Path: {evaluation.get('path', 'square')}; {held_out}. Exact SPEC §7 metrics over the full "
-             "horizon; the worst over the members (any divergence makes it ∞).", "",
-             "| metric | paper | tuned | tuned / paper | goal |", "|---|---|---|---|---|"]
-    for key, label, factor, unit in _MD_ROWS:
-        goal = comp["goal"].get(key)
-        check = comp["checks"].get(key)
-        mark = "" if goal is None or check is None else f"≤ {goal:g}× — {'met' if check else 'missed'}"
-        ratio = comp["ratios"].get(key, float("nan"))
-        lines.append(f"| {label} [{unit}] | {_cell(paper[key], factor)} | {_cell(tuned[key], factor)} "
-                     f"| {_cell(ratio, 1.0)} | {mark} |")
-    lines.append(f"| diverged members | {paper['diverged_count']} | {tuned['diverged_count']} | | "
-                 f"none — {'met' if comp['checks']['no_divergence'] else 'missed'} |")
-    lines += ["", f"Goal met: **{'yes' if comp['goal_met'] else 'no'}**; tuning took "
-              f"{evaluation['tune_seconds']:.0f} s ({evaluation['iterations_done']} iterations).", "",
+             f"Tuned on {', '.join(tuned_paths)}; held-out paths: {', '.join(other) if other else 'none'}. "
+             f"On every path: {plants}. Exact SPEC §7 metrics over the full horizon, the worst over the "
+             "plants (any divergence makes it ∞).", ""]
+    reqs = held.get("requirements") or {}
+    if reqs:
+        verdict = "met on every path" if held["requirements_met"] else "**not met** on every path"
+        lines += [f"Your requirements: {requirement_text(reqs)}, no divergence: {verdict}.", ""]
+    lines += ["## Worst case on each path", "", "| path | metric | paper | tuned | tuned / paper |"
+              + (" requirement |" if reqs else ""), "|---|---|---|---|---|" + ("---|" if reqs else "")]
+    for entry in held["paths"]:
+        paper, tuned = entry["paper"]["summary"], entry["tuned"]["summary"]
+        label = entry["path"] + (" (tuned)" if entry["tuned_on"] else " (held out)")
+        for key, name, factor, unit in _MD_ROWS:
+            if np.isnan(paper[key]) and np.isnan(tuned[key]):
+                continue
+            mark = ""
+            if reqs:
+                req = next((n for n, (k, *_rest) in REQUIREMENTS.items() if k == key and n in reqs), None)
+                mark = "" if req is None or req not in entry["checks"] else (
+                    " met |" if entry["checks"][req] else " **missed** |")
+                mark = mark or " |"
+            lines.append(f"| {label} | {name} [{unit}] | {_cell(paper[key], factor)} | {_cell(tuned[key], factor)} "
+                         f"| {_cell(entry['ratios'].get(key, float('nan')), 1.0)} |{mark}")
+            label = ""
+        lines.append(f"| | diverged plants | {paper['diverged_count']} | {tuned['diverged_count']} | |"
+                     + (" |" if reqs else ""))
+    lo, hi, count = first["paper"]["edge"]["swept"]
+    lines += ["", "## Stable stiffness edge", "",
+              f"A log sweep of both joints' stiffness over [{lo:g}, {hi:g}] N·m/rad ({count} values) on each "
+              "path, the rest of the arm as tuned:", "",
+              "| path | paper gains | tuned gains |", "|---|---|---|"]
+    for entry in held["paths"]:
+        lines.append(f"| {entry['path']} | {_edge_text(entry['paper']['edge'])} | "
+                     f"{_edge_text(entry['tuned']['edge'])} |")
+    lines += ["", f"Tuning took {evaluation['tune_seconds']:.0f} s ({evaluation['iterations_done']} "
+              f"{'generations' if evaluation.get('method') == 'cmaes' else 'iterations'}, "
+              f"method {evaluation.get('method', 'population')}).", "",
               "## Gains", "", "| gain | paper | tuned | tuned / paper |", "|---|---|---|---|"]
     start, end = gains_to_dict(paper_gains, controller), gains_to_dict(tuned_gains, controller)
     for name, values in start.items():

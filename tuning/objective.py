@@ -13,9 +13,10 @@ from jax.sharding import PartitionSpec
 from fjsac_jax.config import SimConfig
 from fjsac_jax.params import PlantParams, validate_plant
 from fjsac_jax.reference_model import reference_from_config
+from fjsac_jax.scenario import Scenario, as_scenario, concat_scenarios, scenario_size, take_members
 from fjsac_jax.simulate import rollout_batch, static_config
 from fjsac_jax.sweep import device_mesh
-from fjsac_jax.trajectory import Trajectory, square_trajectory
+from fjsac_jax.trajectory import Trajectory, is_batched, validate_trajectory
 
 from .aggregate import aggregate
 from .losses import LossTerms, LossWeights, constraint_penalty, loss_terms, performance_loss
@@ -45,7 +46,7 @@ class Objective:
 
 def make_objective(
     parametrization: GainParametrization,
-    plants: PlantParams,
+    plants: PlantParams | Scenario,
     config: SimConfig,
     *,
     aggregate_method: str = "cvar",
@@ -53,49 +54,53 @@ def make_objective(
     alpha: float = 0.6,
     trajectory: Trajectory | None = None,
     remat: bool = True,
-    guards: PlantParams | None = None,
+    guards: PlantParams | Scenario | None = None,
     devices=None,
 ) -> Objective:
-    """Build the objective over the batch ``plants`` (leading axis = train stiffnesses).
+    """Build the objective over the train members ``plants`` (a plant batch, or a :class:`Scenario`).
 
     Args:
         parametrization: what is tuned and how.
-        plants: batched train plants.
+        plants: batched train plants on ``trajectory``, or a :class:`Scenario` (a plant and
+            a path per member: several paths in one tune).
         config: simulation settings (``save_every`` sets the loss's sampling).
         aggregate_method: ``"mean"``, ``"softmax"`` or ``"cvar"`` (see :func:`tuning.aggregate`).
         temperature: soft-max temperature of the aggregate.
         alpha: CVaR level of the aggregate.
-        trajectory: desired path (the square by default).
+        trajectory: desired path of plant batches (the square by default).
         remat: wrap each recorded block in ``jax.checkpoint`` (bounded memory).
-        guards: optional batched "guard" plants (e.g. stiffness beyond the train range)
-            that enter only the constraint penalties (peak torque, divergence), not the
-            performance aggregate: a stability margin outside the train set.
+        guards: optional "guard" members, plants (on ``trajectory``) or a :class:`Scenario`
+            (e.g. stiffness beyond the train range), that enter only the constraint
+            penalties (peak torque, divergence), not the performance aggregate: a
+            stability margin outside the train set.
         devices: devices the members are split over (all of ``jax.devices()`` by
             default; see :func:`fjsac_jax.use_cpu_cores` for one CPU device per core).
 
     The loss is ``aggregate(performance of train members) + Σ_all members penalty``:
     the constraints bind on every member, not only on the aggregate's tail.
     """
-    plants = validate_plant(plants, batch=True)
-    n_train = np.shape(plants.stiffness)[0]
-    if guards is not None:
-        guards = validate_plant(guards, batch=True)
-        plants = PlantParams(*(np.concatenate([a, b]) for a, b in zip(plants, guards, strict=True)))
-    traj = trajectory if trajectory is not None else square_trajectory()
+    def members(batch):
+        batch = as_scenario(batch, None if isinstance(batch, Scenario) else trajectory)
+        return Scenario(validate_plant(batch.plant, batch=True), validate_trajectory(batch.trajectory))
+
+    train = members(plants)
+    n_train = scenario_size(train)
+    every = concat_scenarios([train] + ([members(guards)] if guards is not None else []))
     static = static_config(config, remat=remat)
     ref_model = reference_from_config(config)
     aggregate(jnp.zeros(n_train), aggregate_method, alpha=alpha)  # validates
 
-    n_members = np.shape(plants.stiffness)[0]
+    n_members = scenario_size(every)
     mesh = device_mesh(jax.local_devices() if devices is None else devices)
     n_dev = mesh.devices.size
     padded = -(-n_members // n_dev) * n_dev
     if padded != n_members:  # repeat the last member; its terms are dropped again below
-        index = np.minimum(np.arange(padded), n_members - 1)
-        plants = jax.tree_util.tree_map(lambda a: np.asarray(a)[index], plants)
+        every = take_members(every, np.minimum(np.arange(padded), n_members - 1))
+    paths_batched = is_batched(every.trajectory)
 
-    def local_terms(gains, plants_, torque_scale_):
-        r = rollout_batch(plants_, gains, ref_model, traj, config.dt, config.divergence_bound, static)
+    def local_terms(gains, members_, torque_scale_):
+        r = rollout_batch(members_.plant, gains, ref_model, members_.trajectory, config.dt,
+                          config.divergence_bound, static)
         return jax.vmap(loss_terms)(r, torque_scale_)
 
     if n_dev > 1:
@@ -105,27 +110,28 @@ def make_objective(
         # typed replicated while the scan makes it per-device; the terms and the gradient
         # equal the one-device ones (tests/test_tuning.py checks it).
         spec = PartitionSpec("batch")
-        local_terms = jax.shard_map(local_terms, mesh=mesh, in_specs=(PartitionSpec(), spec, spec),
+        member_spec = Scenario(spec, spec if paths_batched else PartitionSpec())
+        local_terms = jax.shard_map(local_terms, mesh=mesh, in_specs=(PartitionSpec(), member_spec, spec),
                                     out_specs=spec, check_vma=False)
 
-    def batch_terms(theta, plants_, torque_scale):
+    def batch_terms(theta, members_, torque_scale):
         ts = jnp.broadcast_to(torque_scale, (n_members,))
         ts = jnp.concatenate([ts, jnp.repeat(ts[-1:], padded - n_members)])
-        terms = local_terms(parametrization.to_gains(theta), plants_, ts)
+        terms = local_terms(parametrization.to_gains(theta), members_, ts)
         return jax.tree_util.tree_map(lambda a: a[:n_members], terms)
 
     theta0 = np.asarray(parametrization.init())
     terms_jit = jax.jit(batch_terms)
     # Host arrays in both calls: a device output (sharded by shard_map) as the second call's
     # input would compile the function again.
-    first = terms_jit(theta0, plants, np.ones(n_members, theta0.dtype))
+    first = terms_jit(theta0, every, np.ones(n_members, theta0.dtype))
     torque_scale = np.asarray(first.peak_torque)  # soft peak ≈ hard peak: a fine relative scale
-    reference = jax.tree_util.tree_map(np.asarray, terms_jit(theta0, plants, torque_scale))
+    reference = jax.tree_util.tree_map(np.asarray, terms_jit(theta0, every, torque_scale))
     if bool(jnp.any(reference.diverged > 0)):
-        raise ValueError("the starting gains diverge on a train or guard stiffness; start from stable gains")
+        raise ValueError("the starting gains diverge on a train or guard member; start from stable gains")
 
     def loss(theta, weights: LossWeights):
-        terms = batch_terms(theta, plants, torque_scale)
+        terms = batch_terms(theta, every, torque_scale)
         perf = jax.vmap(performance_loss, in_axes=(0, 0, None))(terms, reference, weights)
         penalty = jax.vmap(constraint_penalty, in_axes=(0, 0, None))(terms, reference, weights)
         robust = aggregate(perf[:n_train], aggregate_method, temperature=temperature, alpha=alpha)

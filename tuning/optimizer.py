@@ -1,9 +1,11 @@
-"""The tuning loops: a population of Adam chains (default) or one Adam chain.
+"""The tuning loops: a population of Adam chains, one Adam chain, or CMA-ES.
 
-Both evaluate the loss and its gradient through the simulator in one jitted
-update that is compiled once per run (its inputs are host arrays of fixed
-type, so neither a changed step size nor a sharded output triggers a
-recompilation), checkpoint every few steps and on Ctrl-C, and can resume.
+The gradient methods evaluate the loss and its gradient through the simulator
+in one jitted update that is compiled once per run (its inputs are host arrays
+of fixed type, so neither a changed step size nor a sharded output triggers a
+recompilation); CMA-ES (pycma) evaluates each generation as one vmapped batch
+of forward runs. All three checkpoint every few steps and on Ctrl-C, and can
+resume.
 """
 
 from __future__ import annotations
@@ -31,10 +33,10 @@ from .objective import Objective
 #: An iterate whose loss exceeds this multiple of the best so far is treated like a diverged
 #: one: it has gone unstable (torques blowing up) without yet crossing the divergence bound.
 REJECT_FACTOR = 10.0
-#: Tuning methods: ``"population"`` (default) and ``"adam"`` (one chain, the earlier default).
-METHODS = ("population", "adam")
-#: Default peak learning rate (log-gain units) of each method.
-DEFAULT_LR = {"population": 0.6, "adam": 0.2}
+#: Tuning methods: ``"population"`` (Adam chains), ``"adam"`` (one chain) and ``"cmaes"`` (pycma).
+METHODS = ("population", "adam", "cmaes")
+#: Default peak learning rate (log-gain units) of each method; for CMA-ES its initial step size σ₀.
+DEFAULT_LR = {"population": 0.6, "adam": 0.2, "cmaes": 0.3}
 
 
 def schedule_factor(fraction: float, warmup: float) -> float:
@@ -119,6 +121,7 @@ def run_tuning(
     progress: bool = True,
     time_budget: float | None = None,
     on_iteration: Callable[[dict[str, Any]], None] | None = None,
+    timed_schedule: bool = False,
 ) -> TuneResult:
     """Minimise the objective from the parametrisation's starting θ.
 
@@ -127,10 +130,15 @@ def run_tuning(
     all evaluated in one vmapped update per step. ``method="adam"`` runs one
     chain and, when an iterate diverges, backtracks along the last step (½, ¼,
     ⅛, forward runs only) or returns to the last good point with reset moments
-    and half the step.
+    and half the step. ``method="cmaes"`` runs pycma's CMA-ES (initial step
+    size ``lr``, its default population size, ``seed``), one vmapped batch of
+    forward runs per generation; ``iterations`` counts generations.
 
-    Both follow a warmup-cosine step-size schedule over ``iterations`` steps;
-    ``time_budget`` (seconds, compilation included) stops the run earlier.
+    The gradient methods follow a warmup-cosine step-size schedule over
+    ``iterations`` steps; ``time_budget`` (seconds, compilation included) stops
+    any method earlier. With ``timed_schedule`` the schedule runs over the
+    time budget instead, so the run uses all of it (``iterations`` is then
+    only a cap): how ``fjsac-compare`` gives every method the same budget.
     Every ``checkpoint_every`` steps (and on Ctrl-C) the state is saved and
     ``on_checkpoint`` is called with the best result so far; ``on_iteration``
     receives each history row as it is made.
@@ -145,9 +153,11 @@ def run_tuning(
     lr = DEFAULT_LR[method] if lr is None else lr
     if iterations < 1 or not lr > 0 or checkpoint_every < 1 or chains < 1:
         raise ValueError("iterations, chains and checkpoint_every must be >= 1 and lr > 0")
-    loop = _PopulationLoop if method == "population" else _AdamLoop
+    if timed_schedule and not (time_budget and time_budget > 0):
+        raise ValueError("timed_schedule=True needs a time_budget > 0")
+    loop = {"population": _PopulationLoop, "adam": _AdamLoop, "cmaes": _CMALoop}[method]
     runner = loop(objective, lr=lr, chains=chains if method == "population" else 1, seed=seed,
-                  weights=weights, iterations=iterations, time_budget=time_budget)
+                  weights=weights, iterations=iterations, time_budget=time_budget if timed_schedule else None)
     ckpt = Path(checkpoint_dir) / CHECKPOINT_NAME if checkpoint_dir is not None else None
     if resume:
         if ckpt is None:
@@ -172,7 +182,7 @@ def run_tuning(
                            f"invalid {runner.invalid}/{runner.evaluations}")
             if it % checkpoint_every == 0 or it == iterations:
                 checkpoint()
-            if time_budget is not None and runner.elapsed() > time_budget:
+            if (time_budget is not None and runner.elapsed() > time_budget) or runner.converged():
                 break
         runner.finish()
         checkpoint()
@@ -205,11 +215,17 @@ class _Loop:
         return time.perf_counter() - self.t_start
 
     def fraction(self) -> float:
-        """How far along the step-size schedule (over ``iterations`` steps) the run is."""
+        """How far along the step-size schedule (over ``iterations`` steps, or the time budget) the run is."""
+        if self.time_budget:
+            return min(1.0, self.elapsed() / self.time_budget)
         return self.iteration / self.iterations
 
+    def converged(self) -> bool:
+        """Whether the method has nothing left to do (CMA-ES's own stopping rules)."""
+        return False
+
     def warmup(self) -> float:
-        return min(0.1, 10.0 / self.iterations)
+        return 0.1 if self.time_budget else min(0.1, 10.0 / self.iterations)
 
     def offer(self, loss: float, theta: np.ndarray) -> None:
         if loss < self.best_loss:
@@ -372,6 +388,99 @@ class _AdamLoop(_Loop):
 
     def result(self, interrupted: bool = False) -> TuneResult:
         return TuneResult(self.best_theta.copy(), self.best_loss, self.history, self.theta.copy(), interrupted)
+
+
+class _CMALoop(_Loop):
+    """pycma's CMA-ES on the same objective; each generation is one vmapped batch of forward runs.
+
+    The checkpoint stores every generation's candidates and losses, and a resume
+    replays them through a fresh, identically seeded strategy (``ask`` then
+    ``tell`` with the stored values, no simulation): the state comes back exactly,
+    without pickling pycma's objects.
+    """
+
+    name = "cmaes"
+
+    def __init__(self, objective, **kw):
+        super().__init__(objective, **kw)
+        try:
+            import cma
+        except ImportError:
+            raise ValueError("--method cmaes needs pycma: pip install 'fjsac-jax[compare]' "
+                             "(or pip install cma)") from None
+        self.cma = cma
+        self.evaluate = batched_loss(objective)
+        self.es = self._new_strategy()
+        self.asked: list[np.ndarray] = []
+        self.told: list[np.ndarray] = []
+
+    def _new_strategy(self):
+        lower, upper = self.objective.parametrization.theta_bounds()
+        return self.cma.CMAEvolutionStrategy(np.asarray(self.best_theta, float), self.lr, {
+            "bounds": [lower.tolist(), upper.tolist()], "seed": self.seed + 1, "verbose": -9})
+
+    def step(self) -> dict[str, Any]:
+        it = self.iteration
+        candidates = np.asarray(self.es.ask(), float)
+        loss, aux = _host(self.evaluate(candidates, self.weights))
+        diverged = np.asarray(aux[0].diverged).max(axis=1) > 0
+        bad = _invalid(loss, diverged, self.best_loss)
+        self.evaluations += len(bad)
+        self.invalid += int(bad.sum())
+        for k in np.flatnonzero(~bad):
+            self.offer(loss[k], candidates[k])
+        told = np.where(np.isfinite(loss), loss, 1e12)
+        self.es.tell(list(candidates), told.tolist())
+        self.asked.append(candidates)
+        self.told.append(told)
+        best = int(np.argmin(np.where(bad, np.inf, loss))) if not bad.all() else int(np.argmin(loss))
+        row = {"iteration": it, "time": self.elapsed(), "loss": float(loss[best]), "rejected": bool(bad.all()),
+               "chain_loss": loss.tolist(), "chain_rejected": bad.tolist(), "step_scale": float(self.es.sigma),
+               "grad_norm": float("nan"), **_terms_row(aux, best)}
+        self.history.append(row)
+        self.iteration += 1
+        return row
+
+    def converged(self) -> bool:
+        return bool(self.es.stop())
+
+    def save(self, path: Path) -> None:
+        dims = self.best_theta.shape[0]
+        asked = np.asarray(self.asked) if self.asked else np.zeros((0, 0, dims))
+        told = np.asarray(self.told) if self.told else np.zeros((0, 0))
+        save_checkpoint(path, {"asked": asked, "told": told, "best_theta": self.best_theta}, self.meta(),
+                        self.history, ())
+
+    def restore(self, path: Path) -> None:
+        arrays, meta, history, _ = load_checkpoint(path, (), {"method": self.name, "seed": self.seed})
+        try:
+            asked, told = np.asarray(arrays["asked"], float), np.asarray(arrays["told"], float)
+            if asked.shape[0] != int(meta["iteration"]) or told.shape != asked.shape[:2]:
+                raise KeyError("asked")
+            es = self._new_strategy()
+            for candidates, values in zip(asked, told, strict=True):
+                replay = np.asarray(es.ask(), float)
+                if replay.shape != candidates.shape or not np.allclose(replay, candidates, rtol=1e-9, atol=1e-12):
+                    raise ValueError(f"checkpoint {path} does not replay through this pycma "
+                                     f"{self.cma.__version__} (a different version or settings); delete it to "
+                                     "start again")
+                es.tell(list(candidates), values.tolist())
+            self.es, self.asked, self.told = es, list(asked), list(told)
+            self.restore_meta(meta, history, arrays)
+        except KeyError as exc:
+            raise ValueError(f"checkpoint {path} is corrupted (missing or mismatched {exc}); delete it to start "
+                             "again") from None
+
+    def result(self, interrupted: bool = False) -> TuneResult:
+        return TuneResult(self.best_theta.copy(), self.best_loss, self.history,
+                          np.asarray(self.es.mean, float).copy(), interrupted)
+
+
+def batched_loss(objective: Objective) -> Callable:
+    """Jitted ``(thetas (P, n), weights) -> (loss (P,), aux)``: the loss of many gain sets in one batch."""
+    if "batched_loss" not in objective.cache:
+        objective.cache["batched_loss"] = jax.jit(jax.vmap(objective.loss, in_axes=(0, None)))
+    return objective.cache["batched_loss"]
 
 
 def population_update(objective: Objective, chains: int):

@@ -23,71 +23,134 @@ def save_figure(fig, path) -> None:
     plt.close(fig)
 
 
+def _worst_overshoot(m: dict[str, Any]) -> np.ndarray:
+    overs = np.asarray(m["corner_overshoots"], dtype=float)
+    if overs.ndim < 2 or overs.shape[1] == 0:
+        return np.full(len(m["diverged"]), np.nan)
+    out = np.max(np.where(np.isnan(overs), -np.inf, overs), axis=1)
+    return np.where(np.isneginf(out), np.nan, out)
+
+
+def _finite(values) -> np.ndarray:
+    """Diverged members (inf) are drawn as gaps."""
+    v = np.asarray(values, dtype=float)
+    return np.where(np.isfinite(v), v, np.nan)
+
+
 def plot_tuning(path, history: list[dict[str, Any]], evaluation: dict[str, Any], rollout, paper_rollout=None) -> None:
-    """Loss curve, held-out metrics (paper vs tuned), the tuned (and paper) path over the desired one.
+    """The run at a glance: loss, held-out metrics per path, stable edges, the worst corner.
 
-    The held-out panels run over stiffness for stiffness-only tuning and over the
-    held-out members (sorted by the paper gains' value) for ``--uncertain``; on a
-    path without corners the top panel shows the RMS path error instead.
+    Paper gains dashed, tuned solid; the tuned path beside the paper gains' at the corner
+    the paper gains overshoot most. One quantity per axis. The held-out panels run over stiffness for stiffness-only
+    tuning and over the held-out members (sorted by the paper gains' value on the
+    first path) for ``--uncertain``.
     """
-    fig, axes = plt.subplots(2, 2, figsize=(12, 9))
-    ax = axes[0, 0]
-    good = [h for h in history if not h.get("rejected")]
-    its = [h["iteration"] for h in good]
-    ax.semilogy(its, [h["loss"] for h in good], "k-", label="loss (accepted iterates)")
-    for name in ("overshoot", "tracking", "oscillation"):
-        ax.semilogy(its, [np.mean(h[name]) for h in good], label=f"mean {name} [m]", alpha=0.7)
-    rejected = [h["iteration"] for h in history if h.get("rejected")]
-    if rejected and good:
-        # Mark each rejected (diverged) iterate at the last accepted loss before it.
-        level = [next((g["loss"] for g in reversed(good) if g["iteration"] < r), good[0]["loss"]) for r in rejected]
-        ax.plot(rejected, level, "rx", label=f"rejected: a member diverged ({len(rejected)})")
-    ax.set_xlabel("iteration")
-    ax.set_title("training loss and smooth terms (train batch)")
-    ax.legend(fontsize=8)
-    ks = np.asarray(evaluation["stiffness"], dtype=float)
+    fig, axes = plt.subplots(2, 3, figsize=(17, 9.5))
+    _loss_panel(axes[0, 0], history)
+    paths = evaluation["held_out"]["paths"]
+    ks = np.asarray(paths[0]["stiffness"], dtype=float)
     by_member = ks.ndim > 1 or bool(evaluation.get("uncertain"))
-    corners = np.asarray(evaluation["paper"]["metrics"]["corner_overshoots"], dtype=float).shape[-1] > 0
-
-    def top(m):
-        if corners:
-            overs = np.asarray(m["corner_overshoots"], dtype=float)
-            return np.max(np.where(np.isnan(overs), -np.inf, overs), axis=1)
-        return np.asarray(m["path_error_rms"], dtype=float)
-
-    order = np.argsort(top(evaluation["paper"]["metrics"])) if by_member else np.arange(ks.shape[0])
+    order = (np.argsort(np.asarray(paths[0]["paper"]["metrics"]["model_error_rms"])) if by_member
+             else np.arange(ks.shape[0]))
     xs = np.arange(order.size) if by_member else ks
-    for key, style in (("paper", "o--"), ("tuned", "s-")):
-        m = evaluation[key]["metrics"]
-        axes[0, 1].plot(xs, top(m)[order], style, ms=3 if by_member else 6, label=key)
-        axes[1, 0].plot(xs, np.asarray(m["torque_peak"])[order], style, ms=3, label=f"{key} peak torque")
-        axes[1, 0].plot(xs, np.asarray(m["model_error_rms"])[order] * 1e3, style, ms=3, alpha=0.5,
-                        label=f"{key} RMS model error [mm]")
-    xlabel = "held-out member (sorted by the paper gains' value)" if by_member else "joint stiffness k [N·m/rad]"
-    if not by_member:
-        for k in evaluation.get("train_k", []):
-            axes[0, 1].axvline(k, color="0.85", zorder=0)
-    axes[0, 1].set_xlabel(xlabel)
-    axes[0, 1].set_ylabel("worst corner overshoot [m]" if corners else "RMS path error [m] (no corners)")
-    axes[0, 1].set_title("held-out evaluation" + ("" if by_member else " (grey: train k)"))
-    axes[0, 1].legend()
-    axes[1, 0].set_xlabel(xlabel)
-    axes[1, 0].set_title("peak torque [N·m] and RMS model-following error")
-    axes[1, 0].legend(fontsize=8)
-    ax = axes[1, 1]
+    xlabel = ("held-out plant (sorted by the paper gains' RMS error)" if by_member
+              else "joint stiffness k [N·m/rad]")
+    panels = ((axes[0, 1], lambda m: _worst_overshoot(m) * 1e3, "worst corner overshoot [mm]"),
+              (axes[0, 2], lambda m: np.asarray(m["model_error_rms"], float) * 1e3,
+               "RMS model-following error [mm]"),
+              (axes[1, 0], lambda m: np.asarray(m["torque_peak"], float), "peak joint torque [N·m]"))
+    for ax, value, label in panels:
+        for i, entry in enumerate(paths):
+            for key, style in (("paper", "--"), ("tuned", "-")):
+                y = _finite(value(entry[key]["metrics"]))[order]
+                if np.all(np.isnan(y)) and not np.any(entry[key]["metrics"]["diverged"]):
+                    continue  # the metric does not apply to this path (no corners)
+                tag = "tuned" if entry["tuned_on"] else "held out"
+                ax.plot(xs, y, style, color=f"C{i}", marker="o" if key == "tuned" else None, ms=3,
+                        label=f"{entry['path']} ({tag}), {key}")
+        ax.set_xlabel(xlabel)
+        ax.set_ylabel(label)
+        if not by_member:
+            ax.set_xscale("log")
+        ax.set_title(label.split(" [")[0] + " (dashed: paper gains, solid: tuned)")
+    axes[0, 2].legend(fontsize=7)  # every path has a model-following error (not every one a corner)
+    _edge_panel(axes[1, 1], paths, evaluation.get("k_range"))
+    _zoom_panel(axes[1, 2], rollout, paper_rollout, evaluation.get("trajectory_title", "tuned path"))
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def _loss_panel(ax, history: list[dict[str, Any]]) -> None:
+    good = [h for h in history if not h.get("rejected")]
+    ax.semilogy([h["iteration"] for h in good], [h["loss"] for h in good], "k-")
+    best = np.minimum.accumulate([h["loss"] for h in good]) if good else []
+    ax.semilogy([h["iteration"] for h in good], best, "C3-", lw=1, label="best so far")
+    ax.set_xlabel("iteration (CMA-ES: generation)")
+    ax.set_ylabel("training loss (1 per term = the starting gains)")
+    ax.set_title("training loss")
+    ax.legend(fontsize=8)
+
+
+def _edge_panel(ax, paths: list[dict[str, Any]], k_range) -> None:
+    """Per path, the stiffness from which each gain set is stable (log sweep), the user's range shaded."""
+    names = [p["path"] for p in paths]
+    for j, key in enumerate(("paper", "tuned")):
+        for i, entry in enumerate(paths):
+            edge = entry[key]["edge"]
+            lo, hi, _ = edge["swept"]
+            start = edge["stable_from"]
+            y = i + (0.18 if key == "paper" else -0.18)
+            if start is None:
+                ax.plot([lo, hi], [y, y], color="C3", lw=6, solid_capstyle="butt")
+                continue
+            ax.plot([start, hi], [y, y], color="0.55" if key == "paper" else "C2", lw=6, solid_capstyle="butt",
+                    label=f"{key} gains stable" if i == 0 else None)
+            if edge["diverged_below"] is not None:
+                ax.plot([lo, edge["diverged_below"]], [y, y], color="C3", lw=6, alpha=0.35, solid_capstyle="butt",
+                        label="diverged" if i == 0 and j == 0 else None)
+    if k_range:
+        ax.axvspan(k_range[0], k_range[1], color="C0", alpha=0.12, label="your stiffness range")
+    ax.set_xscale("log")
+    ax.set_yticks(range(len(names)), names)
+    ax.set_ylim(-0.6, len(names) - 0.4)
+    ax.invert_yaxis()
+    ax.set_xlabel("joint stiffness k [N·m/rad] (log sweep)")
+    ax.set_title("where each gain set stays stable (upper bar paper, lower tuned)")
+    ax.legend(fontsize=7, loc="lower right")
+
+
+def _zoom_panel(ax, rollout, paper_rollout, title: str) -> None:
+    """The end-effector path at the corner the paper gains overshoot most, zoomed to a few overshoots.
+
+    On a path without corners: where they run farthest from the reference model.
+    """
+    from fjsac_jax.metrics import compute_metrics
+
     wp = np.asarray(rollout.trajectory.waypoints)
-    ax.plot(wp[:, 0], wp[:, 1], "k--", lw=1, label="desired")
+    ref = paper_rollout if paper_rollout is not None else rollout
+    overs = [np.asarray(compute_metrics(r).corner_overshoots, float) for r in (ref, rollout)]
+    corners = np.asarray(rollout.trajectory.corners) if rollout.trajectory.corners is not None else np.zeros(0)
+    if corners.size and np.isfinite(overs[0]).any():
+        k = int(np.nanargmax(overs[0]))
+        centre = wp[corners[k]]
+        span = max(0.03, 2.5 * float(np.nanmax([o[k] for o in overs if np.isfinite(o[k])])))
+    else:
+        err = np.linalg.norm(np.asarray(ref.y[:, :2]) - np.asarray(ref.y_m[:, :2]), axis=1)
+        i = int(np.argmax(err))
+        centre, span = np.asarray(ref.y[i, :2]), max(0.03, 2.5 * float(err[i]))
+    x_rd = np.asarray(rollout.x_rd)
+    ax.plot(x_rd[:, 0], x_rd[:, 1], "k--", lw=1, label="desired")
     if paper_rollout is not None:
-        ax.plot(np.asarray(paper_rollout.y[:, 0]), np.asarray(paper_rollout.y[:, 1]), "C0-", lw=0.9,
-                alpha=0.7, label="paper gains")
-    ax.plot(np.asarray(rollout.y[:, 0]), np.asarray(rollout.y[:, 1]), "C1-", lw=1.2, label="tuned")
+        ax.plot(np.asarray(paper_rollout.y[:, 0]), np.asarray(paper_rollout.y[:, 1]), "C0-", lw=1.2,
+                label="paper gains")
+    ax.plot(np.asarray(rollout.y[:, 0]), np.asarray(rollout.y[:, 1]), "C1-", lw=1.6, label="tuned")
+    ax.set_xlim(centre[0] - span, centre[0] + span)
+    ax.set_ylim(centre[1] - span, centre[1] + span)
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_title(evaluation.get("trajectory_title", "tuned end-effector path"))
-    ax.legend()
-    fig.tight_layout()
-    save_figure(fig, path)
+    ax.set_title(f"{title}\nzoomed to ±{span * 1e3:.0f} mm around the paper gains' worst corner", fontsize=9)
+    ax.legend(fontsize=8)
 
 
 def plot_pareto(path, points: list[dict[str, Any]], paper: dict[str, Any]) -> None:

@@ -3,10 +3,11 @@
 A box of ranges over the plant (joint stiffness per joint or both, tip payload,
 motor inertia as a factor on the default) is sampled three ways: a seeded Latin
 hypercube for the train members (every range cut into N equal strata, one point
-in each, strata paired at random), the 2^d corners of the box for the guard
-members (constraint-only, as in :func:`tuning.objective.make_objective`) and
-the held-out check, and a fresh seeded uniform sample for the held-out
-evaluation.
+in each, strata paired at random, and the points of the outermost strata moved
+onto the box's faces, so the train members reach every end of every range), the
+2^d corners of the box for the guard members (constraint-only, as in
+:func:`tuning.objective.make_objective`) and the held-out check, and a fresh
+seeded uniform sample for the held-out evaluation.
 """
 
 from __future__ import annotations
@@ -70,13 +71,20 @@ def parse_uncertain(items: list[str]) -> dict[str, tuple[float, float]]:
     return box
 
 
-def latin_hypercube(n: int, dims: int, seed: int) -> np.ndarray:
-    """``n`` points in ``[0, 1)^dims``, one in each of the n strata of every axis (seeded)."""
+def latin_hypercube(n: int, dims: int, seed: int, faces: bool = False) -> np.ndarray:
+    """``n`` points in ``[0, 1]^dims``, one in each of the n strata of every axis (seeded).
+
+    With ``faces`` (and n ≥ 2) the point of each axis's lowest stratum sits on 0 and
+    that of its highest on 1: every face of the box holds a train point.
+    """
     if n < 1 or dims < 1:
         raise ValueError(f"a Latin hypercube needs n >= 1 and dims >= 1, got {n}, {dims}")
     rng = np.random.default_rng(seed)
     strata = np.stack([rng.permutation(n) for _ in range(dims)], axis=1)
-    return (strata + rng.random((n, dims))) / n
+    points = (strata + rng.random((n, dims))) / n
+    if faces and n >= 2:
+        points = np.where(strata == 0, 0.0, np.where(strata == n - 1, 1.0, points))
+    return points
 
 
 def uniform_sample(n: int, dims: int, seed: int) -> np.ndarray:
@@ -124,7 +132,7 @@ def plants_at(base: PlantParams, box: dict[str, tuple[float, float]], points: np
 
 
 def samples(box: dict[str, tuple[float, float]], train: int, evaluate: int, seed: int) -> dict[str, Any]:
-    """The train (Latin hypercube), guard (box corners) and held-out (fresh uniform) points.
+    """The train (Latin hypercube touching every face), guard (box corners) and held-out (fresh uniform) points.
 
     The held-out sample uses its own stream (``seed + 1``), so it never repeats
     a train point; the box corners are held out too.
@@ -135,7 +143,7 @@ def samples(box: dict[str, tuple[float, float]], train: int, evaluate: int, seed
         "names": list(box),
         "box": {name: list(r) for name, r in box.items()},
         "seed": seed,
-        "train": scale(box, latin_hypercube(train, dims, seed)).tolist(),
+        "train": scale(box, latin_hypercube(train, dims, seed, faces=True)).tolist(),
         "guard": corners.tolist(),
         "eval": np.concatenate([scale(box, uniform_sample(evaluate, dims, seed + 1)), corners]).tolist(),
         "eval_corners": int(corners.shape[0]),

@@ -1,0 +1,119 @@
+"""What a tuning run trains on, guards and checks: stiffness ranges, faces of boxes, tied gains,
+held-out paths, stable edges and the user's requirements (pure functions, no simulation)."""
+
+import numpy as np
+import pytest
+
+import fjsac_jax as fj
+from tuning import tune
+from tuning.evaluate import check_requirements, parse_requirements, stable_edge
+from tuning.members import default_held_out_paths, held_out_stiffness, train_stiffness
+from tuning.parametrization import make_parametrization
+from tuning.uncertainty import latin_hypercube
+
+
+def test_train_values_span_the_range_and_held_out_values_lie_between_them():
+    train = train_stiffness((150.0, 900.0), 4)
+    assert train[0] == 150.0 and train[-1] == pytest.approx(900.0)
+    np.testing.assert_allclose(np.diff(np.log(train)), np.log(6.0) / 3)  # log-spaced
+    held = held_out_stiffness((150.0, 900.0), 25)
+    assert len(held) == 25 and 150.0 < min(held) < 160.0 and 850.0 < max(held) < 900.0
+    assert not set(np.round(held, 9)) & set(np.round(train, 9))
+
+
+def test_default_run_trains_on_the_ends_of_the_stated_range():
+    settings = tune._settings(tune.build_parser().parse_args(["--k-range", "100:400"]))
+    assert settings["train_k"][0] == 100.0 and settings["train_k"][-1] == pytest.approx(400.0)
+    assert min(settings["eval_k"]) > 100.0 and max(settings["eval_k"]) < 400.0
+    assert settings["guard_k"] == pytest.approx([60.0, 560.0])
+    for bad in ("400:100", "x:3", "100", "0:5"):
+        with pytest.raises(ValueError, match="--k-range"):
+            tune._settings(tune.build_parser().parse_args(["--k-range", bad]))
+
+
+def test_held_out_paths_are_the_tuned_ones_reversed_and_the_circle_both_ways():
+    assert default_held_out_paths(["square"]) == ["square:reversed", "circle", "circle:reversed"]
+    assert default_held_out_paths(["square", "square:reversed"]) == ["circle", "circle:reversed"]
+    assert default_held_out_paths(["my.csv"]) == ["my.csv:reversed", "circle", "circle:reversed"]
+
+
+def test_latin_hypercube_on_the_faces_keeps_one_point_per_stratum_and_touches_every_face():
+    pts = latin_hypercube(8, 3, seed=2, faces=True)
+    for axis in range(3):
+        assert pts[:, axis].min() == 0.0 and pts[:, axis].max() == 1.0
+        np.testing.assert_array_equal(np.sort(np.minimum((pts[:, axis] * 8).astype(int), 7)), np.arange(8))
+
+
+def test_tied_axes_share_one_log_gain_and_keep_the_start_ratio():
+    g = fj.paper_gains()
+    p = make_parametrization(g, "DSAC", tie=("axes", "joints"))
+    assert p.size == 19 and "gamma_pe[0,1]" in p.names and "k_v[0,1]" in p.names
+    np.testing.assert_allclose(np.concatenate(p.to_gains(p.init())), np.concatenate(g), rtol=1e-14)
+    moved = p.to_gains(p.init() + np.linspace(-1, 1, 19))
+    for field in moved:
+        np.testing.assert_allclose(field[0], field[1], rtol=1e-14)
+    # An asymmetric start keeps its ratio inside the pair.
+    skew = g._replace(gamma_pe=np.array([40.0, 160.0, 50.0, 50.0]))
+    q = make_parametrization(skew, "DSAC", tie=("axes",))
+    out = q.to_gains(q.init() + 0.3)
+    assert out.gamma_pe[1] / out.gamma_pe[0] == pytest.approx(4.0)
+    lo, hi = q.theta_bounds()
+    assert np.all(lo < np.asarray(q.init())) and np.all(np.asarray(q.init()) < hi)
+    with pytest.raises(ValueError, match="unknown tie"):
+        make_parametrization(g, "DSAC", tie=("diagonal",))
+
+
+def test_stable_edge_reads_a_log_sweep():
+    k = np.geomspace(10, 10000, 7)
+    edge = stable_edge(k, [True, True, False, False, False, False, False])
+    assert edge["stable_from"] == pytest.approx(k[2]) and edge["diverged_below"] == pytest.approx(k[1])
+    assert stable_edge(k, [False] * 7)["diverged_below"] is None
+    assert stable_edge(k, [False] * 6 + [True])["stable_from"] is None
+    island = stable_edge(k, [True, False, True, False, False, False, False])
+    assert island["stable_from"] == pytest.approx(k[3]) and island["unstable_within"] == [pytest.approx(k[2])]
+
+
+def test_requirements_are_ratios_or_values_in_display_units():
+    req = parse_requirements(["overshoot=0.1x", "torque=30,model_error=5mm"])
+    assert req == {"overshoot": {"ratio": 0.1}, "torque": {"limit": 30.0}, "model_error": {"limit": 5.0}}
+    paper = {"worst_overshoot": 0.09, "torque_peak": 33.0, "model_error_rms": 0.04, "diverged_count": 0}
+    tuned = {"worst_overshoot": 0.008, "torque_peak": 31.0, "model_error_rms": 0.006, "diverged_count": 0}
+    assert check_requirements(paper, tuned, req) == {"overshoot": True, "torque": False, "model_error": False,
+                                                     "no_divergence": True}
+    for bad in ("speed=3", "overshoot=-1", "overshoot", "torque=abc"):
+        with pytest.raises(ValueError, match="--require"):
+            parse_requirements([bad])
+
+
+def test_compilation_cache_folder_is_created_moved_or_turned_off(tmp_path, monkeypatch):
+    from fjsac_jax.compilation import use_compilation_cache
+
+    monkeypatch.setenv("FJSAC_CACHE_DIR", "off")
+    assert use_compilation_cache() is None
+    import jax
+
+    before = jax.config.jax_compilation_cache_dir
+    try:
+        folder = use_compilation_cache(tmp_path / "xla")
+        assert folder == tmp_path / "xla" and folder.is_dir()
+        assert jax.config.jax_compilation_cache_dir == str(folder)
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+
+
+def test_default_tuning_keeps_the_joint_damping_floor_of_each_controller():
+    parse = tune.build_parser().parse_args
+    base = fj.default_plant()
+
+    def kv_lower(args, controller="DSAC"):
+        settings = tune._settings(parse(["--controller", controller, *args]))
+        param = tune.build_parametrization(settings, fj.paper_gains(controller), base, 1e-3)
+        lo, _ = param.theta_bounds()
+        return float(np.exp(lo[param.names.index("k_v[0,1]")]))
+
+    assert kv_lower([]) == pytest.approx(15.0)  # K_v / J_m >= 150 1/s on 0.1 kg·m² motors
+    assert kv_lower([], "DMSAC") == pytest.approx(8.0)
+    assert kv_lower(["--kv-floor", "none"]) == pytest.approx(120.0 / 20)  # only the span
+    assert kv_lower(["--kv-floor", "40"]) == pytest.approx(40.0)
+    with pytest.raises(ValueError, match="--kv-floor"):
+        tune._settings(parse(["--kv-floor", "-3"]))

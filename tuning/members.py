@@ -1,0 +1,125 @@
+"""The members of a tuning run, built once from its settings: train, guard and held-out scenarios.
+
+Every situation the gains must survive is a member: a plant on a path. The
+train members enter the loss's robust aggregate, the guard members only its
+constraints (peak torque, divergence), and the held-out members only the
+evaluation. ``fjsac-tune``, ``fjsac-compare`` and the tests build them here,
+so they all tune and judge the same thing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import numpy as np
+
+from fjsac_jax.params import PlantParams, default_plant, plant_batch
+from fjsac_jax.paths import REVERSED, path_from_option
+from fjsac_jax.scenario import Scenario, scenario_grid, scenario_size
+from fjsac_jax.trajectory import Trajectory
+
+from .evaluate import EDGE_SWEEP, HeldOutSet, held_out_set
+
+#: Guard members sit this far outside the train stiffness range (factors on its ends).
+GUARD_FACTORS = (0.6, 1.4)
+
+
+def train_stiffness(k_range: tuple[float, float], points: int) -> list[float]:
+    """``points`` log-spaced train values over ``k_range``, both ends included."""
+    lo, hi = k_range
+    return [lo] if points == 1 else np.geomspace(lo, hi, points).tolist()
+
+
+def held_out_stiffness(k_range: tuple[float, float], points: int) -> list[float]:
+    """``points`` held-out values: the centres of equal log-width bins of ``k_range``.
+
+    They cover the range without touching its ends, which are train values.
+    """
+    lo, hi = np.log(k_range[0]), np.log(k_range[1])
+    return np.exp(lo + (hi - lo) * (np.arange(points) + 0.5) / points).tolist()
+
+
+def default_held_out_paths(tuned: list[str]) -> list[str]:
+    """Paths a gain set is checked on besides the tuned ones: each tuned path reversed and the circle both ways."""
+    out = []
+    for path in tuned:
+        other = path[: -len(REVERSED)] if path.endswith(REVERSED) else path + REVERSED
+        out.append(other)
+    out += ["circle", "circle" + REVERSED]
+    seen = set(tuned)
+    return [p for p in out if not (p in seen or seen.add(p))]
+
+
+@dataclasses.dataclass
+class Members:
+    """What a tuning run trains on, guards and evaluates.
+
+    Attributes:
+        train: train members (a plant on a path each), aggregated by the loss.
+        guards: guard members (constraints only), or None.
+        held_out: the evaluation's members (held-out plants and edge sweeps on every path).
+        paths: the path of every ``--path`` / held-out label.
+        description: the members in words, for the log and ``run.json``.
+        table: one row per train and guard member (role, path, plant values), for ``run.json``.
+    """
+
+    train: Scenario
+    guards: Scenario | None
+    held_out: HeldOutSet
+    paths: dict[str, Trajectory]
+    description: str
+    table: list[dict[str, Any]]
+
+
+def _rows(role: str, labels: list[str], plants: PlantParams) -> list[dict[str, Any]]:
+    k = np.asarray(plants.stiffness)
+    rows = []
+    for path in labels:
+        for i in range(k.shape[0]):
+            rows.append({"role": role, "path": path, "stiffness": k[i].tolist(),
+                         "payload_mass": float(np.asarray(plants.payload_mass)[i]),
+                         "motor_inertias": np.asarray(plants.motor_inertias)[i].tolist()})
+    return rows
+
+
+def build_members(settings: dict[str, Any], base: PlantParams | None = None) -> Members:
+    """Train, guard and held-out members of ``settings`` (see ``fjsac-tune --help``).
+
+    Raises:
+        ValueError: for a path that cannot be read or leaves the arm's reach.
+    """
+    base = base if base is not None else default_plant()
+    duration = settings["duration"]
+    tuned = list(settings["paths"])
+    labels = tuned + [p for p in settings["eval_paths"] if p not in tuned]
+    paths = {label: path_from_option(label, duration, base) for label in labels}
+    train_paths = [paths[p] for p in tuned]
+    if settings.get("uncertain"):
+        from .uncertainty import plants_at
+
+        box = {k: tuple(v) for k, v in settings["uncertain"].items()}
+        drawn = settings["samples"]
+        train_plants = plants_at(base, box, drawn["train"])
+        guard_plants = plants_at(base, box, drawn["guard"])
+        eval_plants = plants_at(base, box, drawn["eval"])
+        what = (f"uncertain {settings['uncertain']}: {len(drawn['train'])} train plants (Latin hypercube touching "
+                f"every face of the box), {len(drawn['guard'])} box-corner guards")
+    else:
+        train_plants = plant_batch(base, stiffness=settings["train_k"])
+        guard_plants = plant_batch(base, stiffness=settings["guard_k"]) if settings["guard_k"] else None
+        eval_plants = plant_batch(base, stiffness=settings["eval_k"])
+        what = f"train k = {_fmt(settings['train_k'])}, guard k = {_fmt(settings['guard_k'])}"
+    train = scenario_grid(train_plants, train_paths)
+    guards = scenario_grid(guard_plants, train_paths) if guard_plants is not None else None
+    edge = settings.get("edge_sweep", EDGE_SWEEP)
+    held = held_out_set(paths, tuned, eval_plants, base, tuple(edge))
+    n_guard = 0 if guards is None else scenario_size(guards)
+    description = (f"{what}, on {len(tuned)} path{'s' if len(tuned) > 1 else ''} ({', '.join(tuned)}): "
+                   f"{scenario_size(train)} train and {n_guard} guard members")
+    table = _rows("train", tuned, train_plants) + ([] if guard_plants is None else _rows("guard", tuned, guard_plants))
+    return Members(train, guards, held, paths, description, table)
+
+
+def _fmt(values: list[float]) -> str:
+    return "[" + ", ".join(f"{v:.4g}" for v in values) + "]"
