@@ -22,6 +22,8 @@ from typing import Any
 
 import numpy as np
 
+from fjsac_jax.params import add_plant_option, plant_from_option
+
 from .common import add_cpu_devices_option, jsonable, log, run_cli, versions
 
 METHODS = ("gradient", "adam", "cmaes", "optuna", "random", "finite_difference")
@@ -50,6 +52,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=60.0, help="horizon in s")
     p.add_argument("--eval-k", default="150:900:25", help="held-out stiffness values ('A:B:N' or a list)")
     p.add_argument("--out", default="results/compare", help="output folder")
+    add_plant_option(p)
     p.add_argument("--warm", action="store_true",
                    help="keep the persistent compilation cache on (a repeat run's warm start); by default every "
                    "method and seed starts with cold caches and pays its own compilation")
@@ -247,9 +250,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     controller = args.controller
     # fjsac-tune's default loss for this controller: its members, weights, parametrisation and bounds.
     tune_args = ["--controller", controller, "--duration", str(args.duration)] + (["--quick"] if quick else [])
+    tune_args += ["--plant", args.plant] if args.plant else []
     settings = _settings(tune_parser().parse_args(tune_args))
     start = fj.paper_gains(controller)
-    base = fj.default_plant()
+    base = plant_from_option(settings["plant"])
     cfg = fj.SimConfig(duration=settings["duration"], controller=controller, save_every=settings["save_every"])
     param = build_parametrization(settings, start, base, cfg.dt)
     members = build_members(settings, base)

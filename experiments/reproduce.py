@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from fjsac_jax.params import add_plant_option, plant_from_option
 from fjsac_jax.paths import add_path_option
 
 from .common import PAPER_CASES, PAPER_OVERSHOOTS, jsonable, log, run_cli, versions
@@ -27,6 +28,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, default=60.0, help="horizon in s (reduced settings for tests)")
     p.add_argument("--no-beta-one", action="store_true", help="skip the beta = 1 comparison")
     add_path_option(p)
+    add_plant_option(p)
     return p
 
 
@@ -193,27 +195,31 @@ def _report(path: Path, main: dict[str, Any], beta: float, beta_one: dict[str, A
 
 
 def run(out: Path, beta: float, dt: float, duration: float, beta_one: bool,
-        path: str = "square") -> dict[str, Any]:
-    """Run everything and write the outputs; returns the overshoots.json content."""
+        path: str = "square", plant_file: str | None = None) -> dict[str, Any]:
+    """Run everything and write the outputs; returns the overshoots.json content.
+
+    ``plant_file`` (``--plant``) replaces the SPEC §1 arm; each case still sets the stiffness.
+    """
     import fjsac_jax as fj
     from fjsac_jax.gains import write_json_atomic
 
-    trajectory = fj.path_from_option(path, duration)
+    plant = plant_from_option(plant_file)
+    trajectory = fj.path_from_option(path, duration, plant)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     log(f"four paper cases, beta = {beta:g}, path = {path}")
-    main = run_cases(beta, dt, duration, trajectory=trajectory)
+    main = run_cases(beta, dt, duration, plant=plant, trajectory=trajectory)
     second = None
     if beta_one and beta != 1.0:
         log("four paper cases, beta = 1")
-        second = run_cases(1.0, dt, duration, record_gains=False, trajectory=trajectory)
+        second = run_cases(1.0, dt, duration, record_gains=False, plant=plant, trajectory=trajectory)
     result: dict[str, Any] = {**_table(main), "paper": PAPER_OVERSHOOTS, "beta": beta,
                               "metrics": {stem: main[stem][1] for stem in main}}
     if second is not None:
         result["beta_1"] = {**_table(second), "metrics": {stem: second[stem][1] for stem in second}}
     result["claims"] = [{"claim": c, "holds": h, "evidence": e} for c, h, e in claims(main)]
-    result["settings"] = {"dt": dt, "duration": duration, "path": path, "plant": "SPEC §1 defaults",
-                          "plant_values": jsonable(fj.default_plant()._asdict())}
+    result["settings"] = {"dt": dt, "duration": duration, "path": path,
+                          "plant": plant_file or "SPEC §1 defaults", "plant_values": fj.plant_to_dict(plant)}
     result["versions"] = versions()
     log("figures")
     for fig_no, controller, k, stem in PAPER_CASES:
@@ -232,7 +238,7 @@ def main(argv: list[str] | None = None) -> int:
     return run_cli(
         "fjsac-reproduce",
         build_parser(),
-        lambda a: run(Path(a.out), a.beta, a.dt, a.duration, not a.no_beta_one, a.path),
+        lambda a: run(Path(a.out), a.beta, a.dt, a.duration, not a.no_beta_one, a.path, a.plant),
         argv,
         show="report.md",
     )

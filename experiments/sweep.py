@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from fjsac_jax.params import add_plant_option, plant_from_option
 from fjsac_jax.paths import add_path_option
 
 from .common import add_cpu_devices_option, jsonable, log, run_cli, versions
@@ -31,7 +32,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--num", type=int, default=256, help="points on the stiffness axis")
     p.add_argument("--log", action="store_true", help="log-spaced stiffness (default linear)")
     p.add_argument("--joint", choices=("both", "1", "2"), default="both",
-                   help="vary both joints together, or only joint 1 / 2 (the other stays at 500)")
+                   help="vary both joints together, or only joint 1 / 2 (the other keeps the arm's stiffness, "
+                   "500 by default)")
     p.add_argument("--grid", choices=GRIDS, default=None,
                    help="2-D grid: stiffness x tip payload, stiffness x motor inertia, or k1 x k2")
     p.add_argument("--grid-num", type=int, default=24, help="points per axis of the 2-D grid")
@@ -44,6 +46,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="PRNG seed of the Monte-Carlo samples")
     p.add_argument("--duration", type=float, default=60.0, help="horizon in s")
     add_path_option(p)
+    add_plant_option(p)
     p.add_argument("--chunk-size", type=int, default=256, help="members per compiled call")
     p.add_argument("--out", default="results/sweep", help="output folder")
     p.add_argument("--resume", action="store_true",
@@ -58,7 +61,7 @@ def _plants(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
 
     import fjsac_jax as fj
 
-    base = fj.default_plant()
+    base = plant_from_option(args.plant)
     if args.num < 1 or args.grid_num < 2 or args.samples < 0:
         raise ValueError("--num must be >= 1, --grid-num >= 2 and --samples >= 0")
     if not 0 < args.k_min <= args.k_max:
@@ -103,7 +106,7 @@ def _plants(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
     if args.joint == "both":
         stiff = ks
     else:
-        stiff = np.full((ks.size, 2), 500.0)
+        stiff = np.tile(np.asarray(base.stiffness, float), (ks.size, 1))  # the other joint keeps the arm's
         stiff[:, int(args.joint) - 1] = ks
     return fj.plant_batch(base, stiffness=stiff), {"kind": "1d", "joint": args.joint, "stiffness": ks.tolist()}
 
@@ -252,7 +255,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         for controller in fj.CONTROLLERS:
             gain_sets[f"paper {controller}"] = (fj.paper_gains(controller), controller, "paper")
     plants, axes = _plants(args)
-    trajectory = fj.path_from_option(args.path, args.duration)
+    trajectory = fj.path_from_option(args.path, args.duration, plant_from_option(args.plant))
     total = int(np.shape(plants.stiffness)[0])
     store = PartialStore(out / PARTIAL_DIR, _fingerprint(args, plants, gain_sets, trajectory), resume=args.resume)
     sets: dict[str, Any] = {}
@@ -281,7 +284,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "command plus --resume")
         raise
     result = {"axes": axes, "gain_sets": sets, "plants": jsonable(plants._asdict()),
-              "duration": args.duration, "path": args.path, "versions": versions()}
+              "duration": args.duration, "path": args.path, "plant": args.plant or "SPEC §1 defaults",
+              "versions": versions()}
     write_json_atomic(out / "sweep.json", jsonable(result))
     _write_csv(out / "sweep.csv", plants, sets)
     if axes["kind"] == "1d":

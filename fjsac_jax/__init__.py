@@ -33,7 +33,11 @@ from .metrics import torque_stats as torque_stats
 from .params import PLANT_DEFAULTS as PLANT_DEFAULTS
 from .params import PlantParams as PlantParams
 from .params import default_plant as default_plant
+from .params import load_plant as load_plant
 from .params import plant_batch as plant_batch
+from .params import plant_from_dict as plant_from_dict
+from .params import plant_to_dict as plant_to_dict
+from .params import save_plant as save_plant
 from .params import stack_plants as stack_plants
 from .params import validate_plant as validate_plant
 from .paths import check_reach as check_reach

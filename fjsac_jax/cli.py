@@ -12,7 +12,7 @@ from . import metrics as _metrics
 from .compilation import use_compilation_cache
 from .config import SimConfig
 from .gains import CONTROLLERS, load_gains, paper_gains
-from .params import default_plant
+from .params import add_plant_option, plant_from_option, validate_plant
 from .paths import add_path_option, path_from_option
 from .simulate import simulate
 
@@ -26,10 +26,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--controller", choices=CONTROLLERS, default="DSAC", help="control law")
     p.add_argument(
-        "--stiffness", type=float, nargs="+", default=[500.0], metavar="K",
-        help="joint stiffness in N·m/rad: one value (both joints) or two (default 500)",
+        "--stiffness", type=float, nargs="+", default=None, metavar="K",
+        help="joint stiffness in N·m/rad: one value (both joints) or two (default: the --plant file's, else 500)",
     )
     add_path_option(p)
+    add_plant_option(p)
     p.add_argument("--beta", type=float, default=0.0, help="reference-model velocity feed-in")
     p.add_argument("--gains", help="gains JSON file (default: the paper's gains)")
     p.add_argument("--dt", type=float, default=1e-3, help="integration step in s")
@@ -65,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
         jax.config.update("jax_enable_x64", True)
     use_compilation_cache()
     try:
-        if len(args.stiffness) not in (1, 2):
+        if args.stiffness is not None and len(args.stiffness) not in (1, 2):
             raise ValueError("--stiffness takes one or two values")
         if args.gains:
             gains, controller = load_gains(args.gains)
@@ -75,7 +76,9 @@ def main(argv: list[str] | None = None) -> int:
             controller = args.controller
             gains = paper_gains(controller)
         config = SimConfig(dt=args.dt, duration=args.duration, beta=args.beta, controller=controller)
-        plant = default_plant(args.stiffness if len(args.stiffness) == 2 else args.stiffness[0])
+        plant = plant_from_option(args.plant)
+        if args.stiffness is not None:
+            plant = validate_plant(plant._replace(stiffness=np.broadcast_to(np.asarray(args.stiffness, float), (2,))))
         trajectory = path_from_option(args.path, config.duration, plant)
         rollout = simulate(plant, gains, config, trajectory=trajectory)
     except (ValueError, OSError) as exc:
@@ -91,7 +94,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(result, indent=2))
     else:
-        print(f"{controller}, k = {plant.stiffness.tolist()} N·m/rad, beta = {args.beta}, path = {args.path}")
+        arm = f", plant {args.plant}" if args.plant else ""
+        print(f"{controller}, k = {plant.stiffness.tolist()} N·m/rad, beta = {args.beta}, path = {args.path}{arm}")
         for name, value in result.items():
             print(f"  {name:22s} {_shown(name, value)}")
         if args.out:

@@ -25,6 +25,7 @@ def reference_simulate(
     link_masses=(1.0, 1.0),
     motor_inertias=(0.1, 0.1),
     path=None,
+    payload_mass: float = 0.0,
 ) -> dict[str, np.ndarray]:
     """Simulate the paper's square (or a polyline) with the paper's arm; return the recorded rows.
 
@@ -43,6 +44,8 @@ def reference_simulate(
         path: ``(waypoints (K+1, 2), times (K+1,))`` of a polyline (SPEC §7a); the
             square (SPEC §3) if None. The arm starts at rest on the first waypoint,
             elbow branch q2 < 0.
+        payload_mass: a point mass at the tip of link 2 [kg], folded into link 2 as one
+            composite body (mass, centre of mass and inertia about it).
 
     Returns:
         Dict with ``t`` (N,), ``y`` (N, 4), ``y_m`` (N, 4), ``x_rd`` (N, 2),
@@ -57,6 +60,13 @@ def reference_simulate(
     # Uniform rods: centre of mass at l/2, inertia m l^2 / 12 about it.
     i1, i2 = m1 * l1 * l1 / 12.0, m2 * l2 * l2 / 12.0
     lc1, lc2 = l1 / 2.0, l2 / 2.0
+    if payload_mass:
+        # Link 2 and the tip payload as one body: total mass, its centre of mass, and the
+        # inertia about that centre (parallel-axis theorem for both parts).
+        rod, tip = m2, float(payload_mass)
+        m2 = rod + tip
+        lc2 = (rod * l2 / 2.0 + tip * l2) / m2
+        i2 = rod * l2 * l2 / 12.0 + rod * (l2 / 2.0 - lc2) ** 2 + tip * (l2 - lc2) ** 2
 
     def accel(q1, q2, w1, w2, p1, p2, tau1, tau2):
         c2, s2 = math.cos(q2), math.sin(q2)

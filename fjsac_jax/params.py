@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
-from typing import NamedTuple
+import json
+import math
+import os
+from pathlib import Path
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -148,3 +152,95 @@ def _as_batch(name: str, value: ArrayLike):
     """A sequence of per-member values as a float array with a leading batch axis."""
     arr = as_array(name, value)
     return arr[None] if arr.ndim == 0 else arr
+
+
+#: Fields of a plant file: name -> (entries: 2 for per-joint pairs, 1 for scalars; scalar allowed for pairs).
+PLANT_FILE_FIELDS = {"link_lengths": 2, "link_masses": 2, "motor_inertias": 2, "stiffness": 2, "payload_mass": 1}
+
+
+def plant_to_dict(plant: PlantParams) -> dict[str, Any]:
+    """The JSON-ready dict of one concrete plant (the :func:`save_plant` format)."""
+    if is_traced(plant):
+        raise ValueError("plant_to_dict needs a concrete plant: call it outside jax.jit / vmap / grad")
+    plant = validate_plant(plant)
+    out: dict[str, Any] = {name: [float(v) for v in np.asarray(getattr(plant, name))] for name in PLANT_FILE_FIELDS
+                           if name != "payload_mass"}
+    out["payload_mass"] = float(np.asarray(plant.payload_mass))
+    return out
+
+
+def plant_from_dict(data: Any, source: str = "plant data") -> PlantParams:
+    """A plant from a dict with any of the :class:`PlantParams` fields; missing ones keep SPEC §1's.
+
+    ``stiffness`` (and any per-joint field) may be one number for both joints.
+
+    Raises:
+        ValueError: naming ``source`` and the field for an unknown field, a wrong length, a
+            non-numeric, non-finite or non-positive value (a negative payload).
+    """
+    if not isinstance(data, dict):
+        raise ValueError(f"{source}: a plant file holds a JSON object of plant fields, got {type(data).__name__}")
+    unknown = sorted(set(data) - set(PLANT_FILE_FIELDS))
+    if unknown:
+        raise ValueError(f"{source}: unknown field {unknown[0]!r}; allowed: {', '.join(PLANT_FILE_FIELDS)}")
+    fields: dict[str, Any] = {name: np.array(value, dtype=np.float64) for name, value in PLANT_DEFAULTS.items()}
+    fields["payload_mass"] = np.float64(0.0)
+    for name, value in data.items():
+        entries = PLANT_FILE_FIELDS[name]
+        values = value if isinstance(value, list) else [value]
+        if entries == 1 and isinstance(value, list) or len(values) not in ((1, entries) if entries == 2 else (1,)):
+            what = "a number" if entries == 1 else "a number or a list of 2"
+            raise ValueError(f"{source}: field {name!r} must be {what}, got {value!r}")
+        if not all(isinstance(v, int | float) and not isinstance(v, bool) for v in values):
+            raise ValueError(f"{source}: field {name!r} must be numeric, got {value!r}")
+        if not all(math.isfinite(v) for v in values):
+            raise ValueError(f"{source}: field {name!r} must be finite, got {value!r}")
+        if name == "payload_mass" and values[0] < 0:
+            raise ValueError(f"{source}: field 'payload_mass' must be >= 0 kg, got {value!r}")
+        if name != "payload_mass" and min(values) <= 0:
+            raise ValueError(f"{source}: field {name!r} must be > 0, got {value!r}")
+        fields[name] = np.float64(values[0]) if entries == 1 else np.broadcast_to(
+            np.asarray(values, np.float64), (2,)).copy()
+    return validate_plant(PlantParams(**fields))
+
+
+def save_plant(path: str | os.PathLike[str], plant: PlantParams) -> None:
+    """Write ``plant`` as a plant file (JSON), atomically.
+
+    Example:
+        >>> save_plant("arm.json", default_plant(stiffness=[420.0, 380.0]))  # doctest: +SKIP
+    """
+    from .gains import write_json_atomic
+
+    write_json_atomic(path, plant_to_dict(plant))
+
+
+def load_plant(path: str | os.PathLike[str]) -> PlantParams:
+    """A plant file: a JSON object with any of the :class:`PlantParams` fields (the rest SPEC §1's).
+
+    Raises:
+        ValueError: naming the file (and the field) if it cannot be read, is not JSON or holds a
+            bad field.
+    """
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"cannot read plant file {path}: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"plant file {path} is not valid JSON: {exc}") from None
+    return plant_from_dict(data, f"plant file {path}")
+
+
+def add_plant_option(parser) -> None:
+    """``--plant FILE.json`` for a command-line tool."""
+    parser.add_argument("--plant", default=None, metavar="FILE.json",
+                        help="your arm: a JSON object with any of link_lengths, link_masses, motor_inertias, "
+                        "stiffness (a number or a list of 2) and payload_mass; missing fields keep the SPEC §1 "
+                        "values (6.3 m rods of 1 kg, 0.1 kg·m² motors, 500 N·m/rad, no payload); the stiffness "
+                        "ranges and --uncertain vary this arm")
+
+
+def plant_from_option(path: str | None) -> PlantParams:
+    """The ``--plant`` file's arm, or the SPEC §1 arm without one."""
+    return load_plant(path) if path else default_plant()

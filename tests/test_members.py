@@ -31,10 +31,12 @@ def test_default_run_trains_on_the_ends_of_the_stated_range():
             tune._settings(tune.build_parser().parse_args(["--k-range", bad]))
 
 
-def test_held_out_paths_are_the_tuned_ones_reversed_and_the_circle_both_ways():
+def test_held_out_paths_are_the_tuned_ones_reversed_then_the_square_and_the_circle_both_ways():
     assert default_held_out_paths(["square"]) == ["square:reversed", "circle", "circle:reversed"]
     assert default_held_out_paths(["square", "square:reversed"]) == ["circle", "circle:reversed"]
-    assert default_held_out_paths(["my.csv"]) == ["my.csv:reversed", "circle", "circle:reversed"]
+    assert default_held_out_paths(["circle"]) == ["circle:reversed", "square", "square:reversed"]
+    assert default_held_out_paths(["my.csv"]) == ["my.csv:reversed", "square", "square:reversed", "circle",
+                                                  "circle:reversed"]
 
 
 def test_latin_hypercube_on_the_faces_keeps_one_point_per_stratum_and_touches_every_face():

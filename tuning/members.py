@@ -40,15 +40,18 @@ def held_out_stiffness(k_range: tuple[float, float], points: int) -> list[float]
     return np.exp(lo + (hi - lo) * (np.arange(points) + 0.5) / points).tolist()
 
 
+#: Paths every tuning run is checked on unless tuned on them: the paper's square and the circle, both ways.
+STANDARD_PATHS = ("square", "square:reversed", "circle", "circle:reversed")
+
+
 def default_held_out_paths(tuned: list[str]) -> list[str]:
-    """Paths a gain set is checked on besides the tuned ones: each tuned path reversed and the circle both ways."""
-    out = []
-    for path in tuned:
-        other = path[: -len(REVERSED)] if path.endswith(REVERSED) else path + REVERSED
-        out.append(other)
-    out += ["circle", "circle" + REVERSED]
+    """Paths a gain set is checked on besides the tuned ones.
+
+    Each tuned path reversed, then the square and the circle both ways (:data:`STANDARD_PATHS`).
+    """
+    out = [path[: -len(REVERSED)] if path.endswith(REVERSED) else path + REVERSED for path in tuned]
     seen = set(tuned)
-    return [p for p in out if not (p in seen or seen.add(p))]
+    return [p for p in [*out, *STANDARD_PATHS] if not (p in seen or seen.add(p))]
 
 
 @dataclasses.dataclass

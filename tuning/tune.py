@@ -14,6 +14,7 @@ import numpy as np
 
 from fjsac_jax.compilation import use_compilation_cache
 from fjsac_jax.devices import use_cpu_cores
+from fjsac_jax.params import add_plant_option, plant_from_option
 from fjsac_jax.paths import add_path_option
 
 from .members import GUARD_FACTORS, default_held_out_paths, held_out_stiffness, train_stiffness
@@ -34,8 +35,9 @@ DEFAULT_PATHS = ["square"]
 #: (as the paper's are) and the two joints' K_v. Untied, the tuner fits the tuned path's geometry
 #: (entries 80× apart) and the gains diverge on other paths (``docs/tuner_research.md``).
 DEFAULT_TIE = ["axes", "joints"]
-#: Default method per controller: the one that wins ``fjsac-compare`` for it (median final loss, 3 seeds).
-DEFAULT_METHOD = {"DSAC": "population", "DMSAC": "population"}
+#: Default method per controller: the one that wins ``fjsac-compare`` for it (median final loss, 3 seeds,
+#: 180 s each): for DSAC (19 tied gains) the Adam population by 4 %, for DMSAC (7) CMA-ES by 0.02 %.
+DEFAULT_METHOD = {"DSAC": "population", "DMSAC": "cmaes"}
 #: Default optimiser steps per method (CMA-ES: generations).
 DEFAULT_ITERATIONS = {"population": 60, "adam": 120, "cmaes": 150}
 #: With ``--uncertain``, the overshoot weight unless ``--loss`` sets it: over a box that
@@ -125,6 +127,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"explicit held-out stiffness values (default: {DEFAULT_EVAL_POINTS} log-bin centres of "
                    "--k-range)")
     add_path_option(p, multiple=True, default=DEFAULT_PATHS)
+    add_plant_option(p)
     p.add_argument("--eval-path", action="append", default=None, metavar="PATH",
                    help="held-out path to check the gains on (repeatable; default: each tuned path reversed, and "
                    "the circle both ways); 'none' checks the tuned paths only")
@@ -188,6 +191,11 @@ def build_parser() -> argparse.ArgumentParser:
                    "motor_inertia, motor_inertia1, motor_inertia2 [factor on the default]); train members by a "
                    "seeded Latin hypercube that touches every face of the box, guard members at its corners; the "
                    f"overshoot weight defaults to {UNCERTAIN_OVERSHOOT_WEIGHT:g} (--loss overshoot=W sets it)")
+    p.add_argument("--uncertain-from", default=None, metavar="identification.json",
+                   help="tune over what a fjsac-identify fit left uncertain: each estimate ± --sigmas standard "
+                   "errors (clipped to physical values) is a range of --uncertain; use with --plant plant.json")
+    p.add_argument("--sigmas", type=float, default=3.0, help="half-width of --uncertain-from's ranges in standard "
+                   "errors (default 3)")
     p.add_argument("--train-samples", type=int, default=8,
                    help="train plants of --uncertain (Latin hypercube, default 8)")
     p.add_argument("--eval-samples", type=int, default=64,
@@ -225,10 +233,11 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
         "guard_k": _guard_k(args.guard_k, train_k, quick),
         "paths": paths,
         "eval_paths": eval_paths,
+        "plant": args.plant,
         "edge_sweep": [10.0, 10000.0, 7] if quick else list(EDGE_SWEEP),
         "require": parse_requirements(args.require),
-        "weights": parse_weights(args.loss, {"overshoot": UNCERTAIN_OVERSHOOT_WEIGHT} if args.uncertain
-                                 else None)._asdict(),
+        "weights": parse_weights(args.loss, {"overshoot": UNCERTAIN_OVERSHOOT_WEIGHT}
+                                 if args.uncertain or args.uncertain_from else None)._asdict(),
         "aggregate": args.aggregate,
         "cvar_alpha": args.cvar_alpha,
         "softmax_temperature": args.softmax_temperature,
@@ -252,8 +261,10 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
         "quick": quick,
         "uncertain": None,
     }
-    if args.uncertain:
-        from .uncertainty import parse_uncertain, samples
+    if args.uncertain and args.uncertain_from:
+        raise ValueError("give --uncertain or --uncertain-from, not both")
+    if args.uncertain or args.uncertain_from:
+        from .uncertainty import box_from_identification, parse_uncertain, samples
 
         if args.train_k or args.eval_k or args.k_range or args.guard_k != "auto":
             raise ValueError("--uncertain sets the train, guard and held-out members itself; "
@@ -261,7 +272,13 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
         for name in ("train_samples", "eval_samples"):
             if getattr(args, name) < 1:
                 raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-        box = parse_uncertain(args.uncertain)
+        if args.uncertain_from:
+            if not args.sigmas > 0:
+                raise ValueError(f"--sigmas must be > 0, got {args.sigmas}")
+            box = box_from_identification(args.uncertain_from, plant_from_option(args.plant), args.sigmas)
+            settings["uncertain_from"] = {"file": args.uncertain_from, "sigmas": args.sigmas}
+        else:
+            box = parse_uncertain(args.uncertain)
         settings["uncertain"] = {k: list(v) for k, v in box.items()}
         settings["train_samples"] = args.train_samples
         settings["eval_samples"] = args.eval_samples
@@ -389,7 +406,7 @@ def run(settings: dict[str, Any], out: Path, resume: bool) -> dict[str, Any]:
     init = _start_gains(settings)
     config = fj.SimConfig(duration=settings["duration"], controller=controller,
                           save_every=settings["save_every"], beta=settings["beta"])
-    base = fj.default_plant()
+    base = plant_from_option(settings.get("plant"))
     param = build_parametrization(settings, init, base, config.dt)
     members = build_members(settings, base)
     print(f"fjsac-tune: {controller}, {param.size} free gains, {members.description}, method {settings['method']}, "
@@ -400,8 +417,9 @@ def run(settings: dict[str, Any], out: Path, resume: bool) -> dict[str, Any]:
                                temperature=settings["softmax_temperature"], alpha=settings["cvar_alpha"],
                                guards=members.guards)
     out.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(out / "run.json", {"settings": settings, "loss": loss_definition(settings, members, param,
-                                                                                       objective),
+    arm = {"file": settings.get("plant"), "values": fj.plant_to_dict(base)}
+    write_json_atomic(out / "run.json", {"settings": settings, "plant": arm,
+                                         "loss": loss_definition(settings, members, param, objective),
                                          "versions": _versions(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
 
     def write_progress(result: TuneResult) -> None:
@@ -431,6 +449,7 @@ def run(settings: dict[str, Any], out: Path, resume: bool) -> dict[str, Any]:
     held = evaluate_held_out(init, tuned, members.held_out, eval_config, settings["require"])
     evaluation = _evaluation(settings, held, tune_seconds, result)
     evaluation["first_step_seconds"] = first_step[0] if first_step else None
+    evaluation["plant"] = arm
     evaluation["compilation_cache"] = _cache_dir()
     write_json_atomic(out / "evaluation.json", evaluation)
     write_evaluation_markdown(out / "evaluation.md", evaluation, init, tuned)
@@ -592,6 +611,7 @@ def _read_settings(path: Path) -> dict[str, Any]:
     stored.setdefault("require", {})
     stored.setdefault("tie", [])
     stored.setdefault("kv_floor", None)
+    stored.setdefault("plant", None)
     return stored
 
 

@@ -29,6 +29,8 @@ UNCERTAIN_PARAMETERS = {
     "motor_inertia": "both motor inertias, as a factor on the default",
     "motor_inertia1": "motor-1 inertia, as a factor on the default",
     "motor_inertia2": "motor-2 inertia, as a factor on the default",
+    "link_mass1": "link-1 mass, as a factor on the default",
+    "link_mass2": "link-2 mass, as a factor on the default",
 }
 #: Names that set the same plant entry; at most one of each group may be given.
 _CLASHES = (("k", "k1"), ("k", "k2"), ("motor_inertia", "motor_inertia1"), ("motor_inertia", "motor_inertia2"))
@@ -112,6 +114,7 @@ def plants_at(base: PlantParams, box: dict[str, tuple[float, float]], points: np
     n = points.shape[0]
     stiffness = np.tile(np.asarray(base.stiffness, np.float64), (n, 1))
     inertia = np.tile(np.asarray(base.motor_inertias, np.float64), (n, 1))
+    masses = np.tile(np.asarray(base.link_masses, np.float64), (n, 1))
     payload = np.full(n, float(np.asarray(base.payload_mass)))
     for column, name in enumerate(box):
         v = points[:, column]
@@ -125,9 +128,12 @@ def plants_at(base: PlantParams, box: dict[str, tuple[float, float]], points: np
             inertia[:, 0] = v * float(np.asarray(base.motor_inertias)[0])
         if name in ("motor_inertia", "motor_inertia2"):
             inertia[:, 1] = v * float(np.asarray(base.motor_inertias)[1])
+        if name in ("link_mass1", "link_mass2"):
+            j = int(name[-1]) - 1
+            masses[:, j] = v * float(np.asarray(base.link_masses)[j])
     fields = {name: np.tile(np.asarray(value, np.float64), (n,) + (1,) * np.ndim(value))
               for name, value in base._asdict().items()}
-    fields.update(stiffness=stiffness, motor_inertias=inertia, payload_mass=payload)
+    fields.update(stiffness=stiffness, motor_inertias=inertia, link_masses=masses, payload_mass=payload)
     return PlantParams(**fields)
 
 
@@ -148,3 +154,53 @@ def samples(box: dict[str, tuple[float, float]], train: int, evaluate: int, seed
         "eval": np.concatenate([scale(box, uniform_sample(evaluate, dims, seed + 1)), corners]).tolist(),
         "eval_corners": int(corners.shape[0]),
     }
+
+
+def box_from_identification(path, base: PlantParams, sigmas: float = 3.0) -> dict[str, tuple[float, float]]:
+    """The ``--uncertain`` box of what a fit left uncertain: each estimate ± ``sigmas`` standard errors.
+
+    Reads ``identification.json`` (from ``fjsac-identify``). Stiffness and payload are
+    absolute; inertia and mass factors are re-expressed on ``base`` (the tuned arm, usually
+    the fit's ``plant.json``) from their physical values. The box is clipped to physical
+    values (stiffness and factors at least a tenth of the estimate, payload at least 0).
+
+    Raises:
+        ValueError: naming the file if it is not a readable identification result.
+    """
+    import json
+    from pathlib import Path
+
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+        estimates = data["estimates"]
+        if not isinstance(estimates, dict) or not estimates:
+            raise TypeError("no estimates")
+        box = {}
+        for name, e in estimates.items():
+            if name not in UNCERTAIN_PARAMETERS:
+                raise KeyError(name)
+            value, se = float(e["value"]), float(e["std_error"])
+            if e.get("physical_value") is not None:  # a factor: on the tuned arm's value
+                reference = _base_value(name, base)
+                value, se = float(e["physical_value"]) / reference, float(e["physical_std_error"]) / reference
+            if not (math.isfinite(value) and math.isfinite(se) and se >= 0):
+                raise ValueError(f"{name}: estimate {value!r} ± {se!r}")
+            lo = max(value - sigmas * se, 0.0 if name == "payload" else 0.1 * value)
+            hi = max(value + sigmas * se, lo + 1e-9 * max(abs(value), 1.0))
+            box[name] = (lo, hi)
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"--uncertain-from: {path} is not a readable fjsac-identify result "
+                         f"({type(exc).__name__}: {exc})") from None
+    for a, b in _CLASHES:
+        if a in box and b in box:
+            raise ValueError(f"--uncertain-from: {path} fits both {a} and {b}")
+    return box
+
+
+def _base_value(name: str, base: PlantParams) -> float:
+    if name == "motor_inertia":
+        return float(np.sqrt(np.prod(np.asarray(base.motor_inertias))))
+    if name.startswith("motor_inertia"):
+        return float(np.asarray(base.motor_inertias)[int(name[-1]) - 1])
+    return float(np.asarray(base.link_masses)[int(name[-1]) - 1])

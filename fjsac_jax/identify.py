@@ -1,0 +1,309 @@
+"""Identify the arm from a logged closed-loop run: output-error Levenberg–Marquardt through the simulator.
+
+The logged run is replayed in closed loop (the same gains, path and reference
+model): the simulator's columns at the log's times minus the measured ones,
+each divided by its column's noise level, form the residual ``r(θ)``. Its
+Jacobian comes from JAX in forward mode (one tangent per fitted parameter, all
+in one pass through the 60 000-step scan; reverse mode would need a pass per
+residual entry), so each Gauss–Newton step costs a few simulations where a
+black-box fit needs hundreds.
+
+The fit is multimodal over a long closed-loop run (the adaptive gains make the
+output depend on the plant through the whole history), so it starts on the
+first seconds of the log and grows the window to the whole run, each stage
+warm-started from the last (:data:`WINDOWS`). Every stage runs the full
+simulation with the samples beyond the window weighted 0, so one compiled
+program serves all of them. The noise level of each column is re-estimated
+from the residuals after each stage, and the standard errors come from
+``(JᵀJ)⁻¹`` at the solution.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Callable
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .config import SimConfig
+from .gains import Gains
+from .logs import LOG_COLUMNS, RunLog
+from .params import PlantParams, validate_plant
+from .reference_model import reference_from_config
+from .simulate import prepare, rollout, static_config
+from .trajectory import Trajectory
+
+#: What ``--fit`` can name: what it is, its unit in the results, and how it is fitted.
+#: Stiffness and payload are absolute; inertias and masses are factors on the starting plant's.
+FIT_PARAMETERS = {
+    "k": ("joint stiffness, both joints", "N·m/rad"),
+    "k1": ("joint-1 stiffness", "N·m/rad"),
+    "k2": ("joint-2 stiffness", "N·m/rad"),
+    "payload": ("tip payload mass", "kg"),
+    "motor_inertia": ("both motor inertias, factor on the starting plant's", "×"),
+    "motor_inertia1": ("motor-1 inertia, factor", "×"),
+    "motor_inertia2": ("motor-2 inertia, factor", "×"),
+    "link_mass1": ("link-1 mass, factor", "×"),
+    "link_mass2": ("link-2 mass, factor", "×"),
+}
+#: Names that set the same plant entry; at most one of each group.
+_CLASHES = (("k", "k1"), ("k", "k2"), ("motor_inertia", "motor_inertia1"), ("motor_inertia", "motor_inertia2"))
+#: The fit's windows [s]: it starts on the first seconds of the log and grows to the whole run.
+WINDOWS = (3.0, 6.0, 12.0, 24.0, 48.0)
+#: A parameter whose standard error exceeds this fraction of its value (or of 1 kg for the payload) is
+#: reported as not determined by the log.
+UNDETERMINED = 1.0
+
+
+def check_fit_names(names: list[str]) -> list[str]:
+    """The ``--fit`` names, checked.
+
+    Raises:
+        ValueError: for an unknown name, a repeated one or two that set the same plant entry.
+    """
+    if not names:
+        raise ValueError(f"--fit needs at least one of {', '.join(FIT_PARAMETERS)}")
+    for name in names:
+        if name not in FIT_PARAMETERS:
+            raise ValueError(f"--fit: unknown parameter {name!r}; allowed: {', '.join(FIT_PARAMETERS)}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"--fit names a parameter twice: {names}")
+    for a, b in _CLASHES:
+        if a in names and b in names:
+            raise ValueError(f"--fit {a} and {b} both set the same plant entry; give one of them")
+    return list(names)
+
+
+def start_values(base: PlantParams, names: list[str]) -> np.ndarray:
+    """The starting plant's value of each fitted parameter, in result units."""
+    k = np.asarray(base.stiffness, float)
+    table = {"k": float(np.sqrt(k[0] * k[1])), "k1": k[0], "k2": k[1], "payload": float(base.payload_mass)}
+    return np.asarray([table.get(n, 1.0) for n in names], float)
+
+
+def plant_with(base: PlantParams, names: list[str], values) -> PlantParams:
+    """``base`` with the fitted parameters set to ``values`` (result units; traced values allowed)."""
+    stiffness, inertia = jnp.asarray(base.stiffness), jnp.asarray(base.motor_inertias)
+    masses, payload = jnp.asarray(base.link_masses), jnp.asarray(base.payload_mass)
+    for name, v in zip(names, values, strict=True):
+        if name in ("k", "k1"):
+            stiffness = stiffness.at[0].set(v)
+        if name in ("k", "k2"):
+            stiffness = stiffness.at[1].set(v)
+        if name == "payload":
+            payload = v
+        if name in ("motor_inertia", "motor_inertia1"):
+            inertia = inertia.at[0].set(v * base.motor_inertias[0])
+        if name in ("motor_inertia", "motor_inertia2"):
+            inertia = inertia.at[1].set(v * base.motor_inertias[1])
+        if name == "link_mass1":
+            masses = masses.at[0].set(v * base.link_masses[0])
+        if name == "link_mass2":
+            masses = masses.at[1].set(v * base.link_masses[1])
+    return PlantParams(jnp.asarray(base.link_lengths), masses, inertia, stiffness, payload)
+
+
+def to_internal(names: list[str], values: np.ndarray) -> np.ndarray:
+    """Result units to the fit's coordinates: log for positive parameters, the payload as it is."""
+    return np.asarray([v if n == "payload" else math.log(v) for n, v in zip(names, values, strict=True)])
+
+
+def from_internal(names: list[str], u):
+    """Inverse of :func:`to_internal` (traced values allowed)."""
+    return jnp.stack([u[i] if n == "payload" else jnp.exp(u[i]) for i, n in enumerate(names)])
+
+
+class Replay(NamedTuple):
+    """The logged run as the fit sees it."""
+
+    columns: list[str]  # measured columns, in LOG_COLUMNS order
+    measured: np.ndarray  # (N, C)
+    t: np.ndarray  # (N,)
+    lower: np.ndarray  # (N,) int: the simulator row at or before each sample
+    weight: np.ndarray  # (N,) interpolation weight of the next row
+
+
+def make_replay(log: RunLog, dt: float) -> Replay:
+    """Sample indices and interpolation weights of the log's times on the simulator's rows."""
+    pos = log.t / dt
+    lower = np.floor(pos + 1e-9).astype(np.int64)
+    weight = np.clip(pos - lower, 0.0, 1.0)
+    weight[weight < 1e-9] = 0.0
+    columns = [c for c in LOG_COLUMNS if c in log.columns]
+    return Replay(columns, np.stack([log.columns[c] for c in columns], axis=1), log.t, lower, weight)
+
+
+def simulated_columns(rollout_, replay: Replay) -> jax.Array:
+    """The simulator's values of the logged columns at the log's times, (N, C)."""
+    table = {"x": rollout_.y[:, 0], "y": rollout_.y[:, 1], "q1": rollout_.q[:, 0], "q2": rollout_.q[:, 1],
+             "qm1": rollout_.q_m[:, 0], "qm2": rollout_.q_m[:, 1], "tau1": rollout_.tau[:, 0],
+             "tau2": rollout_.tau[:, 1]}
+    rows = jnp.stack([table[c] for c in replay.columns], axis=1)
+    last = rows.shape[0] - 1
+    lo = np.minimum(replay.lower, last)
+    hi = np.minimum(replay.lower + 1, last)
+    w = replay.weight[:, None]
+    return rows[lo] * (1.0 - w) + rows[hi] * w
+
+
+@dataclasses.dataclass
+class Problem:
+    """The fit: jitted simulated columns and their forward-mode Jacobian in the fit's coordinates."""
+
+    names: list[str]
+    base: PlantParams
+    replay: Replay
+    columns: Callable  # u -> ((N, C) simulated, diverged)
+    jacobian: Callable  # u -> ((N, C) simulated, (N, C, P) d/du, diverged)
+    batch_columns: Callable  # (B, P) u -> ((B, N, C), (B,) diverged), for black-box methods
+
+
+def make_problem(base: PlantParams, names: list[str], log: RunLog, gains: Gains, controller: str,
+                 trajectory: Trajectory, beta: float = 0.0, dt: float = 1e-3) -> Problem:
+    """The output-error problem of ``log`` replayed with ``gains`` on ``trajectory``.
+
+    Raises:
+        ValueError: for bad names or inputs (as :func:`fjsac_jax.simulate`).
+    """
+    names = check_fit_names(names)
+    base = validate_plant(base)
+    steps = int(math.floor(log.t[-1] / dt + 1e-9)) + 2  # rows up to and past the last sample
+    config = SimConfig(dt=dt, duration=steps * dt, controller=controller, beta=beta)
+    base, gains, trajectory, reference = prepare(base, gains, config, trajectory, reference_from_config(config))
+    static = static_config(config)
+    replay = make_replay(log, dt)
+
+    def columns(u):
+        plant = plant_with(base, names, from_internal(names, u))
+        r = rollout(plant, gains, reference, trajectory, config.dt, config.divergence_bound, static)
+        return simulated_columns(r, replay), r.diverged
+
+    return Problem(names, base, replay, jax.jit(columns), jax.jit(_forward_jacobian(columns)),
+                   jax.jit(jax.vmap(columns)))
+
+
+def _forward_jacobian(columns: Callable) -> Callable:
+    """``u -> (columns(u), ∂columns/∂u, diverged)`` in one forward-mode pass (vmapped tangents)."""
+
+    def value_and_jacobian(u):
+        def push(direction):
+            return jax.jvp(lambda v: columns(v)[0], (u,), (direction,))
+
+        values, tangents = jax.vmap(push, out_axes=(None, -1))(jnp.eye(u.shape[0], dtype=u.dtype))
+        return values, tangents, columns(u)[1]
+
+    return value_and_jacobian
+
+
+class FitResult(NamedTuple):
+    """The outcome of :func:`fit`."""
+
+    values: np.ndarray  # (P,) estimates in result units
+    std_errors: np.ndarray  # (P,) standard errors, same units
+    correlation: np.ndarray  # (P, P)
+    noise: dict[str, float]  # estimated noise level per column (its unit)
+    residual_rms: dict[str, float]  # RMS residual per column at the solution
+    iterations: int  # Jacobian evaluations
+    stages: list[dict[str, Any]]  # per window: its end, values, cost, iterations
+    undetermined: list[str]  # parameters the log does not pin down
+    condition: float  # condition number of JᵀJ at the solution
+    seconds: float
+
+
+def fit(problem: Problem, start: np.ndarray, *, windows: tuple[float, ...] = WINDOWS, max_iterations: int = 12,
+        tolerance: float = 1e-8, progress: Callable[[str], None] | None = None) -> FitResult:
+    """Levenberg–Marquardt on the windowed, noise-weighted output error, from ``start`` (result units).
+
+    Each window stage iterates until the relative cost change falls under ``tolerance``
+    or ``max_iterations`` steps; the last stage is the whole log.
+    """
+    t0 = time.perf_counter()
+    names, replay = problem.names, problem.replay
+    u = to_internal(names, start)
+    noise = _initial_noise(replay)
+    ends = [w for w in windows if w < replay.t[-1]] + [math.inf]
+    stages, evaluations = [], 0
+    lower_u = np.where(np.array([n == "payload" for n in names]), 0.0, -np.inf)
+    for end in ends:
+        mask = (replay.t <= end).astype(float)[:, None]
+        lam = 1e-3
+        sim, jac, diverged = _host(problem.jacobian(u))
+        evaluations += 1
+        if diverged:
+            raise ValueError("the starting plant's replay diverges: start closer (--plant) or check the log")
+        cost = _cost(sim, replay, noise, mask)
+        for _ in range(max_iterations):
+            r = ((sim - replay.measured) / noise * mask).reshape(-1)
+            jw = (jac / noise[None, :, None] * mask[..., None]).reshape(-1, len(names))
+            jtj, jtr = jw.T @ jw, jw.T @ r
+            improved = False
+            while lam < 1e12:
+                step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj) + 1e-12), -jtr)
+                trial = np.maximum(u + step, lower_u)
+                sim_t, jac_t, div_t = _host(problem.jacobian(trial))
+                evaluations += 1
+                cost_t = math.inf if div_t else _cost(sim_t, replay, noise, mask)
+                if cost_t < cost:
+                    rel = (cost - cost_t) / max(cost, 1e-300)
+                    u, sim, jac, cost, lam, improved = trial, sim_t, jac_t, cost_t, max(lam / 5.0, 1e-9), True
+                    break
+                lam *= 8.0
+            if not improved or rel < tolerance:
+                break
+        noise = _estimate_noise(sim, replay, mask)
+        cost = _cost(sim, replay, noise, mask)
+        values = np.asarray(from_internal(names, u))
+        stages.append({"window_end_s": None if math.isinf(end) else end, "values": values.tolist(),
+                       "cost": cost, "evaluations": evaluations})
+        if progress is not None:
+            shown = ", ".join(f"{n} {v:.5g}" for n, v in zip(names, values, strict=True))
+            progress(f"window {'whole log' if math.isinf(end) else f'{end:g} s'}: {shown}")
+    r = ((sim - replay.measured) / noise).reshape(-1)
+    jw = (jac / noise[None, :, None]).reshape(-1, len(names))
+    jtj = jw.T @ jw
+    dof = max(r.size - len(names), 1)
+    scale = float(r @ r) / dof  # ≈ 1 when the noise levels are right
+    cov_u = np.linalg.pinv(jtj) * scale
+    values = np.asarray(from_internal(names, u))
+    # Chain rule to result units: d value / d u is the value itself for the log-fitted ones.
+    grad = np.asarray([1.0 if n == "payload" else v for n, v in zip(names, values, strict=True)])
+    cov = cov_u * np.outer(grad, grad)
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    corr = cov / np.maximum(np.outer(se, se), 1e-300)
+    cond = float(np.linalg.cond(jtj))
+    undetermined = [n for n, v, s in zip(names, values, se, strict=True)
+                    if not np.isfinite(s) or s > UNDETERMINED * (1.0 if n == "payload" else abs(v))]
+    if cond > 1e12:
+        undetermined = sorted(set(undetermined) | set(names[i] for i in np.flatnonzero(
+            np.abs(np.linalg.eigh(jtj)[1][:, 0]) > 0.5)))
+    res = sim - replay.measured
+    return FitResult(values, se, corr, {c: float(v) for c, v in zip(replay.columns, noise, strict=True)},
+                     {c: float(np.sqrt(np.mean(res[:, i] ** 2))) for i, c in enumerate(replay.columns)},
+                     evaluations, stages, undetermined, cond, time.perf_counter() - t0)
+
+
+def _host(tree):
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
+def _cost(sim: np.ndarray, replay: Replay, noise: np.ndarray, mask: np.ndarray) -> float:
+    return float(np.sum(((sim - replay.measured) / noise * mask) ** 2))
+
+
+def _initial_noise(replay: Replay) -> np.ndarray:
+    """A column's starting weight: a tenth of its spread (so no column dominates before the first estimate)."""
+    spread = np.std(replay.measured, axis=0)
+    return np.maximum(0.1 * spread, 1e-9)
+
+
+def _estimate_noise(sim: np.ndarray, replay: Replay, mask: np.ndarray) -> np.ndarray:
+    """Each column's noise level: the RMS of its residual inside the window (floored, to stay finite)."""
+    inside = mask[:, 0] > 0
+    res = (sim - replay.measured)[inside]
+    rms = np.sqrt(np.mean(res**2, axis=0))
+    return np.maximum(rms, 1e-6 * np.maximum(np.std(replay.measured, axis=0), 1e-9))
