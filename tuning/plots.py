@@ -72,11 +72,15 @@ def plot_tuning(path, history: list[dict[str, Any]], evaluation: dict[str, Any],
         ax.set_ylabel(label)
         if not by_member:
             ax.set_xscale("log")
-        ax.set_title(label.split(" [")[0] + " (dashed: paper gains, solid: tuned)")
-    axes[0, 2].legend(fontsize=7)  # every path has a model-following error (not every one a corner)
+        ax.set_title(label.split(" [")[0])
+    # One legend for the three panels, below them (every path has a model-following error).
+    handles, labels = axes[0, 2].get_legend_handles_labels()
+    fig.legend(handles, labels, loc="lower center", ncol=min(4, max(1, len(labels))), fontsize=8, frameon=False)
     _edge_panel(axes[1, 1], paths, evaluation.get("k_range"))
     _zoom_panel(axes[1, 2], rollout, paper_rollout, evaluation.get("trajectory_title", "tuned path"))
-    fig.tight_layout()
+    fig.suptitle("Paper gains (dashed) vs tuned (solid) on every path, worst over the held-out plants", fontsize=11)
+    rows = -(-len(labels) // 4)
+    fig.tight_layout(rect=(0, 0.025 * rows + 0.01, 1, 1))
     save_figure(fig, path)
 
 
@@ -99,7 +103,7 @@ def _edge_panel(ax, paths: list[dict[str, Any]], k_range) -> None:
             edge = entry[key]["edge"]
             lo, hi, _ = edge["swept"]
             start = edge["stable_from"]
-            y = i + (0.18 if key == "paper" else -0.18)
+            y = i + (-0.18 if key == "paper" else 0.18)  # the axis is inverted: paper on top
             if start is None:
                 ax.plot([lo, hi], [y, y], color="C3", lw=6, solid_capstyle="butt")
                 continue
@@ -149,7 +153,8 @@ def _zoom_panel(ax, rollout, paper_rollout, title: str) -> None:
     ax.set_aspect("equal")
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
-    ax.set_title(f"{title}\nzoomed to ±{span * 1e3:.0f} mm around the paper gains' worst corner", fontsize=9)
+    ax.set_title(f"{title.replace(' (', chr(10) + '(', 1)}\nzoomed to ±{span * 1e3:.0f} mm around the paper gains' "
+                 "worst corner", fontsize=8)
     ax.legend(fontsize=8)
 
 
