@@ -49,6 +49,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--method", choices=("lm", "cmaes"), default="lm",
                    help="'lm' (default): Levenberg-Marquardt on the forward-mode Jacobian over windows growing "
                    "to the whole log; 'cmaes': pycma on the same residual (needs the compare extra)")
+    p.add_argument("--start", choices=("auto", "plant"), default="auto",
+                   help="'auto' (default): start from a linear least-squares fit of the equations of motion to the "
+                   "smoothed log (needs qm1, qm2, tau1, tau2 and q1, q2 or x, y; then one fit to the whole log), "
+                   "else from the --plant values with windows growing to the whole log; 'plant': always the latter")
     p.add_argument("--budget-seconds", type=float, default=300.0, help="CMA-ES time budget (default 300 s)")
     p.add_argument("--seed", type=int, default=0, help="CMA-ES seed")
     p.add_argument("--out", default="results/identify", help="output folder (default results/identify)")
@@ -88,17 +92,34 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         f"fitting {', '.join(names)} by {'Levenberg-Marquardt' if args.method == 'lm' else 'CMA-ES'}")
     problem = make_problem(base, names, run_log, gains, args.controller, trajectory, args.beta)
     start = start_values(base, names)
+    from fjsac_jax.identify import WINDOWS, EquationErrorStart, equation_error_start
+
+    if args.start == "auto":
+        first = equation_error_start(base, names, run_log, start)
+        if first.used:
+            log("equation-error start (" + first.reason + "): " +
+                ", ".join(f"{n} {v:.5g}" for n, v in zip(names, first.values, strict=True)))
+        else:
+            log(f"no equation-error start ({first.reason}); starting from the --plant values")
+    else:
+        first = EquationErrorStart(start, False, "--start plant", 0.0)
+    # From the equation-error estimate one fit to the whole log converges (measured on logs of arms far from
+    # the start); from the plant values the log is taken in growing windows.
+    windows = () if first.used else WINDOWS
     if args.method == "lm":
         from fjsac_jax.identify import fit
 
-        result = fit(problem, start, progress=log)
+        result = fit(problem, first.values, windows=windows, progress=log)
         history = [{"seconds": None, "values": s["values"], "window_end_s": s["window_end_s"]}
                    for s in result.stages]
     else:
-        result, history = _fit_cmaes(problem, start, args.budget_seconds, args.seed)
+        result, history = _fit_cmaes(problem, first.values, args.budget_seconds, args.seed)
     fitted = fj.validate_plant(fj.PlantParams(*(np.asarray(a) for a in plant_with(base, names, result.values))))
     report = _report_dict(args, names, base, fitted, start, result, history, run_log,
                           time.perf_counter() - t_start)
+    report["equation_error_start"] = {"used": first.used, "how": first.reason, "seconds": first.seconds,
+                                      "values": dict(zip(names, np.asarray(first.values, float).tolist(),
+                                                         strict=True))}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     fj.save_plant(out / "plant.json", fitted)
@@ -197,10 +218,16 @@ def _markdown(path: Path, report: dict[str, Any]) -> None:
              f"replayed in closed loop ({report['controller']}, gains {report['gains']}, path {report['path']}, "
              f"β = {report['beta']:g}); method {report['method']}, {report['iterations']} "
              f"{'Jacobian evaluations' if report['method'] == 'lm' else 'generations'}, {report['seconds']:.1f} s "
-             "in all.", "", "| parameter | start | estimate | standard error | unit | determined by the log |",
-             "|---|---|---|---|---|---|"]
+             "in all.", ""]
+    first = report["equation_error_start"]
+    lines += [f"Started from a linear least-squares fit of the equations of motion to the smoothed log "
+              f"({first['how']}, {first['seconds']:.1f} s), then fitted to the whole log." if first["used"] else
+              f"Started from the --plant values ({first['how']}), the log taken in windows growing to the whole run.",
+              "", "| parameter | --plant value | equation-error estimate | estimate | standard error | unit | "
+              "determined by the log |", "|---|---|---|---|---|---|---|"]
     for name, e in report["estimates"].items():
-        lines.append(f"| {name} ({FIT_PARAMETERS[name][0]}) | {e['start']:.5g} | {e['value']:.5g} | "
+        ee = f"{first['values'][name]:.5g}" if first["used"] else "—"
+        lines.append(f"| {name} ({FIT_PARAMETERS[name][0]}) | {e['start']:.5g} | {ee} | {e['value']:.5g} | "
                      f"{e['std_error']:.3g} | {e['unit']} | {'yes' if e['determined'] else '**no**'} |")
     if report["undetermined"]:
         lines += ["", f"**Not determined by this log:** {', '.join(report['undetermined'])} (standard error above "

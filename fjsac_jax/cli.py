@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 import numpy as np
@@ -12,6 +13,7 @@ from . import metrics as _metrics
 from .compilation import use_compilation_cache
 from .config import SimConfig
 from .gains import CONTROLLERS, load_gains, paper_gains
+from .logs import LOG_COLUMNS, save_log
 from .params import add_plant_option, plant_from_option, validate_plant
 from .paths import add_path_option, path_from_option
 from .simulate import simulate
@@ -38,7 +40,61 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--float32", action="store_true", help="simulate in float32 (default float64)")
     p.add_argument("--out", help="save the rollout arrays to this .npz file")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
+    g = p.add_argument_group("a log for fjsac-identify (a simulated run of an arm, as its sensors would record it)")
+    g.add_argument("--log", metavar="FILE.csv", help="write the run as a log CSV (t and --log-columns)")
+    g.add_argument("--log-rate", type=float, default=100.0, metavar="HZ",
+                   help="samples per second in the log; 1/HZ must be a whole number of steps (default 100)")
+    g.add_argument("--log-columns", default="x,y,qm1,qm2,tau1,tau2", metavar="C,C,...",
+                   help=f"measured columns, any of {','.join(LOG_COLUMNS)} (default x,y,qm1,qm2,tau1,tau2)")
+    g.add_argument("--log-noise", default="pos=0,angle=0,torque=0", metavar="pos=S,angle=S,torque=S",
+                   help="standard deviation of white Gaussian sensor noise added to the log: pos on x, y [m], "
+                   "angle on q1, q2, qm1, qm2 [rad], torque on tau1, tau2 [N·m] (default none)")
+    g.add_argument("--seed", type=int, default=0, help="seed of the log's noise (default 0)")
     return p
+
+
+_NOISE_KINDS = {"pos": ("x", "y"), "angle": ("q1", "q2", "qm1", "qm2"), "torque": ("tau1", "tau2")}
+
+
+def _log_settings(args, dt: float, duration: float) -> tuple[int, list[str], dict[str, float]]:
+    """``--log-rate`` / ``--log-columns`` / ``--log-noise`` checked: (steps per sample, columns, σ per column)."""
+    if not (np.isfinite(args.log_rate) and args.log_rate > 0):
+        raise ValueError(f"--log-rate must be a positive number of samples per second, got {args.log_rate}")
+    every = 1.0 / (args.log_rate * dt)
+    if abs(every - round(every)) > 1e-9 * every or round(every) < 1:
+        raise ValueError(f"--log-rate {args.log_rate:g} Hz is not a whole number of steps of dt = {dt:g} s "
+                         f"(allowed: {1 / dt:g} Hz divided by a whole number)")
+    columns = [c.strip() for c in args.log_columns.split(",") if c.strip()]
+    unknown = [c for c in columns if c not in LOG_COLUMNS]
+    if unknown or not columns or len(set(columns)) != len(columns):
+        raise ValueError(f"--log-columns {args.log_columns!r}: give distinct names from {', '.join(LOG_COLUMNS)}")
+    sigma = {c: 0.0 for c in columns}
+    for item in args.log_noise.split(","):
+        kind, sep, value = item.partition("=")
+        kind = kind.strip()
+        try:
+            s = float(value)
+        except ValueError:
+            s = float("nan")
+        if not sep or kind not in _NOISE_KINDS or not (np.isfinite(s) and s >= 0):
+            raise ValueError(f"--log-noise item {item!r}: expected pos=S, angle=S or torque=S with S >= 0")
+        for c in _NOISE_KINDS[kind]:
+            if c in sigma:
+                sigma[c] = s
+    return round(every), columns, sigma
+
+
+def _write_log(path: str, rollout, every: int, columns: list[str], sigma: dict[str, float], seed: int) -> int:
+    """The rollout's rows every ``every`` steps, with seeded Gaussian noise, as a log CSV; returns the sample count."""
+    y, q, q_m, tau = (np.asarray(getattr(rollout, n))[::every] for n in ("y", "q", "q_m", "tau"))
+    clean = {"x": y[:, 0], "y": y[:, 1], "q1": q[:, 0], "q2": q[:, 1], "qm1": q_m[:, 0], "qm2": q_m[:, 1],
+             "tau1": tau[:, 0], "tau2": tau[:, 1]}
+    rng = np.random.default_rng(seed)
+    noisy = {c: clean[c] + sigma[c] * rng.standard_normal(clean[c].shape) for c in columns}
+    tmp = f"{path}.tmp"
+    save_log(tmp, np.asarray(rollout.t)[::every], noisy)
+    os.replace(tmp, path)
+    return len(clean["x"])
 
 
 def _shown(name: str, value):
@@ -80,7 +136,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.stiffness is not None:
             plant = validate_plant(plant._replace(stiffness=np.broadcast_to(np.asarray(args.stiffness, float), (2,))))
         trajectory = path_from_option(args.path, config.duration, plant)
+        log_settings = _log_settings(args, config.dt, config.duration) if args.log else None
         rollout = simulate(plant, gains, config, trajectory=trajectory)
+        if bool(np.asarray(rollout.diverged)) and args.log:
+            raise ValueError(f"the run diverged at t = {float(np.asarray(rollout.diverged_time)):g} s; "
+                             f"no log written to {args.log}")
+        samples = _write_log(args.log, rollout, *log_settings, args.seed) if args.log else 0
     except (ValueError, OSError) as exc:
         print(f"fjsac-simulate: error: {exc}", file=sys.stderr)
         return 2
@@ -100,6 +161,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {name:22s} {_shown(name, value)}")
         if args.out:
             print(f"saved {args.out}")
+        if args.log:
+            print(f"saved {args.log} ({samples} samples at {args.log_rate:g} Hz of {args.log_columns}, "
+                  f"noise {args.log_noise}, seed {args.seed})")
     return 1 if result["diverged"] else 0
 
 

@@ -31,6 +31,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import SimConfig
+from .dynamics import coriolis_matrix, inverse_kinematics, mass_matrix
 from .gains import Gains
 from .logs import LOG_COLUMNS, RunLog
 from .params import PlantParams, validate_plant
@@ -53,6 +54,10 @@ FIT_PARAMETERS = {
 }
 #: Names that set the same plant entry; at most one of each group.
 _CLASHES = (("k", "k1"), ("k", "k2"), ("motor_inertia", "motor_inertia1"), ("motor_inertia", "motor_inertia2"))
+#: Parameters fitted on the growing windows; the others (inertia and mass factors) join on the whole log.
+PRIMARY = ("k", "k1", "k2", "payload")
+#: Whole-log stages repeated at most this many times with re-estimated noise levels.
+MAX_REWEIGHTINGS = 3
 #: The fit's windows [s]: it starts on the first seconds of the log and grows to the whole run.
 WINDOWS = (3.0, 6.0, 12.0, 24.0, 48.0)
 #: A parameter whose standard error exceeds this fraction of its value (or of 1 kg for the payload) is
@@ -227,9 +232,18 @@ def fit(problem: Problem, start: np.ndarray, *, windows: tuple[float, ...] = WIN
     u = to_internal(names, start)
     noise = _initial_noise(replay)
     ends = [w for w in windows if w < replay.t[-1]] + [math.inf]
+    primary = np.array([n in PRIMARY for n in names])
+    # The secondary parameters (inertia and mass factors) wait for the primary ones to settle: a
+    # stage of their own on the whole log after the growing windows, unless nothing primary is fitted.
+    plan = [(end, primary) for end in ends] if primary.any() and not primary.all() else [(end, None) for end in ends]
+    if plan[0][1] is not None:
+        plan.append((math.inf, None))
     stages, evaluations = [], 0
     lower_u = np.where(np.array([n == "payload" for n in names]), 0.0, -np.inf)
-    for end in ends:
+    reweightings = 0
+    while plan:
+        end, free = plan.pop(0)
+        free = np.ones(len(names), bool) if free is None else free
         mask = (replay.t <= end).astype(float)[:, None]
         lam = 1e-3
         sim, jac, diverged = _host(problem.jacobian(u))
@@ -243,7 +257,9 @@ def fit(problem: Problem, start: np.ndarray, *, windows: tuple[float, ...] = WIN
             jtj, jtr = jw.T @ jw, jw.T @ r
             improved = False
             while lam < 1e12:
-                step = np.linalg.solve(jtj + lam * np.diag(np.diag(jtj) + 1e-12), -jtr)
+                step = np.zeros(len(names))
+                sub = jtj[np.ix_(free, free)]
+                step[free] = np.linalg.solve(sub + lam * np.diag(np.diag(sub) + 1e-12), -jtr[free])
                 trial = np.maximum(u + step, lower_u)
                 sim_t, jac_t, div_t = _host(problem.jacobian(trial))
                 evaluations += 1
@@ -255,14 +271,21 @@ def fit(problem: Problem, start: np.ndarray, *, windows: tuple[float, ...] = WIN
                 lam *= 8.0
             if not improved or rel < tolerance:
                 break
-        noise = _estimate_noise(sim, replay, mask)
+        used_noise, noise = noise, _estimate_noise(sim, replay, mask)
+        if not plan and reweightings < MAX_REWEIGHTINGS and np.max(np.abs(np.log(noise / used_noise))) > 0.1:
+            # The whole-log stage ran with noise levels more than 10 % off the ones its residuals show:
+            # again with these, so the estimate is the weighted least-squares one its standard errors assume.
+            plan.append((math.inf, None))
+            reweightings += 1
         cost = _cost(sim, replay, noise, mask)
         values = np.asarray(from_internal(names, u))
         stages.append({"window_end_s": None if math.isinf(end) else end, "values": values.tolist(),
+                       "fitted": [n for n, f in zip(names, free, strict=True) if f],
                        "cost": cost, "evaluations": evaluations})
         if progress is not None:
             shown = ", ".join(f"{n} {v:.5g}" for n, v in zip(names, values, strict=True))
-            progress(f"window {'whole log' if math.isinf(end) else f'{end:g} s'}: {shown}")
+            which = "" if free.all() else f" ({', '.join(n for n, f in zip(names, free, strict=True) if f)})"
+            progress(f"window {'whole log' if math.isinf(end) else f'{end:g} s'}{which}: {shown}")
     r = ((sim - replay.measured) / noise).reshape(-1)
     jw = (jac / noise[None, :, None]).reshape(-1, len(names))
     jtj = jw.T @ jw
@@ -285,6 +308,98 @@ def fit(problem: Problem, start: np.ndarray, *, windows: tuple[float, ...] = WIN
     return FitResult(values, se, corr, {c: float(v) for c, v in zip(replay.columns, noise, strict=True)},
                      {c: float(np.sqrt(np.mean(res[:, i] ** 2))) for i, c in enumerate(replay.columns)},
                      evaluations, stages, undetermined, cond, time.perf_counter() - t0)
+
+
+class EquationErrorStart(NamedTuple):
+    """The linear-in-parameters estimate that starts the output-error fit."""
+
+    values: np.ndarray  # (P,) in result units (the starting plant's where it could not be formed)
+    used: bool  # False when the log lacks what it needs (then ``values`` is the start)
+    reason: str  # why it was not used, or the smoothing it used
+    seconds: float
+
+
+def savitzky_golay(h: float, half: int, order: int = 3) -> np.ndarray:
+    """Rows: the centre-point value, first and second derivative of a local polynomial fit.
+
+    Over ``2 half + 1`` samples ``h`` apart; apply a row with ``np.correlate(signal, row, "valid")``.
+    """
+    offsets = np.arange(-half, half + 1) * h
+    vander = np.vander(offsets, order + 1, increasing=True)  # columns 1, t, t², t³
+    coefficients = np.linalg.pinv(vander)  # (order + 1, 2 half + 1): polynomial coefficients
+    return np.stack([coefficients[0], coefficients[1], 2.0 * coefficients[2]])
+
+
+def equation_error_start(base: PlantParams, names: list[str], log: RunLog, start: np.ndarray,
+                         smoothing_s: float = 0.3) -> EquationErrorStart:
+    """A first estimate from the equations of motion (SPEC §1) with the measured signals in them.
+
+    ``M(q) q̈ + C(q, q̇) q̇ + k (q − q_m) = 0`` and ``J_m q̈_m − k (q − q_m) = τ`` are
+    affine in every fittable parameter, so with q (the logged link angles, or the
+    inverse kinematics of x, y), q_m and τ smoothed and differentiated by a local cubic
+    fit over ``smoothing_s``, a weighted linear least-squares fit gives all of them at
+    once, without any simulation and without a start to be trapped by. It is biased
+    (noise and smoothing enter the regressors), so it only starts the output-error fit.
+    Needs uniform sampling and the columns q (or x, y), q_m and τ; otherwise returns ``start``.
+    """
+    t0 = time.perf_counter()
+    cols = log.columns
+    if not all(c in cols for c in ("qm1", "qm2", "tau1", "tau2")) or not (
+            all(c in cols for c in ("q1", "q2")) or all(c in cols for c in ("x", "y"))):
+        return EquationErrorStart(start, False, "needs qm1, qm2, tau1, tau2 and q1, q2 or x, y", 0.0)
+    steps = np.diff(log.t)
+    h = float(np.median(steps))
+    if not np.allclose(steps, h, rtol=1e-6, atol=1e-9):
+        return EquationErrorStart(start, False, "needs uniformly sampled times", 0.0)
+    half = max(3, int(round(smoothing_s / (2.0 * h))))
+    if len(log.t) < 8 * half:
+        return EquationErrorStart(start, False, f"needs at least {8 * half} samples", 0.0)
+    if all(c in cols for c in ("q1", "q2")):
+        q = np.stack([cols["q1"], cols["q2"]], axis=1)
+    else:
+        xy = np.stack([cols["x"], cols["y"]], axis=1)
+        q = np.asarray(jax.vmap(lambda p: inverse_kinematics(base, p))(jnp.asarray(xy)))
+        q = np.unwrap(q, axis=0)
+    q_m = np.stack([cols["qm1"], cols["qm2"]], axis=1)
+    tau = np.stack([cols["tau1"], cols["tau2"]], axis=1)
+    rows = savitzky_golay(h, half)
+
+    def smooth(signal, which):
+        return np.stack([np.correlate(signal[:, j], rows[which], "valid") for j in range(signal.shape[1])], axis=1)
+
+    q_s, qd, qdd = smooth(q, 0), smooth(q, 1), smooth(q, 2)
+    qm_s, qmdd, tau_s = smooth(q_m, 0), smooth(q_m, 2), smooth(tau, 0)
+
+    def residual(values):
+        plant = plant_with(base, names, values)
+
+        def one(q_, qd_, qdd_, qm_, qmdd_, tau_):
+            spring = plant.stiffness * (q_ - qm_)
+            link = mass_matrix(plant, q_) @ qdd_ + coriolis_matrix(plant, q_, qd_) @ qd_ + spring
+            motor = plant.motor_inertias * qmdd_ - spring - tau_
+            return jnp.concatenate([link, motor])
+
+        return jax.vmap(one)(*(jnp.asarray(a) for a in (q_s, qd, qdd, qm_s, qmdd, tau_s)))
+
+    v0 = jnp.asarray(start, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
+    r0 = np.asarray(residual(v0), np.float64)  # (N, 4); affine in the values, so one Jacobian is exact
+    jac = np.asarray(jax.jacfwd(residual)(v0), np.float64)  # (N, 4, P)
+    scale = np.where(np.abs(start) > 0, np.abs(start), 1.0)
+    weight = np.ones(4)
+    values = np.asarray(start, float)
+    for _ in range(3):  # weights re-estimated from each equation's residual
+        a = (jac * weight[None, :, None] * scale[None, None, :]).reshape(-1, len(names))
+        b = -(r0 * weight[None, :]).reshape(-1)
+        delta, *_ = np.linalg.lstsq(a, b, rcond=1e-10)
+        values = np.asarray(start, float) + delta * scale
+        res = r0 + np.einsum("nep,p->ne", jac, values - start)
+        weight = 1.0 / np.maximum(np.sqrt(np.mean(res**2, axis=0)), 1e-12)
+    # Physical values only: positive (a twentieth to twenty times the start), the payload >= 0.
+    low = np.where([n == "payload" for n in names], 0.0, 0.05 * np.asarray(start, float))
+    high = np.where([n == "payload" for n in names], np.inf, 20.0 * np.asarray(start, float))
+    values = np.clip(values, low, high)
+    return EquationErrorStart(values, True, f"local cubic fit over {2 * half + 1} samples ({(2 * half) * h:g} s)",
+                              time.perf_counter() - t0)
 
 
 def _host(tree):

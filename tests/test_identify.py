@@ -93,3 +93,22 @@ def test_a_refused_run_overwrites_nothing_in_out(tmp_path, capsys):
         "plant.json"]
     assert identify.main(["--log", str(bad), "--fit", "k1", "mass", "--out", str(out)]) == 2
     assert "unknown parameter 'mass'" in capsys.readouterr().err
+
+
+def test_equation_error_start_lands_near_the_true_arm(logged_run):
+    """The linear least-squares start (no simulation) is close enough for one whole-log fit to converge."""
+    from fjsac_jax.identify import equation_error_start, start_values
+
+    names = ["k1", "k2", "payload"]
+    base = fj.default_plant()
+    first = equation_error_start(base, names, load_log(logged_run), start_values(base, names))
+    assert first.used, first.reason
+    k1, k2, payload = first.values
+    assert abs(k1 / TRUE["k1"] - 1) < 0.02 and abs(k2 / TRUE["k2"] - 1) < 0.02, first.values
+    assert abs(payload - TRUE["payload"]) < 0.3, first.values
+    # Without torques the equations of motion cannot be formed: the start is the plant's, and it says why.
+    log = load_log(logged_run)
+    no_tau = log._replace(columns={c: v for c, v in log.columns.items() if not c.startswith("tau")})
+    fallback = equation_error_start(base, names, no_tau, start_values(base, names))
+    assert not fallback.used and "tau1" in fallback.reason
+    np.testing.assert_array_equal(fallback.values, start_values(base, names))
