@@ -20,8 +20,13 @@ from .gains import load_gains as load_gains
 from .gains import paper_gains as paper_gains
 from .gains import save_gains as save_gains
 from .gains import validate_gains as validate_gains
+from .loop import LoopSettings as LoopSettings
+from .loop import ideal_loop as ideal_loop
+from .loop import loop_draws as loop_draws
+from .loop import loop_settings as loop_settings
 from .metrics import Metrics as Metrics
 from .metrics import MetricStats as MetricStats
+from .metrics import adaptive_gain_norm_per_lap as adaptive_gain_norm_per_lap
 from .metrics import compute_metrics as compute_metrics
 from .metrics import corner_overshoots as corner_overshoots
 from .metrics import metrics_to_dict as metrics_to_dict
@@ -62,6 +67,7 @@ from .trajectory import Trajectory as Trajectory
 from .trajectory import circle_trajectory as circle_trajectory
 from .trajectory import pad_trajectory as pad_trajectory
 from .trajectory import polyline_trajectory as polyline_trajectory
+from .trajectory import repeat_trajectory as repeat_trajectory
 from .trajectory import reverse_trajectory as reverse_trajectory
 from .trajectory import square_trajectory as square_trajectory
 from .trajectory import stack_trajectories as stack_trajectories

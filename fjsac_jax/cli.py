@@ -14,9 +14,11 @@ from .compilation import use_compilation_cache
 from .config import SimConfig
 from .gains import CONTROLLERS, load_gains, paper_gains
 from .logs import LOG_COLUMNS, save_log
+from .loop import add_loop_options, loop_from_args
 from .params import add_plant_option, plant_from_option, validate_plant
 from .paths import add_path_option, path_from_option
 from .simulate import simulate
+from .trajectory import repeat_trajectory
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -36,7 +38,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--beta", type=float, default=0.0, help="reference-model velocity feed-in")
     p.add_argument("--gains", help="gains JSON file (default: the paper's gains)")
     p.add_argument("--dt", type=float, default=1e-3, help="integration step in s")
-    p.add_argument("--duration", type=float, default=60.0, help="horizon in s")
+    p.add_argument("--duration", type=float, default=None,
+                   help="horizon in s (default 60, or --laps times the path's duration)")
+    p.add_argument("--laps", type=int, default=1, metavar="N",
+                   help="run the (closed) path N times in a row and print the adaptive gains' norm per lap")
     p.add_argument("--float32", action="store_true", help="simulate in float32 (default float64)")
     p.add_argument("--out", help="save the rollout arrays to this .npz file")
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
@@ -49,7 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--log-noise", default="pos=0,angle=0,torque=0", metavar="pos=S,angle=S,torque=S",
                    help="standard deviation of white Gaussian sensor noise added to the log: pos on x, y [m], "
                    "angle on q1, q2, qm1, qm2 [rad], torque on tau1, tau2 [N·m] (default none)")
-    g.add_argument("--seed", type=int, default=0, help="seed of the log's noise (default 0)")
+    add_loop_options(p)
     return p
 
 
@@ -131,13 +136,20 @@ def main(argv: list[str] | None = None) -> int:
         else:
             controller = args.controller
             gains = paper_gains(controller)
-        config = SimConfig(dt=args.dt, duration=args.duration, beta=args.beta, controller=controller)
+        if isinstance(args.laps, bool) or args.laps < 1:
+            raise ValueError(f"--laps must be a whole number >= 1, got {args.laps}")
+        loop, loop_config, key = loop_from_args(args, args.dt)
         plant = plant_from_option(args.plant)
         if args.stiffness is not None:
             plant = validate_plant(plant._replace(stiffness=np.broadcast_to(np.asarray(args.stiffness, float), (2,))))
-        trajectory = path_from_option(args.path, config.duration, plant)
+        lap = path_from_option(args.path, 60.0 if args.duration is None else args.duration / args.laps, plant)
+        trajectory = repeat_trajectory(lap, args.laps)
+        duration = args.duration if args.duration is not None else (
+            60.0 if args.laps == 1 else float(np.asarray(trajectory.times)[-1]))
+        config = SimConfig(dt=args.dt, duration=duration, beta=args.beta, controller=controller,
+                           record_gains=args.laps > 1, **loop_config)
         log_settings = _log_settings(args, config.dt, config.duration) if args.log else None
-        rollout = simulate(plant, gains, config, trajectory=trajectory)
+        rollout = simulate(plant, gains, config, trajectory=trajectory, loop=loop, key=key)
         if bool(np.asarray(rollout.diverged)) and args.log:
             raise ValueError(f"the run diverged at t = {float(np.asarray(rollout.diverged_time)):g} s; "
                              f"no log written to {args.log}")
@@ -146,6 +158,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"fjsac-simulate: error: {exc}", file=sys.stderr)
         return 2
     result = _metrics.metrics_to_dict(_metrics.compute_metrics(rollout))
+    if args.laps > 1:
+        norms = np.asarray(_metrics.adaptive_gain_norm_per_lap(rollout, args.laps))
+        result["adaptive_gain_norm_per_lap"] = norms.tolist()
+        result["last_over_first_lap"] = float(norms[-1] / norms[0])
     if args.out:
         arrays = {
             name: np.asarray(getattr(rollout, name))
@@ -157,6 +173,10 @@ def main(argv: list[str] | None = None) -> int:
     else:
         arm = f", plant {args.plant}" if args.plant else ""
         print(f"{controller}, k = {plant.stiffness.tolist()} N·m/rad, beta = {args.beta}, path = {args.path}{arm}")
+        if loop is not None or config.control_every > 1 or config.delay:
+            print(f"  loop: control every {config.control_every * config.dt * 1e3:g} ms, delay {config.delay} "
+                  f"period(s), noise {args.noise or 'none'}, disturbance {args.disturbance or 'none'}, "
+                  f"torque limit {args.torque_limit or 'none'}, seed {args.seed}")
         for name, value in result.items():
             print(f"  {name:22s} {_shown(name, value)}")
         if args.out:

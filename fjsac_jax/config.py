@@ -30,6 +30,9 @@ class SimConfig:
         dtype: ``None`` for JAX's default float, or ``"float32"`` / ``"float64"`` (which needs
             ``jax_enable_x64``; a run raises ``ValueError`` otherwise).
         unroll: ``lax.scan`` unroll factor of the inner loop (speed only).
+        control_period: the controller's sampling period in s, a whole multiple of ``dt``
+            (``None``: every step, SPEC §6); see :mod:`fjsac_jax.loop`.
+        delay: measurement delay in whole control periods (0: none).
     """
 
     dt: float = 1e-3
@@ -43,6 +46,8 @@ class SimConfig:
     divergence_bound: float = 50.0
     dtype: str | None = None
     unroll: int = 4
+    control_period: float | None = None
+    delay: int = 0
 
     def __post_init__(self) -> None:
         """Validate every field; raise ``ValueError`` naming the bad one."""
@@ -68,6 +73,15 @@ class SimConfig:
             raise ValueError(
                 f"save_every ({self.save_every}) must divide the step count ({self.num_steps})"
             )
+        if self.control_period is not None:
+            cp = self.control_period
+            if isinstance(cp, bool) or not isinstance(cp, int | float) or not math.isfinite(cp) or cp <= 0:
+                raise ValueError(f"control_period must be a time > 0 s, got {cp!r}")
+            ratio = cp / self.dt
+            if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6 * ratio:
+                raise ValueError(f"control_period ({cp}) must be a positive whole multiple of dt ({self.dt})")
+        if isinstance(self.delay, bool) or not isinstance(self.delay, int) or self.delay < 0:
+            raise ValueError(f"delay must be a whole number of control periods >= 0, got {self.delay!r}")
         if self.dtype not in (None, "float32", "float64"):
             raise ValueError(f"dtype must be None, 'float32' or 'float64', got {self.dtype!r}")
 
@@ -75,6 +89,11 @@ class SimConfig:
     def num_steps(self) -> int:
         """Number of integration steps, ``duration / dt``."""
         return round(self.duration / self.dt)
+
+    @property
+    def control_every(self) -> int:
+        """Steps per control period (1: the controller runs every step)."""
+        return 1 if self.control_period is None else round(self.control_period / self.dt)
 
     @property
     def num_rows(self) -> int:

@@ -327,3 +327,23 @@ def metrics_to_dict(metrics: Metrics) -> dict[str, Any]:
         else:
             out[name] = arr.astype(float).tolist()
     return out
+
+
+def adaptive_gain_norm_per_lap(rollout, laps: int) -> jax.Array:
+    """The largest Frobenius norm of the adaptive gains ``K = K_P + K_I`` in each lap, (laps,) (or (B, laps)).
+
+    Needs a rollout with ``SimConfig(record_gains=True)`` whose rows split into ``laps``
+    equal parts (a path repeated with :func:`fjsac_jax.repeat_trajectory`). Whether the
+    last lap's norm stays near the first's says whether adaptation stays bounded on a long run.
+
+    Raises:
+        ValueError: if the gains were not recorded or the rows do not split into ``laps`` laps.
+    """
+    k = rollout.adaptive_gains
+    if k is None:
+        raise ValueError("the rollout has no adaptive gains: simulate with SimConfig(record_gains=True)")
+    rows = k.shape[-3]
+    if isinstance(laps, bool) or not isinstance(laps, int) or laps < 1 or rows % laps:
+        raise ValueError(f"laps must be a whole number >= 1 dividing the {rows} recorded rows, got {laps!r}")
+    norm = jnp.sqrt(jnp.sum(k**2, axis=(-2, -1)))  # (..., rows)
+    return jnp.max(norm.reshape(norm.shape[:-1] + (laps, rows // laps)), axis=-1)

@@ -26,6 +26,13 @@ def reference_simulate(
     motor_inertias=(0.1, 0.1),
     path=None,
     payload_mass: float = 0.0,
+    control_every: int = 1,
+    delay: int = 0,
+    noise=None,
+    noise_sigma=(0.0, 0.0, 0.0),
+    disturbance=None,
+    disturbance_sigma: float = 0.0,
+    torque_limit=None,
 ) -> dict[str, np.ndarray]:
     """Simulate the paper's square (or a polyline) with the paper's arm; return the recorded rows.
 
@@ -46,6 +53,15 @@ def reference_simulate(
             elbow branch q2 < 0.
         payload_mass: a point mass at the tip of link 2 [kg], folded into link 2 as one
             composite body (mass, centre of mass and inertia about it).
+        control_every: the controller runs every this many steps (zero-order hold between).
+        delay: the controller uses the measurement taken this many control instants earlier
+            (the rest state's before the run).
+        noise: standard-normal draws (instants, 6) added at each control instant, scaled by
+            ``noise_sigma``, to x, y, ẋ, ẏ, q̇_m1, q̇_m2.
+        noise_sigma: (position, velocity, motor velocity) σ of the measurement noise.
+        disturbance: standard-normal joint torques (steps, 2), added at the plant over each step.
+        disturbance_sigma: σ of the disturbance torques [N·m].
+        torque_limit: (2,) the motors clip the torque at ± this; None: no limit.
 
     Returns:
         Dict with ``t`` (N,), ``y`` (N, 4), ``y_m`` (N, 4), ``x_rd`` (N, 2),
@@ -131,36 +147,59 @@ def reference_simulate(
     out = {name: np.zeros((steps, w)) for name, w in
            [("y", 4), ("y_m", 4), ("x_rd", 2), ("tau", 2), ("q", 2), ("q_m", 2)]}
     out["t"] = np.zeros(steps)
-    for n in range(steps):
-        t = n * dt
-        q1, q2, w1, w2 = s[0], s[1], s[2], s[3]
-        xr = l1 * math.cos(q1) + l2 * math.cos(q1 + q2)
-        yr = l1 * math.sin(q1) + l2 * math.sin(q1 + q2)
+    h = control_every * dt  # the controller's period: its Tustin step
+    sp, sv, sm = (float(v) for v in noise_sigma)
+    limit = None if torque_limit is None else np.broadcast_to(np.asarray(torque_limit, float), (2,))
+
+    def kin(q1, q2):
+        pos = np.array([l1 * math.cos(q1) + l2 * math.cos(q1 + q2), l1 * math.sin(q1) + l2 * math.sin(q1 + q2)])
         jac = np.array([
             [-l1 * math.sin(q1) - l2 * math.sin(q1 + q2), -l2 * math.sin(q1 + q2)],
             [l1 * math.cos(q1) + l2 * math.cos(q1 + q2), l2 * math.cos(q1 + q2)],
         ])
+        return pos, jac
+
+    # What the controller saw at the last delay + 1 instants: (y measured, q, q̇, q̇_m), oldest first.
+    rest = (np.array([x0, y0, 0.0, 0.0]), np.array([q10, q20]), np.zeros(2), np.zeros(2))
+    seen = [rest] * (delay + 1)
+    held = np.zeros(2)
+    for n in range(steps):
+        t = n * dt
+        q1, q2, w1, w2 = s[0], s[1], s[2], s[3]
+        pos, jac = kin(q1, q2)
         vel = jac @ np.array([w1, w2])
-        y = np.array([xr, yr, vel[0], vel[1]])
+        y = np.array([pos[0], pos[1], vel[0], vel[1]])
         xm = s[8:12].copy()
         xrd, vrd = desired(t)
         um = np.concatenate([xrd, vrd])
-        e = xm - y
-        zs = [e, xm, um][:n_rows]
-        g_new = np.array([e * z for z in zs])
-        k_int = ((1 - sg * dt / 2) * k_int + dt / 2 * gi * (g_old + g_new)) / (1 + sg * dt / 2)
-        g_old = g_new
-        K = gp * g_new + k_int
-        u4 = sum(K[r] * zs[r] for r in range(n_rows))
-        force = np.array([u4[0] + u4[2], u4[1] + u4[3]])
-        tau = jac.T @ force + kv * (np.array([w1, w2]) - s[6:8])
+        if n % control_every == 0:
+            c = n // control_every
+            y_meas, wm_meas = y.copy(), s[6:8].copy()
+            if noise is not None:
+                nu = noise[c]
+                y_meas = y_meas + np.array([sp * nu[0], sp * nu[1], sv * nu[2], sv * nu[3]])
+                wm_meas = wm_meas + np.array([sm * nu[4], sm * nu[5]])
+            seen = seen[1:] + [(y_meas, s[0:2].copy(), s[2:4].copy(), wm_meas)]
+            y_c, q_c, w_c, wm_c = seen[0]
+            _, jac_c = kin(q_c[0], q_c[1])
+            e = xm - y_c
+            zs = [e, xm, um][:n_rows]
+            g_new = np.array([e * z for z in zs])
+            k_int = ((1 - sg * h / 2) * k_int + h / 2 * gi * (g_old + g_new)) / (1 + sg * h / 2)
+            g_old = g_new
+            K = gp * g_new + k_int
+            u4 = sum(K[r] * zs[r] for r in range(n_rows))
+            force = np.array([u4[0] + u4[2], u4[1] + u4[3]])
+            held = jac_c.T @ force + kv * (w_c - wm_c)
+        tau = held if limit is None else np.minimum(np.maximum(held, -limit), limit)
+        applied = tau if disturbance is None else tau + disturbance_sigma * np.asarray(disturbance[n], float)
         out["t"][n] = t
         out["y"][n], out["y_m"][n], out["x_rd"][n] = y, xm, xrd
         out["tau"][n], out["q"][n], out["q_m"][n] = tau, s[0:2], s[4:6]
-        d1 = deriv(s, tau, xrd, vrd)
-        d2 = deriv(s + dt / 2 * d1, tau, xrd, vrd)
-        d3 = deriv(s + dt / 2 * d2, tau, xrd, vrd)
-        d4 = deriv(s + dt * d3, tau, xrd, vrd)
+        d1 = deriv(s, applied, xrd, vrd)
+        d2 = deriv(s + dt / 2 * d1, applied, xrd, vrd)
+        d3 = deriv(s + dt / 2 * d2, applied, xrd, vrd)
+        d4 = deriv(s + dt * d3, applied, xrd, vrd)
         s = s + dt / 6 * (d1 + 2 * d2 + 2 * d3 + d4)
     return out
 

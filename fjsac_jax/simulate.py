@@ -15,6 +15,16 @@ from .config import SimConfig
 from .controller import adaptation_rows, cartesian_force, joint_torque, stacked_gains, tustin_integral
 from .dynamics import RK4_STAGE, inverse_kinematics, kinematic_terms, plant_derivative, rk4_step
 from .gains import Gains, validate_gains
+from .loop import (
+    LoopSettings,
+    disturbance_draw,
+    disturbance_index,
+    ideal_loop,
+    is_ideal,
+    measurement_draw,
+    split_key,
+    validate_loop,
+)
 from .params import PlantParams, validate_plant
 from .reference_model import ReferenceModel, reference_derivative, reference_from_config, validate_reference
 from .scenario import Scenario, as_scenario
@@ -52,6 +62,8 @@ class LoopState(NamedTuple):
     adapt: jax.Array  # (2, rows, 4) integral gains K_I and last products g = e ⊙ z
     diverged: jax.Array  # () bool
     diverged_time: jax.Array  # () first divergence time, inf if none
+    held: jax.Array | None = None  # (2,) torque held since the last control instant (sampled loop only)
+    buffer: jax.Array | None = None  # (delay + 1, 10) the measurements of the last instants (sampled loop only)
 
 
 class _Static(NamedTuple):
@@ -64,10 +76,16 @@ class _Static(NamedTuple):
     dtype: str | None
     unroll: int
     remat: bool
+    realistic: bool = False  # the loop of fjsac_jax.loop: noise, disturbance, limits, sampling, delay
+    control_every: int = 1  # steps per control period
+    delay: int = 0  # measurement delay in control periods
 
 
-def static_config(config: SimConfig, remat: bool = False) -> _Static:
+def static_config(config: SimConfig, remat: bool = False, realistic: bool = False) -> _Static:
     """The static (compile-shaping) part of ``config``; ``remat`` bounds the gradient's memory.
+
+    ``realistic`` selects the step of the realistic loop (:mod:`fjsac_jax.loop`); it is
+    implied by a control period longer than ``dt`` or a delay.
 
     Raises:
         ValueError: for ``dtype="float64"`` while JAX runs in 32-bit mode (JAX would
@@ -86,6 +104,9 @@ def static_config(config: SimConfig, remat: bool = False) -> _Static:
         config.dtype,
         config.unroll,
         remat,
+        realistic or config.control_every > 1 or config.delay > 0,
+        config.control_every,
+        config.delay,
     )
 
 
@@ -98,20 +119,28 @@ def _float_dtype(name: str | None):
 
 
 def initial_state(
-    plant: PlantParams, trajectory: Trajectory, controller: str, dtype=None
+    plant: PlantParams, trajectory: Trajectory, controller: str, dtype=None, delay: int | None = None
 ) -> LoopState:
-    """At rest on the first waypoint (elbow q2 < 0), zero deflection, K_I = 0 (SPEC §1, §4)."""
+    """At rest on the first waypoint (elbow q2 < 0), zero deflection, K_I = 0 (SPEC §1, §4).
+
+    With ``delay`` (the realistic loop) also no torque held and every earlier measurement the rest state's.
+    """
     dtype = dtype or _float_dtype(None)
     q0 = inverse_kinematics(plant, trajectory.waypoints[0]).astype(dtype)
     zeros2 = jnp.zeros(2, dtype)
-    x = jnp.concatenate([q0, zeros2, q0, zeros2, trajectory.waypoints[0].astype(dtype), zeros2])
+    p0 = trajectory.waypoints[0].astype(dtype)
+    x = jnp.concatenate([q0, zeros2, q0, zeros2, p0, zeros2])
     rows = adaptation_rows(controller)
-    return LoopState(
+    state = LoopState(
         x=x,
         adapt=jnp.zeros((2, rows, 4), dtype),
         diverged=jnp.zeros((), bool),
         diverged_time=jnp.full((), jnp.inf, dtype),
     )
+    if delay is None:
+        return state
+    at_rest = jnp.concatenate([p0, zeros2, q0, zeros2, zeros2])  # measured y, q, q̇, q̇_m
+    return state._replace(held=zeros2, buffer=jnp.tile(at_rest, (delay + 1, 1)))
 
 
 def _max_abs(v: jax.Array) -> jax.Array:
@@ -185,6 +214,90 @@ def make_step(
     return step
 
 
+def make_realistic_step(
+    plant: PlantParams,
+    gains: Gains,
+    reference: ReferenceModel,
+    loop: LoopSettings,
+    key: jax.Array,
+    dt: jax.Array,
+    bound: jax.Array,
+    controller: str,
+    record_gains: bool,
+    control_every: int,
+    delay: int,
+):
+    """The step ``(state, (n, t_n, u_m,n)) -> (state, row)`` of the realistic loop (:mod:`fjsac_jax.loop`).
+
+    Every ``control_every`` steps the controller takes a noisy measurement into
+    its buffer, reads the one ``delay`` periods old, updates its integrals by
+    the Tustin rule over the control period and holds its torque until the next
+    instant; the motors clip it at the limit and the held disturbance draw is
+    added at the plant. The rows record the true output and the clipped torque.
+    With every non-ideality off it computes what :func:`make_step` does.
+    """
+    rows = adaptation_rows(controller)
+    gamma_p, gamma_i, sigma = stacked_gains(gains, rows)
+    period = dt * control_every
+    noise_key, dist_key = split_key(key)
+    dtype = dt.dtype
+    scale = jnp.stack([loop.noise_pos, loop.noise_pos, loop.noise_vel, loop.noise_vel,
+                       loop.noise_motor_vel, loop.noise_motor_vel]).astype(dtype)
+
+    def step(state: LoopState, inputs):
+        n, t, u_m = inputs
+        x, adapt = state.x, state.adapt
+        q, qd, qd_m, x_m = x[0:2], x[2:4], x[6:8], x[8:12]
+        px, py, j11, j12, j21, j22 = kinematic_terms(plant, q)
+        y = jnp.stack([px, py, j11 * qd[0] + j12 * qd[1], j21 * qd[0] + j22 * qd[1]])
+        control = (n % control_every) == 0
+        nu = measurement_draw(noise_key, n // control_every, dtype) * scale
+        measured = jnp.concatenate([y + nu[:4], q, qd, qd_m + nu[4:]])
+        buffer = jnp.where(control, jnp.concatenate([state.buffer[1:], measured[None]]), state.buffer)
+        seen = buffer[0]  # the measurement `delay` control periods old
+        y_c, q_c, qd_c, qdm_c = seen[0:4], seen[4:6], seen[6:8], seen[8:10]
+        jac_c = kinematic_terms(plant, q_c)[2:]
+        e = x_m - y_c
+        z = jnp.stack([e, x_m, u_m][:rows])
+        g = e * z
+        k_int = tustin_integral(adapt[0], adapt[1], g, gamma_i, sigma, period)
+        k = gamma_p * g + k_int
+        commanded = joint_torque(jac_c, cartesian_force(k, z), gains.k_v, qd_c, qdm_c)
+        held = jnp.where(control, commanded, state.held)
+        tau = jnp.clip(held, -loop.torque_limit, loop.torque_limit)
+        hold_index = disturbance_index(n.astype(dtype), dt, loop.disturbance_time)
+        tau_plant = checkpoint_name(tau + loop.disturbance * disturbance_draw(dist_key, hold_index, dtype), TORQUE)
+
+        def f(xx):
+            return jnp.concatenate(
+                [plant_derivative(plant, xx[:8], tau_plant), reference_derivative(reference, xx[8:], u_m)]
+            )
+
+        x_new = rk4_step(f, x, dt)
+        new_adapt = jnp.where(control, jnp.stack([k_int, g]), adapt)
+        # Divergence is judged on the true error, so sensor noise alone never trips it.
+        ok = (
+            (_max_abs(x_new) < STATE_BOUND)
+            & (_max_abs(k_int.reshape(-1)) < jnp.inf)
+            & (_max_abs(x_m - y) <= bound)
+        )
+        diverged = state.diverged | ~ok
+        new_state = LoopState(
+            x=jnp.where(diverged, x, x_new),
+            adapt=jnp.where(diverged, adapt, new_adapt),
+            diverged=diverged,
+            diverged_time=jnp.where(diverged & ~state.diverged, t, state.diverged_time),
+            held=jnp.where(diverged, state.held, held),
+            buffer=jnp.where(diverged, state.buffer, buffer),
+        )
+        parts = [y, x_m, tau, q, x[4:6]]
+        if record_gains:  # the gains in force: this instant's, else the last instant's
+            parts.append(jnp.where(control, k, gamma_p * adapt[1] + adapt[0]).reshape(-1))
+        return new_state, jnp.concatenate(parts)
+
+    return step
+
+
 #: Layout of the packed per-step row: name -> (first, last) feature index.
 ROW_FIELDS = {"y": (0, 4), "y_m": (4, 8), "tau": (8, 10), "q": (10, 12), "q_m": (12, 14)}
 
@@ -204,8 +317,13 @@ def run_loop(
     batched: bool = False,
     gains_batched: bool = False,
     paths_batched: bool = False,
+    loop: LoopSettings | None = None,
+    key: jax.Array | None = None,
 ):
     """Run ``num_rows * save_every`` steps from step index ``start``.
+
+    With ``static.realistic`` the step is :func:`make_realistic_step` with ``loop``
+    and ``key`` (batch-last per member when ``batched``).
 
     Returns ``(final_state, t, u_m, packed)``: the times (num_rows,) and
     commands (num_rows, 4) of the recorded rows, and the packed rows
@@ -225,19 +343,24 @@ def run_loop(
     contiguous (B,) vector, which XLA vectorizes (about 1.25× faster on the CPU
     than batch-first). ``packed`` is then (num_rows, F, B).
     """
-    if batched:
-        def member_step(plant_, gains_, state_, inputs_):
-            fn = make_step(plant_, gains_, reference, trajectory, dt, bound, static.controller, static.record_gains)
-            return fn(state_, inputs_)
+    def member(plant_, gains_, loop_, key_):
+        if static.realistic:
+            return make_realistic_step(plant_, gains_, reference, loop_, key_, dt, bound, static.controller,
+                                       static.record_gains, static.control_every, static.delay)
+        return make_step(plant_, gains_, reference, trajectory, dt, bound, static.controller, static.record_gains)
 
-        input_axes = (None, -1) if paths_batched else None
-        vstep = jax.vmap(member_step, in_axes=(-1, -1 if gains_batched else None, -1, input_axes),
+    if batched:
+        def member_step(plant_, gains_, loop_, key_, state_, inputs_):
+            return member(plant_, gains_, loop_, key_)(state_, inputs_)
+
+        input_axes = ((None, None, -1) if static.realistic else (None, -1)) if paths_batched else None
+        vstep = jax.vmap(member_step, in_axes=(-1, -1 if gains_batched else None, -1, -1, -1, input_axes),
                          out_axes=(-1, -1))
 
         def step(carry, inputs_):
-            return vstep(plant, gains, carry, inputs_)
+            return vstep(plant, gains, loop, key, carry, inputs_)
     else:
-        step = make_step(plant, gains, reference, trajectory, dt, bound, static.controller, static.record_gains)
+        step = member(plant, gains, loop, key)
     if static.remat and not batched:
         # One run: checkpoint each step, keeping only the RK4 stage derivatives and the
         # torque (about 50 numbers a step). JAX would otherwise stash some 80 separate
@@ -253,12 +376,14 @@ def run_loop(
     x_rd, xd_rd = desired(trajectory, t)
     u_m = jnp.concatenate([x_rd, xd_rd], axis=1)
     inputs = (t.reshape(num_rows, se), u_m.reshape((num_rows, se) + u_m.shape[1:]))
+    if static.realistic:  # the realistic step also takes the step index n
+        n = (start + jnp.arange(num_rows * se, dtype=jnp.int32)).reshape(num_rows, se)
+        inputs = (n,) + inputs
 
     def block(carry, blk):
-        t_blk, u_blk = blk
-        carry, row = step(carry, (t_blk[0], u_blk[0]))
+        carry, row = step(carry, tuple(b[0] for b in blk))
         if skip:
-            carry = jax.lax.fori_loop(1, se, lambda i, c: step(c, (t_blk[i], u_blk[i]))[0], carry)
+            carry = jax.lax.fori_loop(1, se, lambda i, c: step(c, tuple(b[i] for b in blk))[0], carry)
         return carry, row
 
     if static.remat and batched:
@@ -268,7 +393,7 @@ def run_loop(
     unroll = static.unroll if skip == 0 else 1
     final, packed = jax.lax.scan(block, state, inputs, length=num_rows, unroll=unroll)
     # The time and the command of each row are inputs, not outputs of the scan.
-    return final, inputs[0][:, 0], inputs[1][:, 0], packed
+    return final, inputs[-2][:, 0], inputs[-1][:, 0], packed
 
 
 def row_field(packed: jax.Array, name: str) -> jax.Array:
@@ -319,8 +444,26 @@ def prepare_member(plant, gains, reference, trajectory, dt, bound, static: _Stat
     )
     trajectory = trajectory._replace(waypoints=waypoints, times=times)
     gains = gains._replace(k_v=jnp.broadcast_to(gains.k_v, (2,)))
-    state = initial_state(plant, trajectory, static.controller, dtype)
+    state = initial_state(plant, trajectory, static.controller, dtype, static.delay if static.realistic else None)
     return plant, gains, reference, trajectory, dt, bound, state
+
+
+def _loop_inputs(loop: LoopSettings | None, key: jax.Array | None, static: _Static, size: int | None = None):
+    """The realistic loop's settings (cast) and key; the ideal loop's when none are given.
+
+    With ``size`` (a batch) both come out batch-last, broadcast where they were shared.
+    """
+    if not static.realistic:
+        return None, None
+    dtype = _float_dtype(static.dtype)
+    loop = _cast(loop if loop is not None else ideal_loop(), dtype)
+    key = jnp.asarray(key if key is not None else jax.random.PRNGKey(0))
+    if size is None:
+        return loop._replace(torque_limit=jnp.broadcast_to(loop.torque_limit, (2,))), key
+    shapes = LoopSettings((), (), (), (), (), (2,))
+    loop = LoopSettings(*(jnp.broadcast_to(v, (size,) + shape) for v, shape in zip(loop, shapes, strict=True)))
+    key = jnp.broadcast_to(key, (size, 2)) if key.ndim == 1 else key
+    return batch_last(loop), batch_last(key)
 
 
 def rollout(
@@ -331,13 +474,20 @@ def rollout(
     dt: jax.Array,
     bound: jax.Array,
     static: _Static,
+    loop: LoopSettings | None = None,
+    key: jax.Array | None = None,
 ) -> Rollout:
-    """Unchecked, un-jitted single rollout (for use inside the caller's jit/vmap/grad)."""
+    """Unchecked, un-jitted single rollout (for use inside the caller's jit/vmap/grad).
+
+    ``loop`` and ``key`` are used when ``static.realistic`` (see :mod:`fjsac_jax.loop`).
+    """
     TRACE_COUNT[0] += 1
     plant, gains, reference, trajectory, dt, bound, state = prepare_member(
         plant, gains, reference, trajectory, dt, bound, static
     )
-    out = run_loop(plant, gains, reference, trajectory, dt, bound, state, static, static.num_rows)
+    loop, key = _loop_inputs(loop, key, static)
+    out = run_loop(plant, gains, reference, trajectory, dt, bound, state, static, static.num_rows,
+                   loop=loop, key=key)
     return _rows_to_rollout(*out, trajectory, static, batched=False)
 
 
@@ -369,25 +519,34 @@ def rollout_batch(
     bound: jax.Array,
     static: _Static,
     gains_batched: bool = False,
+    loop: LoopSettings | None = None,
+    key: jax.Array | None = None,
 ) -> Rollout:
     """Unchecked, un-jitted batched rollout; ``plants`` (and ``gains`` and ``trajectory`` if batched) lead with B.
+
+    ``loop`` (shared, or every leaf leading with B) and ``key`` (one ``(2,)`` key shared, or ``(B, 2)``)
+    are used when ``static.realistic``.
 
     The same closed loop as :func:`rollout`, vmapped over the members inside the
     scan with the batch on the last axis (see :func:`run_loop`); the returned
     :class:`Rollout` is batch-first, like ``jax.vmap(rollout)``.
     """
     paths_batched = is_batched(trajectory)
-    if np.shape(plants.stiffness)[0] == 1:  # one member: the unbatched loop is faster
+    size = np.shape(plants.stiffness)[0]
+    loop, key = _loop_inputs(loop, key, static, size)
+    if size == 1:  # one member: the unbatched loop is faster
         squeeze = functools.partial(jax.tree_util.tree_map, lambda a: a[0])
+        last = functools.partial(jax.tree_util.tree_map, lambda a: a[..., 0])
         one = rollout(squeeze(plants), squeeze(gains) if gains_batched else gains, reference,
-                      squeeze(trajectory) if paths_batched else trajectory, dt, bound, static)
+                      squeeze(trajectory) if paths_batched else trajectory, dt, bound, static,
+                      None if loop is None else last(loop), None if key is None else key[..., 0])
         return jax.tree_util.tree_map(lambda a: a[None], one)
     TRACE_COUNT[0] += 1
     plants, gains, reference, trajectory, dt, bound, states = prepare_batch(
         plants, gains, reference, trajectory, dt, bound, static, gains_batched
     )
     out = run_loop(plants, gains, reference, trajectory, dt, bound, states, static, static.num_rows,
-                   batched=True, gains_batched=gains_batched, paths_batched=paths_batched)
+                   batched=True, gains_batched=gains_batched, paths_batched=paths_batched, loop=loop, key=key)
     return _rows_to_rollout(*out, trajectory, static, batched=True, paths_batched=paths_batched)
 
 
@@ -442,15 +601,19 @@ def simulate(
     *,
     trajectory: Trajectory | None = None,
     reference: ReferenceModel | None = None,
+    loop: LoopSettings | None = None,
+    key: jax.Array | None = None,
 ) -> Rollout:
     """Simulate the closed loop (plant, reference model, DSAC/DMSAC) over the horizon.
 
     Args:
         plant: arm parameters (see :func:`default_plant`).
         gains: adaptation gains (see :func:`paper_gains`).
-        config: static settings: step, horizon, controller, recording.
+        config: static settings: step, horizon, controller, recording, control period and delay.
         trajectory: desired path; the paper's square by default.
         reference: traced reference-model numbers; by default taken from ``config``.
+        loop: sensor noise, disturbance and torque limits (:func:`loop_settings`); the ideal loop if None.
+        key: the ``jax.random`` key of the noise and disturbance draws (``PRNGKey(0)`` if None).
 
     Returns:
         A :class:`Rollout`; ``diverged`` says whether the run blew up (its
@@ -466,9 +629,9 @@ def simulate(
         (3,)
     """
     plant, gains, trajectory, reference = prepare(plant, gains, config, trajectory, reference)
-    return _rollout_jit(
-        plant, gains, reference, trajectory, config.dt, config.divergence_bound, static_config(config)
-    )
+    loop = None if loop is None else validate_loop(loop)
+    static = static_config(config, realistic=not is_ideal(loop))
+    return _rollout_jit(plant, gains, reference, trajectory, config.dt, config.divergence_bound, static, loop, key)
 
 
 def simulate_batch(
@@ -479,6 +642,8 @@ def simulate_batch(
     trajectory: Trajectory | None = None,
     reference: ReferenceModel | None = None,
     gains_batched: bool = False,
+    loop: LoopSettings | None = None,
+    key: jax.Array | None = None,
 ) -> Rollout:
     """:func:`simulate` vmapped over a leading batch axis of ``plants``.
 
@@ -491,6 +656,8 @@ def simulate_batch(
             see :func:`stack_trajectories`).
         reference: as for :func:`simulate` (shared by all members).
         gains_batched: whether ``gains`` carry the same leading batch axis.
+        loop: as for :func:`simulate`, shared, or with every leaf leading with the batch axis.
+        key: one key shared by every member, or one per member ``(B, 2)`` (a Monte-Carlo batch).
 
     Returns:
         A :class:`Rollout` whose every field has a leading batch axis.
@@ -505,6 +672,7 @@ def simulate_batch(
     plants, gains, trajectory, reference = prepare(
         plants, gains, config, trajectory, reference, batch=True, gains_batched=gains_batched
     )
+    loop = None if loop is None else validate_loop(loop)
     return _rollout_batch(
         plants,
         gains,
@@ -512,6 +680,8 @@ def simulate_batch(
         trajectory,
         config.dt,
         config.divergence_bound,
-        static_config(config),
+        static_config(config, realistic=not is_ideal(loop)),
         gains_batched,
+        loop,
+        key,
     )

@@ -215,6 +215,43 @@ def reverse_trajectory(trajectory: Trajectory) -> Trajectory:
     return Trajectory(waypoints=wp[::-1].copy(), times=(ts[-1] - ts[::-1]).copy(), corners=corners)
 
 
+def repeat_trajectory(trajectory: Trajectory, laps: int) -> Trajectory:
+    """A closed path run ``laps`` times in a row (a 10-lap square is a 600 s path).
+
+    Each lap's corners stay corners, and so does the waypoint where one lap
+    meets the next if the path turns there (the square's start corner; not the
+    circle's, which has none).
+
+    Raises:
+        ValueError: for ``laps`` not a whole number >= 1, a batch, or a path that does not end where it starts.
+
+    Example:
+        >>> repeat_trajectory(square_trajectory(), 2).times[-1].item()
+        120.0
+    """
+    if isinstance(laps, bool) or not isinstance(laps, int | np.integer) or laps < 1:
+        raise ValueError(f"laps must be a whole number >= 1, got {laps!r}")
+    trajectory = validate_trajectory(trajectory)
+    if is_batched(trajectory):
+        raise ValueError("repeat_trajectory takes a single path, not a batch")
+    if laps == 1:
+        return trajectory
+    wp, ts = np.asarray(trajectory.waypoints), np.asarray(trajectory.times)
+    if np.linalg.norm(wp[-1] - wp[0]) > 1e-9 * max(1.0, float(np.max(np.abs(wp)))):
+        raise ValueError(f"laps need a closed path: this one ends at {wp[-1].tolist()}, not at its start "
+                         f"{wp[0].tolist()}")
+    k, period = wp.shape[0] - 1, float(ts[-1])
+    corners = np.asarray(corner_indices(trajectory))
+    corners = corners[corners > 0]
+    junction = corners.size > 0 and _turning_corners(np.stack([wp[-2], wp[0], wp[1]])).size > 0
+    all_wp = np.concatenate([wp] + [wp[1:]] * (laps - 1))
+    all_ts = np.concatenate([ts] + [ts[1:] + lap * period for lap in range(1, laps)])
+    lap_corners = [corners + lap * k for lap in range(laps)]
+    joins = [np.array([lap * k]) for lap in range(1, laps)] if junction else []
+    all_corners = np.sort(np.concatenate(lap_corners + joins)).astype(np.int32)
+    return Trajectory(waypoints=all_wp, times=all_ts, corners=all_corners)
+
+
 def desired_state(trajectory: Trajectory, t: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Desired position and velocity ``(x_rd(t), ẋ_rd(t))``, each (2,).
 

@@ -43,3 +43,23 @@ def test_cli_refuses_bad_log_options(tmp_path, capsys):
         assert cli.main(["--duration", "1", "--log", str(log), *option]) == 2
         assert message in capsys.readouterr().err
         assert not log.exists()
+
+
+def test_cli_runs_the_realistic_loop_and_refuses_bad_loop_flags(tmp_path, capsys):
+    import fjsac_jax as fj
+
+    gains = tmp_path / "kv40.json"
+    fj.save_gains(gains, fj.paper_gains()._replace(k_v=40.0), "DSAC")
+    flags = ["--gains", str(gains), "--duration", "2", "--control-rate", "500", "--delay", "1", "--noise",
+             "pos=1e-3,vel=1e-2,motor_vel=1e-2", "--disturbance", "0.5:0.05", "--torque-limit", "30", "--seed", "4"]
+    assert cli.main(flags) == 0
+    out = capsys.readouterr().out
+    assert "loop: control every 2 ms, delay 1 period(s)" in out and "diverged               False" in out
+    for option, message in ((["--control-rate", "300"], "whole multiple of dt"),
+                            (["--noise", "pos=-1"], "--noise"),
+                            (["--torque-limit", "0"], "--torque-limit"),
+                            (["--torque-limit", "30,20,10"], "--torque-limit"),
+                            (["--disturbance", "0.5"], "--disturbance"),
+                            (["--delay", "-1"], "--delay")):
+        assert cli.main(["--duration", "1", *option]) == 2
+        assert message in capsys.readouterr().err

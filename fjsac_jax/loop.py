@@ -1,0 +1,227 @@
+"""The loop's non-idealities: sensor noise, an input disturbance, torque limits, sampled control with delay.
+
+SPEC §6 simulates a perfect loop: the controller sees the exact state every
+step and the motors give any torque asked for. :class:`LoopSettings` holds the
+traced numbers of a realistic loop (zero noise and an infinite limit are off);
+the control period and the measurement delay shape the program, so they live
+in :class:`fjsac_jax.SimConfig` (``control_period``, ``delay``). What each one
+does, as implemented (``docs/loop.md`` has the equations):
+
+* **Measurement noise.** At every control instant ``c`` the controller
+  measures ``ỹ = y + [σ_p ν_p; σ_v ν_v]`` (end-effector position and velocity)
+  and ``q̇̃_m = q̇_m + σ_m ν_m`` (motor velocities, used by K_v), with ν white,
+  standard normal; the link angles and rates it needs for ``J(q)`` and
+  ``K_v (q̇ − q̇_m)`` are exact.
+* **Input disturbance.** A joint torque ``d = σ_d ν_d``, drawn afresh every
+  ``disturbance_time`` seconds and held in between, added at the plant.
+* **Torque limits.** The motors apply ``clip(τ, −τ_max, τ_max)``; the
+  adaptation is not told (it sees only its own tracking error, as a real SAC
+  loop would), so σ's leakage is what keeps its gains bounded while a motor
+  saturates.
+* **Sampled control.** The controller runs every ``control_period = N dt``:
+  it reads the measurement taken ``delay`` periods earlier, updates its
+  integrals by the Tustin rule at step ``N dt`` and its torque is held
+  (zero-order) until the next instant. The reference model is the
+  controller's own, exact at the sampling instants.
+
+The random draws come from a ``jax.random`` key, an input of the rollout:
+``vmap`` over keys is a Monte-Carlo run, and a fixed key gives the same
+numbers on every run and device count. :func:`loop_draws` returns the very
+draws a rollout uses, for checking against an independent implementation.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.typing import ArrayLike
+
+from ._validate import is_traced
+
+
+class LoopSettings(NamedTuple):
+    """The traced part of a realistic loop (a pytree; all zero and an infinite limit is the ideal loop)."""
+
+    noise_pos: jax.Array  # () σ of the measured end-effector position [m]
+    noise_vel: jax.Array  # () σ of the measured end-effector velocity [m/s]
+    noise_motor_vel: jax.Array  # () σ of the measured motor velocities [rad/s]
+    disturbance: jax.Array  # () σ of each joint's input disturbance torque [N·m]
+    disturbance_time: jax.Array  # () how long each disturbance draw is held [s]
+    torque_limit: jax.Array  # (2,) |τ_i| at the plant at most this [N·m]; inf: no limit
+
+
+def loop_settings(
+    noise_pos: ArrayLike = 0.0,
+    noise_vel: ArrayLike = 0.0,
+    noise_motor_vel: ArrayLike = 0.0,
+    disturbance: ArrayLike = 0.0,
+    disturbance_time: ArrayLike = 0.05,
+    torque_limit: ArrayLike = math.inf,
+) -> LoopSettings:
+    """Loop settings, checked when concrete (the defaults are the ideal loop).
+
+    Example:
+        >>> s = loop_settings(noise_pos=1e-3, torque_limit=30.0)
+        >>> float(s.torque_limit[1])
+        30.0
+    """
+    return validate_loop(LoopSettings(
+        jnp.asarray(noise_pos), jnp.asarray(noise_vel), jnp.asarray(noise_motor_vel), jnp.asarray(disturbance),
+        jnp.asarray(disturbance_time), jnp.broadcast_to(jnp.asarray(torque_limit), (2,)),
+    ))
+
+
+def validate_loop(loop: LoopSettings, batch: bool = False) -> LoopSettings:
+    """``loop`` with its checks run where its values are concrete.
+
+    Raises:
+        ValueError: for a negative or non-finite σ, a disturbance time ≤ 0, or a torque limit ≤ 0.
+    """
+    if not isinstance(loop, LoopSettings):
+        raise ValueError(f"loop must be LoopSettings (see fjsac_jax.loop_settings), got {type(loop).__name__}")
+    if is_traced(loop):
+        return loop
+    for name in ("noise_pos", "noise_vel", "noise_motor_vel", "disturbance"):
+        v = np.asarray(getattr(loop, name), float)
+        if not np.all(np.isfinite(v)) or np.any(v < 0):
+            raise ValueError(f"{name} must be a finite standard deviation >= 0, got {v.tolist()}")
+    tc = np.asarray(loop.disturbance_time, float)
+    if not np.all(np.isfinite(tc)) or np.any(tc <= 0):
+        raise ValueError(f"disturbance_time must be a finite time > 0 s, got {tc.tolist()}")
+    lim = np.asarray(loop.torque_limit, float)
+    if lim.shape[-1:] != (2,) or np.any(np.isnan(lim)) or np.any(lim <= 0):
+        raise ValueError(f"torque_limit must be > 0 for each joint (inf: none), got {lim.tolist()}")
+    return loop
+
+
+def is_ideal(loop: LoopSettings | None) -> bool:
+    """Whether ``loop`` is absent or concretely the ideal loop (no noise, no disturbance, no limit)."""
+    if loop is None:
+        return True
+    if is_traced(loop):
+        return False
+    return bool(all(np.all(np.asarray(getattr(loop, n)) == 0)
+                    for n in ("noise_pos", "noise_vel", "noise_motor_vel", "disturbance"))
+                and np.all(np.isinf(np.asarray(loop.torque_limit))))
+
+
+def split_key(key: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """The measurement-noise and disturbance streams of one rollout's key."""
+    return jax.random.fold_in(key, 0), jax.random.fold_in(key, 1)
+
+
+def measurement_draw(noise_key: jax.Array, control_index: jax.Array, dtype) -> jax.Array:
+    """Standard-normal draws (6,) at one control instant: position (2), velocity (2), motor velocity (2)."""
+    return jax.random.normal(jax.random.fold_in(noise_key, control_index), (6,), dtype)
+
+
+def disturbance_index(step: jax.Array, dt: jax.Array, hold: jax.Array) -> jax.Array:
+    """Which disturbance draw applies at step ``n``: ``⌊n dt / hold⌋`` (a draw starts at t = i·hold)."""
+    return jnp.floor(step * dt / hold * (1.0 + 1e-12)).astype(jnp.int32)
+
+
+def disturbance_draw(dist_key: jax.Array, index: jax.Array, dtype) -> jax.Array:
+    """Standard-normal joint-torque draws (2,) of one hold interval."""
+    return jax.random.normal(jax.random.fold_in(dist_key, index), (2,), dtype)
+
+
+def loop_draws(key: jax.Array, num_steps: int, control_every: int, dt: float, disturbance_time: float,
+               dtype=None) -> tuple[np.ndarray, np.ndarray]:
+    """The standard-normal draws a rollout with this key uses: ``(noise (C, 6), disturbance (num_steps, 2))``.
+
+    ``noise[c]`` perturbs the measurement of control instant c (step ``c · control_every``);
+    ``disturbance[n]`` is the draw held over step n. Multiply by the σ of
+    :class:`LoopSettings` to get the physical values.
+    """
+    dtype = dtype or jnp.zeros(()).dtype
+    noise_key, dist_key = split_key(jnp.asarray(key))
+    controls = -(-num_steps // control_every)
+    noise = jax.vmap(lambda c: measurement_draw(noise_key, c, dtype))(jnp.arange(controls))
+    steps = jnp.arange(num_steps)
+    idx = disturbance_index(steps.astype(dtype), jnp.asarray(dt, dtype), jnp.asarray(disturbance_time, dtype))
+    dist = jax.vmap(lambda i: disturbance_draw(dist_key, i, dtype))(idx)
+    return np.asarray(noise), np.asarray(dist)
+
+
+def ideal_loop() -> LoopSettings:
+    """The ideal loop's settings: no noise, no disturbance, no torque limit."""
+    return loop_settings()
+
+
+def add_loop_options(parser) -> None:
+    """The realistic-loop flags of every CLI (``--noise``, ``--disturbance``, ``--torque-limit``, ...)."""
+    g = parser.add_argument_group("the realistic loop (default: the ideal loop of SPEC §6; docs/loop.md)")
+    g.add_argument("--noise", metavar="pos=S,vel=S,motor_vel=S",
+                   help="white Gaussian measurement noise: σ on the end-effector position [m] and velocity [m/s] "
+                   "and on the motor velocities [rad/s] (any of the three; the others 0)")
+    g.add_argument("--disturbance", metavar="S:TAU",
+                   help="random joint torques of σ S [N·m], each draw held TAU seconds (e.g. 0.5:0.05)")
+    g.add_argument("--torque-limit", metavar="L or L1,L2", help="the motors clip |τ_i| at L_i [N·m]")
+    g.add_argument("--control-rate", type=float, metavar="HZ",
+                   help="the controller runs at HZ with a zero-order hold (1/HZ a whole number of dt; default every "
+                   "step)")
+    g.add_argument("--delay", type=int, default=0, metavar="N", help="measurement delay in control periods")
+    g.add_argument("--seed", type=int, default=0,
+                   help="seed of the random draws (loop noise and disturbance, a --log's noise; default 0)")
+
+
+def _positive_numbers(text: str, flag: str, count: tuple[int, ...]) -> list[float]:
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) not in count or not all(math.isfinite(v) and v > 0 for v in values):
+        raise ValueError(f"{flag} {text!r}: expected {' or '.join(map(str, count))} numbers > 0")
+    return values
+
+
+def loop_from_args(args, dt: float) -> tuple[LoopSettings | None, dict, jax.Array]:
+    """The flags of :func:`add_loop_options` as ``(loop or None, SimConfig fields, key)``.
+
+    Raises:
+        ValueError: naming the flag, for a malformed or out-of-range value.
+    """
+    kwargs: dict = {}
+    if args.noise:
+        for item in args.noise.split(","):
+            name, sep, value = item.partition("=")
+            name = name.strip()
+            try:
+                sigma = float(value)
+            except ValueError:
+                sigma = float("nan")
+            if not sep or name not in ("pos", "vel", "motor_vel") or not (math.isfinite(sigma) and sigma >= 0):
+                raise ValueError(f"--noise item {item!r}: expected pos=S, vel=S or motor_vel=S with S >= 0")
+            kwargs[{"pos": "noise_pos", "vel": "noise_vel", "motor_vel": "noise_motor_vel"}[name]] = sigma
+    if args.disturbance:
+        sigma, sep, hold = args.disturbance.partition(":")
+        try:
+            s, tc = float(sigma), float(hold)
+        except ValueError:
+            s = tc = float("nan")
+        if not sep or not (math.isfinite(s) and s >= 0 and math.isfinite(tc) and tc > 0):
+            raise ValueError(f"--disturbance {args.disturbance!r}: expected S:TAU with σ S >= 0 N·m and TAU > 0 s")
+        kwargs.update(disturbance=s, disturbance_time=tc)
+    if args.torque_limit:
+        kwargs["torque_limit"] = _positive_numbers(args.torque_limit, "--torque-limit", (1, 2))
+        if len(kwargs["torque_limit"]) == 1:
+            kwargs["torque_limit"] = kwargs["torque_limit"][0]
+    config: dict = {}
+    if args.control_rate is not None:
+        if not (math.isfinite(args.control_rate) and args.control_rate > 0):
+            raise ValueError(f"--control-rate must be a rate > 0 Hz, got {args.control_rate}")
+        config["control_period"] = 1.0 / args.control_rate
+        ratio = config["control_period"] / dt
+        if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6 * ratio:
+            raise ValueError(f"--control-rate {args.control_rate:g} Hz: 1/HZ must be a whole multiple of dt = {dt:g} s "
+                             f"(allowed: {1 / dt:g} Hz divided by a whole number)")
+        config["control_period"] = round(ratio) * dt
+    if args.delay < 0:
+        raise ValueError(f"--delay must be a whole number of control periods >= 0, got {args.delay}")
+    config["delay"] = args.delay
+    loop = loop_settings(**kwargs) if kwargs else None
+    return loop, config, jax.random.PRNGKey(args.seed)

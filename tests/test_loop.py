@@ -1,0 +1,199 @@
+"""The realistic loop (noise, disturbance, torque limits, sampled control with delay) against the NumPy reference."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fjsac_jax as fj
+from fjsac_jax.loop import LoopSettings
+from fjsac_jax.numpy_reference import reference_simulate
+from fjsac_jax.simulate import _rollout_jit, prepare, static_config
+
+from .conftest import EXACT_TOL, REFERENCE_TOL
+
+#: Short horizon: the first side, with the start transient (the largest torques of the first seconds).
+DURATION = 3.0
+K = 350.0
+#: Each non-ideality alone, then all of them; a torque limit low enough to bind in the first seconds.
+NOISE = dict(noise_pos=1e-3, noise_vel=1e-2, noise_motor_vel=1e-2)
+DIST = dict(disturbance=0.5, disturbance_time=0.05)
+LIMIT = dict(torque_limit=[4.0, 2.0])
+CASES = {"noise": NOISE, "disturbance": DIST, "torque limit": LIMIT}
+
+
+def _reference(settings: dict, key, control_every=1, delay=0, gains=None):
+    loop = fj.loop_settings(**settings)
+    noise, dist = fj.loop_draws(key, round(DURATION / 1e-3), control_every, 1e-3, float(loop.disturbance_time))
+    return reference_simulate(
+        (K, K), gains=None if gains is None else fj.gains_to_dict(gains, "DSAC"), duration=DURATION,
+        control_every=control_every, delay=delay, noise=noise,
+        noise_sigma=(float(loop.noise_pos), float(loop.noise_vel), float(loop.noise_motor_vel)), disturbance=dist,
+        disturbance_sigma=float(loop.disturbance),
+        torque_limit=None if np.all(np.isinf(np.asarray(loop.torque_limit))) else np.asarray(loop.torque_limit))
+
+
+def _agree(rollout, ref):
+    for name in ("y", "y_m", "q", "q_m"):
+        np.testing.assert_allclose(np.asarray(getattr(rollout, name)), ref[name], atol=REFERENCE_TOL, err_msg=name)
+    np.testing.assert_allclose(np.asarray(rollout.tau), ref["tau"], atol=1e-4)
+
+
+@pytest.fixture(scope="module")
+def each_alone():
+    """One batch, one program: each non-ideality alone, its own key per member."""
+    names = list(CASES)
+    loops = [fj.loop_settings(**CASES[n]) for n in names]
+    batch = LoopSettings(*(jnp.stack(v) for v in zip(*loops, strict=True)))
+    keys = jnp.stack([jax.random.PRNGKey(i + 7) for i in range(len(names))])
+    r = fj.simulate_batch(fj.plant_batch(stiffness=[K] * len(names)), fj.paper_gains(),
+                          fj.SimConfig(duration=DURATION), loop=batch, key=keys)
+    return names, keys, r
+
+
+@pytest.mark.xdist_group("loop")
+def test_each_non_ideality_matches_the_numpy_reference(each_alone):
+    names, keys, r = each_alone
+    ideal = reference_simulate((K, K), duration=DURATION)
+    for i, name in enumerate(names):
+        member = jax.tree_util.tree_map(lambda a: a[i], r)
+        assert not bool(member.diverged), name
+        _agree(member, _reference(CASES[name], keys[i]))
+        # Each one changes the run (so the agreement is not the ideal loop's twice).
+        assert np.max(np.abs(np.asarray(member.y[:, :2]) - ideal["y"][:, :2])) > 1e-5, name
+    limited = np.asarray(r.tau[names.index("torque limit")])
+    np.testing.assert_allclose(np.max(np.abs(limited), axis=0), LIMIT["torque_limit"], rtol=1e-12)
+    assert np.all(np.max(np.abs(ideal["tau"]), axis=0) > LIMIT["torque_limit"])  # the limit binds on both
+
+
+@pytest.mark.xdist_group("loop")
+def test_sampled_control_with_delay_and_everything_on_matches_the_reference():
+    settings = {**NOISE, **DIST, **LIMIT}
+    key = jax.random.PRNGKey(3)
+    config = fj.SimConfig(duration=DURATION, control_period=2e-3, delay=1)
+    # K_v = 40: the paper's 120 makes the sampled motor loop unstable at 500 Hz (K_v h / J_m = 2.4 > 2).
+    gains = fj.paper_gains()._replace(k_v=40.0)
+    r = fj.simulate(fj.default_plant(K), gains, config, loop=fj.loop_settings(**settings), key=key)
+    assert not bool(r.diverged)
+    _agree(r, _reference(settings, key, control_every=2, delay=1, gains=gains))
+    # Zero-order hold: the torque changes only at the control instants (every second step).
+    tau = np.asarray(r.tau)
+    np.testing.assert_array_equal(tau[1::2], tau[0::2])
+
+
+@pytest.mark.xdist_group("loop")
+def test_the_realistic_step_with_everything_off_is_the_ideal_step():
+    """Off is the SPEC §6 program itself (bit for bit); the realistic step forced on computes it to round-off."""
+    config = fj.SimConfig(duration=1.0)
+    plant, gains = fj.default_plant(K), fj.paper_gains()
+    ideal = fj.simulate(plant, gains, config)
+    off = fj.simulate(plant, gains, fj.SimConfig(duration=1.0, control_period=1e-3, delay=0), loop=fj.ideal_loop())
+    for name in ("y", "y_m", "tau", "q", "q_m"):
+        np.testing.assert_array_equal(np.asarray(getattr(off, name)), np.asarray(getattr(ideal, name)), name)
+    fj_plant, fj_gains, trajectory, reference = prepare(plant, gains, config, None, None)
+    forced = _rollout_jit(fj_plant, fj_gains, reference, trajectory, config.dt, config.divergence_bound,
+                          static_config(config, realistic=True), fj.ideal_loop(), jax.random.PRNGKey(0))
+    for name in ("y", "y_m", "tau", "q", "q_m"):
+        np.testing.assert_allclose(np.asarray(getattr(forced, name)), np.asarray(getattr(ideal, name)),
+                                   atol=EXACT_TOL, rtol=0, err_msg=name)
+
+
+@pytest.mark.xdist_group("loop")
+def test_the_same_key_gives_the_same_run_and_another_key_another(each_alone):
+    names, keys, r = each_alone
+    i = names.index("noise")
+    again = fj.simulate(fj.default_plant(K), fj.paper_gains(), fj.SimConfig(duration=DURATION),
+                        loop=fj.loop_settings(**NOISE), key=keys[i])
+    np.testing.assert_allclose(np.asarray(again.y), np.asarray(r.y[i]), atol=1e-12)
+    other = fj.simulate(fj.default_plant(K), fj.paper_gains(), fj.SimConfig(duration=DURATION),
+                        loop=fj.loop_settings(**NOISE), key=jax.random.PRNGKey(99))
+    assert np.max(np.abs(np.asarray(other.y) - np.asarray(again.y))) > 1e-6
+
+
+@pytest.mark.xdist_group("loop")
+def test_the_paper_gains_cannot_run_a_500_hz_loop():
+    """K_v h / J_m = 2.4 > 2: the sampled motor-damping loop is unstable, and the run says so."""
+    config = fj.SimConfig(duration=1.0, control_period=2e-3)
+    r = fj.simulate(fj.default_plant(K), fj.paper_gains(), config, loop=fj.ideal_loop())
+    assert bool(r.diverged) and float(r.diverged_time) < 1.0
+    ok = fj.simulate(fj.default_plant(K), fj.paper_gains()._replace(k_v=40.0), config, loop=fj.ideal_loop())
+    assert not bool(ok.diverged)
+
+
+@pytest.mark.parametrize("kwargs, words", [
+    (dict(noise_pos=-1e-3), "noise_pos"),
+    (dict(noise_vel=float("nan")), "noise_vel"),
+    (dict(disturbance=-0.1), "disturbance"),
+    (dict(disturbance_time=0.0), "disturbance_time"),
+    (dict(torque_limit=0.0), "torque_limit"),
+    (dict(torque_limit=[30.0, -1.0]), "torque_limit"),
+])
+def test_bad_loop_settings_are_refused(kwargs, words):
+    with pytest.raises(ValueError, match=words):
+        fj.loop_settings(**kwargs)
+
+
+@pytest.mark.parametrize("kwargs, words", [
+    (dict(control_period=1.5e-3), "whole multiple of dt"),
+    (dict(control_period=0.0), "control_period"),
+    (dict(control_period=5e-4), "whole multiple of dt"),
+    (dict(delay=-1), "delay"),
+    (dict(delay=1.5), "delay"),
+])
+def test_bad_sampling_settings_are_refused(kwargs, words):
+    with pytest.raises(ValueError, match=words):
+        fj.SimConfig(**kwargs)
+
+
+@pytest.mark.xdist_group("loop")
+def test_gradient_through_the_realistic_loop_matches_central_differences():
+    """d/dθ of a tracking loss through 500 Hz control, delay, noise and disturbance, with the key fixed."""
+    config = fj.SimConfig(duration=0.5, control_period=2e-3, delay=1)
+    loop = fj.loop_settings(**NOISE, **DIST)
+    key = jax.random.PRNGKey(11)
+    base = fj.paper_gains()._replace(k_v=40.0)
+
+    def loss(log_scale):
+        gains = base._replace(gamma_pe=base.gamma_pe * jnp.exp(log_scale[0]), sigma_e=base.sigma_e *
+                              jnp.exp(log_scale[1]), k_v=base.k_v * jnp.exp(log_scale[2]))
+        r = fj.simulate(fj.default_plant(K), gains, config, loop=loop, key=key)
+        return jnp.mean(jnp.sum((r.y_m[:, :2] - r.y[:, :2]) ** 2, axis=1)) * 1e6
+
+    theta = jnp.array([0.1, -0.2, 0.05])
+    grad = np.asarray(jax.jit(jax.grad(loss))(theta))
+    f = jax.jit(loss)
+    h = 1e-5
+    for i in range(3):
+        e = np.zeros(3)
+        e[i] = h
+        fd = (float(f(theta + e)) - float(f(theta - e))) / (2 * h)
+        assert grad[i] == pytest.approx(fd, rel=1e-4, abs=1e-8), (i, grad[i], fd)
+    assert np.all(np.abs(grad) > 1e-6)  # each entry moves the loss
+
+
+def test_repeated_paths_keep_every_corner_and_the_lap_joins():
+    two = fj.repeat_trajectory(fj.square_trajectory(), 2)
+    assert np.asarray(two.times)[-1] == 120.0 and np.asarray(two.waypoints).shape == (9, 2)
+    # The square's corners in both laps, and its start corner where the laps meet (SPEC §3 corners C1..C3, C0).
+    assert np.asarray(two.corners).tolist() == [1, 2, 3, 4, 5, 6, 7]
+    circle = fj.repeat_trajectory(fj.circle_trajectory(), 3)
+    assert np.asarray(circle.corners).size == 0 and np.asarray(circle.times)[-1] == pytest.approx(180.0)
+    with pytest.raises(ValueError, match="closed path"):
+        fj.repeat_trajectory(fj.polyline_trajectory([[6.3, -6.3], [6.3, 0.0]], [0.0, 5.0]), 2)
+    with pytest.raises(ValueError, match="laps"):
+        fj.repeat_trajectory(fj.square_trajectory(), 0)
+
+
+def test_simulate_laps_reports_the_adaptive_gains_norm_per_lap(tmp_path, capsys):
+    import json
+
+    from fjsac_jax import cli
+
+    path = tmp_path / "triangle.csv"  # a closed 3 s triangle near the square's first corner
+    path.write_text("t,x,y\n0,6.3,-6.3\n1,6.3,-5.3\n2,5.3,-5.8\n3,6.3,-6.3\n")
+    assert cli.main(["--path", str(path), "--laps", "3", "--json"]) == 0
+    result = json.loads(capsys.readouterr().out)
+    norms = result["adaptive_gain_norm_per_lap"]
+    assert len(norms) == 3 and all(n > 0 for n in norms)
+    assert result["last_over_first_lap"] == pytest.approx(norms[-1] / norms[0])
+    assert len(result["corner_overshoots"]) == 8  # 2 corners a lap and the 2 lap joins
