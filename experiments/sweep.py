@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from fjsac_jax.loop import add_loop_options, describe_loop, loop_from_args, member_keys
 from fjsac_jax.params import add_plant_option, plant_from_option
 from fjsac_jax.paths import add_path_option
 
@@ -49,6 +50,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_plant_option(p)
     p.add_argument("--chunk-size", type=int, default=256, help="members per compiled call")
     p.add_argument("--out", default="results/sweep", help="output folder")
+    add_loop_options(p, seed=False)
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted sweep in --out (same arguments): finished chunks, saved in "
                    "OUT/partial/ as they complete, are not run again")
@@ -257,7 +259,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     plants, axes = _plants(args)
     trajectory = fj.path_from_option(args.path, args.duration, plant_from_option(args.plant))
     total = int(np.shape(plants.stiffness)[0])
+    loop, loop_config, _ = loop_from_args(args, 1e-3)
+    # Each point its own draws (stream 1 of --seed; stream 0 draws the Monte-Carlo plants).
+    members = fj.with_loop(fj.Scenario(plants, trajectory), loop, member_keys(args.seed, total, 1))
     store = PartialStore(out / PARTIAL_DIR, _fingerprint(args, plants, gain_sets, trajectory), resume=args.resume)
+    loop_text = describe_loop(loop, loop_config.get("control_period"), loop_config["delay"], 1e-3)
+    log(f"loop: {loop_text}")
     sets: dict[str, Any] = {}
     try:
         for index, (name, (gains, controller, source)) in enumerate(gain_sets.items()):
@@ -265,8 +272,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             log(f"{name}: {total} closed-loop runs of {args.duration:g} s"
                 + (f" ({sum(len(v[1]) for v in done.values())} done before)" if done else ""))
             bar = Progress(f"  {name}", total)
-            cfg = fj.SimConfig(duration=args.duration, controller=controller)
-            res = fj.sweep(plants, gains, cfg, trajectory=trajectory, chunk_size=args.chunk_size, done=done,
+            cfg = fj.SimConfig(duration=args.duration, controller=controller, **loop_config)
+            res = fj.sweep(members, gains, cfg, chunk_size=args.chunk_size, done=done,
                            on_chunk=lambda chunk, m, t, index=index: store.save(index, chunk, m, t),
                            progress=lambda d, n, sec, bar=bar: bar.update(d, f"{d / max(sec, 1e-9):.1f} runs/s"))
             bar.close()
@@ -285,7 +292,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise
     result = {"axes": axes, "gain_sets": sets, "plants": jsonable(plants._asdict()),
               "duration": args.duration, "path": args.path, "plant": args.plant or "SPEC §1 defaults",
-              "versions": versions()}
+              "loop": {"description": loop_text, "settings": None if loop is None else jsonable(loop._asdict()),
+                       **loop_config, "seed": args.seed, "key_stream": 1}, "versions": versions()}
     write_json_atomic(out / "sweep.json", jsonable(result))
     _write_csv(out / "sweep.csv", plants, sets)
     if axes["kind"] == "1d":
@@ -316,7 +324,8 @@ def _fingerprint(args: argparse.Namespace, plants, gain_sets: dict[str, Any], tr
         digest.update(np.ascontiguousarray(np.asarray(leaf, np.float64)).tobytes())
     return {"points": digest.hexdigest(), "total": int(np.shape(plants.stiffness)[0]),
             "gain_sets": {name: fj.gains_to_dict(g, c) for name, (g, c, _) in gain_sets.items()},
-            "duration": args.duration, "chunk_size": args.chunk_size, "devices": len(jax.devices())}
+            "duration": args.duration, "chunk_size": args.chunk_size, "devices": len(jax.devices()),
+            "loop": [args.noise, args.disturbance, args.torque_limit, args.control_rate, args.delay, args.seed]}
 
 
 class PartialStore:

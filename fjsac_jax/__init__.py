@@ -56,6 +56,7 @@ from .scenario import member_path as member_path
 from .scenario import scenario_grid as scenario_grid
 from .scenario import scenario_size as scenario_size
 from .scenario import take_members as take_members
+from .scenario import with_loop as with_loop
 from .simulate import Rollout as Rollout
 from .simulate import simulate as simulate
 from .simulate import simulate_batch as simulate_batch

@@ -152,8 +152,11 @@ def ideal_loop() -> LoopSettings:
     return loop_settings()
 
 
-def add_loop_options(parser) -> None:
-    """The realistic-loop flags of every CLI (``--noise``, ``--disturbance``, ``--torque-limit``, ...)."""
+def add_loop_options(parser, seed: bool = True) -> None:
+    """The realistic-loop flags of every CLI (``--noise``, ``--disturbance``, ``--torque-limit``, ...).
+
+    ``seed=False`` for a tool that has its own ``--seed`` (it then seeds the loop's draws too).
+    """
     g = parser.add_argument_group("the realistic loop (default: the ideal loop of SPEC §6; docs/loop.md)")
     g.add_argument("--noise", metavar="pos=S,vel=S,motor_vel=S",
                    help="white Gaussian measurement noise: σ on the end-effector position [m] and velocity [m/s] "
@@ -165,8 +168,9 @@ def add_loop_options(parser) -> None:
                    help="the controller runs at HZ with a zero-order hold (1/HZ a whole number of dt; default every "
                    "step)")
     g.add_argument("--delay", type=int, default=0, metavar="N", help="measurement delay in control periods")
-    g.add_argument("--seed", type=int, default=0,
-                   help="seed of the random draws (loop noise and disturbance, a --log's noise; default 0)")
+    if seed:
+        g.add_argument("--seed", type=int, default=0,
+                       help="seed of the random draws (loop noise and disturbance, a --log's noise; default 0)")
 
 
 def _positive_numbers(text: str, flag: str, count: tuple[int, ...]) -> list[float]:
@@ -177,6 +181,29 @@ def _positive_numbers(text: str, flag: str, count: tuple[int, ...]) -> list[floa
     if len(values) not in count or not all(math.isfinite(v) and v > 0 for v in values):
         raise ValueError(f"{flag} {text!r}: expected {' or '.join(map(str, count))} numbers > 0")
     return values
+
+
+def member_keys(seed: int, count: int, stream: int = 0) -> np.ndarray:
+    """``count`` keys (count, 2) of one seed: member i gets ``fold_in(fold_in(PRNGKey(seed), stream), i)``.
+
+    Different ``stream`` values give independent key sets of the same seed (train vs held-out draws).
+    """
+    base = jax.random.fold_in(jax.random.PRNGKey(seed), stream)
+    return np.asarray(jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(count)))
+
+
+def describe_loop(loop: LoopSettings | None, control_period: float | None, delay: int, dt: float) -> str:
+    """One line for a summary: the loop's settings, or "ideal"."""
+    if loop is None and (control_period is None or control_period == dt) and not delay:
+        return "ideal loop (SPEC §6)"
+    parts = [f"control every {(control_period or dt) * 1e3:g} ms", f"delay {delay} period(s)"]
+    if loop is not None:
+        parts.append(f"noise pos {float(loop.noise_pos):g} m, vel {float(loop.noise_vel):g} m/s, motor vel "
+                     f"{float(loop.noise_motor_vel):g} rad/s")
+        parts.append(f"disturbance {float(loop.disturbance):g} N·m held {float(loop.disturbance_time):g} s")
+        lim = np.asarray(loop.torque_limit, float)
+        parts.append("no torque limit" if np.all(np.isinf(lim)) else f"torque limit {lim.tolist()} N·m")
+    return ", ".join(parts)
 
 
 def loop_from_args(args, dt: float) -> tuple[LoopSettings | None, dict, jax.Array]:

@@ -16,6 +16,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from .loop import LoopSettings, ideal_loop, validate_loop
 from .params import PlantParams, validate_plant
 from .trajectory import Trajectory, is_batched, member_trajectory, stack_trajectories
 
@@ -25,11 +26,41 @@ class Scenario(NamedTuple):
 
     ``trajectory`` may also be a single, unbatched path shared by every member
     (the sweeps over one path keep it so: its commands are then computed once
-    for the whole batch).
+    for the whole batch). ``loop`` and ``key`` are the loop's non-idealities and
+    random keys per member (:mod:`fjsac_jax.loop`); None is the ideal loop of SPEC §6.
     """
 
     plant: PlantParams  # every field (B, ...)
     trajectory: Trajectory  # one path (K+1, 2) for all, or one per member (B, K+1, 2), padded
+    loop: LoopSettings | None = None  # every field (B, ...), or None: the ideal loop
+    key: jax.Array | None = None  # (B, 2) one jax.random key per member, or None
+
+
+def with_loop(scenario: Scenario, loop: LoopSettings | None, keys=None) -> Scenario:
+    """``scenario`` with every member on ``loop`` (shared, or one per member) and its own key.
+
+    ``keys``: (B, 2) keys, or None for keys ``0 … B−1`` (``PRNGKey(i)``). ``loop=None`` leaves the ideal loop.
+
+    Example:
+        >>> import fjsac_jax as fj
+        >>> s = with_loop(fj.scenario_grid(fj.plant_batch(stiffness=[200.0, 800.0]), [fj.square_trajectory()]),
+        ...               fj.loop_settings(noise_pos=1e-3))
+        >>> s.key.shape
+        (2, 2)
+    """
+    if loop is None:
+        return scenario._replace(loop=None, key=None)
+    loop = validate_loop(loop)
+    n = scenario_size(scenario)
+    shapes = LoopSettings((), (), (), (), (), (2,))
+    loop = LoopSettings(*(np.broadcast_to(np.asarray(v, float), (n,) + shape).copy()
+                          for v, shape in zip(loop, shapes, strict=True)))
+    if keys is None:
+        keys = np.stack([np.asarray(jax.random.PRNGKey(i)) for i in range(n)])
+    keys = np.asarray(keys)
+    if keys.shape != (n, 2):
+        raise ValueError(f"keys must be one jax.random key per member, shape ({n}, 2), got {keys.shape}")
+    return scenario._replace(loop=loop, key=keys)
 
 
 def scenario_size(scenario: Scenario) -> int:
@@ -83,13 +114,21 @@ def concat_scenarios(scenarios: Sequence[Scenario]) -> Scenario:
                            for leaves in zip(*(s.plant for s in scenarios), strict=True)))
     paths = [member_trajectory(s.trajectory, i) if is_batched(s.trajectory) else s.trajectory
              for s in scenarios for i in range(scenario_size(s))]
-    return Scenario(plants, _share_or_stack(paths))
+    if all(s.loop is None for s in scenarios):
+        return Scenario(plants, _share_or_stack(paths))
+    # Some members on a realistic loop: the others get the ideal loop's settings (and key 0).
+    filled = [s if s.loop is not None else with_loop(s, ideal_loop(), np.zeros((scenario_size(s), 2), np.uint32))
+              for s in scenarios]
+    loop = LoopSettings(*(np.concatenate([np.asarray(a) for a in leaves])
+                          for leaves in zip(*(s.loop for s in filled), strict=True)))
+    keys = np.concatenate([np.asarray(s.key) for s in filled])
+    return Scenario(plants, _share_or_stack(paths), loop, keys)
 
 
 def take_members(scenario: Scenario, index) -> Scenario:
     """The members ``index`` (an integer array or slice) of a scenario."""
     paths = _take(scenario.trajectory, index) if is_batched(scenario.trajectory) else scenario.trajectory
-    return Scenario(_take(scenario.plant, index), paths)
+    return Scenario(_take(scenario.plant, index), paths, _take(scenario.loop, index), _take(scenario.key, index))
 
 
 def member_path(scenario: Scenario, index: int) -> Trajectory:

@@ -668,7 +668,10 @@ def simulate_batch(
         >>> fj.simulate_batch(batch, fj.paper_gains()).y.shape[0]
         2
     """
-    plants, trajectory = as_scenario(plants, trajectory)
+    scenario = as_scenario(plants, trajectory)
+    plants, trajectory = scenario.plant, scenario.trajectory
+    if loop is None and key is None:  # a Scenario carries its members' loops and keys
+        loop, key = scenario.loop, scenario.key
     plants, gains, trajectory, reference = prepare(
         plants, gains, config, trajectory, reference, batch=True, gains_batched=gains_batched
     )

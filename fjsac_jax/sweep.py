@@ -22,11 +22,12 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .config import SimConfig
 from .gains import Gains
+from .loop import LoopSettings, ideal_loop, is_ideal, validate_loop
 from .metrics import Metrics, empty_stats, finalize_stats, merge_stats, metric_stats
 from .params import PlantParams
 from .reference_model import ReferenceModel
 from .scenario import Scenario, as_scenario
-from .simulate import prepare, prepare_batch, row_field, run_loop, static_config
+from .simulate import _loop_inputs, prepare, prepare_batch, row_field, run_loop, static_config
 from .trajectory import Trajectory, is_batched
 
 
@@ -58,6 +59,8 @@ def sweep_batch(
     time_chunk: int,
     num_chunks: int,
     gains_batched: bool = False,
+    loop=None,
+    key=None,
 ):
     """Metrics of a batch of closed-loop runs, reduced chunk by chunk inside the scan.
 
@@ -69,12 +72,13 @@ def sweep_batch(
         plants, gains, reference, trajectory, dt, bound, static, gains_batched
     )
     stats_of = jax.vmap(metric_stats, in_axes=(None, -1, -1, paths, -1, -1, paths), out_axes=-1)
+    loop, key = _loop_inputs(loop, key, static, states.diverged.shape[-1])
 
     def chunk(carry, index):
         states, stats = carry
         states, t, u_m, packed = run_loop(
             plants, gains, reference, trajectory, dt, bound, states, static, time_chunk, index * time_chunk,
-            batched=True, gains_batched=gains_batched, paths_batched=paths is not None,
+            batched=True, gains_batched=gains_batched, paths_batched=paths is not None, loop=loop, key=key,
         )
         y, y_m = row_field(packed, "y")[:, :2], row_field(packed, "y_m")[:, :2]
         deflection = row_field(packed, "q") - row_field(packed, "q_m")
@@ -91,9 +95,10 @@ def sweep_batch(
 
 
 @functools.partial(jax.jit, static_argnames=("static", "time_chunk", "num_chunks", "gains_batched"))
-def _sweep_chunk(plants, gains, reference, trajectory, dt, bound, static, time_chunk, num_chunks, gains_batched):
+def _sweep_chunk(plants, gains, reference, trajectory, dt, bound, static, time_chunk, num_chunks, gains_batched,
+                 loop=None, key=None):
     return sweep_batch(plants, gains, reference, trajectory, dt, bound, static, time_chunk, num_chunks,
-                       gains_batched)
+                       gains_batched, loop, key)
 
 
 def device_mesh(devices=None) -> Mesh:
@@ -189,7 +194,9 @@ def sweep(
     if not isinstance(chunk_size, int) or chunk_size < 1 or not isinstance(time_chunk, int) or time_chunk < 1:
         raise ValueError(f"chunk_size and time_chunk must be integers >= 1, got {chunk_size}, {time_chunk}")
     config = config.replace(save_every=1, record_gains=False)
-    plants, trajectory = as_scenario(plants, trajectory)
+    scenario = as_scenario(plants, trajectory)
+    plants, trajectory, loop, key = scenario.plant, scenario.trajectory, scenario.loop, scenario.key
+    loop = None if loop is None else validate_loop(loop)
     plants, gains, trajectory, reference = prepare(
         plants, gains, config, trajectory, reference, batch=True, gains_batched=gains_batched
     )
@@ -199,7 +206,7 @@ def sweep(
     chunks = sweep_chunks(total, chunk_size, n_dev)
     size = _padded_chunk(total, chunk_size, n_dev)
     tc = _time_chunk(config.num_steps, time_chunk)
-    static = static_config(config)
+    static = static_config(config, realistic=not is_ideal(loop))
     shard = NamedSharding(mesh, PartitionSpec("batch"))
     done = dict(done or {})
     metrics_parts, time_parts = [], []
@@ -212,8 +219,19 @@ def sweep(
             chunk_plants = jax.device_put(_take(plants, idx), shard)
             chunk_gains = jax.device_put(_take(gains, idx), shard) if gains_batched else gains
             chunk_paths = jax.device_put(_take(trajectory, idx), shard) if is_batched(trajectory) else trajectory
+            chunk_loop = chunk_key = None
+            if static.realistic:  # per-member loops and keys (a Scenario's), or the ideal loop's
+                n_members = total
+                loop_all = loop if loop is not None else ideal_loop()
+                if np.ndim(loop_all.noise_pos) == 0:
+                    loop_all = LoopSettings(*(np.broadcast_to(np.asarray(v), (n_members,) + np.shape(v))
+                                              for v in loop_all))
+                key_all = np.zeros((n_members, 2), np.uint32) if key is None else np.asarray(key)
+                chunk_loop = jax.device_put(_take(loop_all, idx), shard)
+                chunk_key = jax.device_put(_take(key_all, idx), shard)
             m, dtime = _sweep_chunk(chunk_plants, chunk_gains, reference, chunk_paths, config.dt,
-                                    config.divergence_bound, static, tc, config.num_steps // tc, gains_batched)
+                                    config.divergence_bound, static, tc, config.num_steps // tc, gains_batched,
+                                    chunk_loop, chunk_key)
             m, dtime = _gather((m, dtime))
             keep = chunk.stop - chunk.start
             m, dtime = _take(m, slice(0, keep)), np.asarray(dtime[:keep])

@@ -145,32 +145,6 @@ def test_bad_sampling_settings_are_refused(kwargs, words):
         fj.SimConfig(**kwargs)
 
 
-@pytest.mark.xdist_group("loop")
-def test_gradient_through_the_realistic_loop_matches_central_differences():
-    """d/dθ of a tracking loss through 500 Hz control, delay, noise and disturbance, with the key fixed."""
-    config = fj.SimConfig(duration=0.5, control_period=2e-3, delay=1)
-    loop = fj.loop_settings(**NOISE, **DIST)
-    key = jax.random.PRNGKey(11)
-    base = fj.paper_gains()._replace(k_v=40.0)
-
-    def loss(log_scale):
-        gains = base._replace(gamma_pe=base.gamma_pe * jnp.exp(log_scale[0]), sigma_e=base.sigma_e *
-                              jnp.exp(log_scale[1]), k_v=base.k_v * jnp.exp(log_scale[2]))
-        r = fj.simulate(fj.default_plant(K), gains, config, loop=loop, key=key)
-        return jnp.mean(jnp.sum((r.y_m[:, :2] - r.y[:, :2]) ** 2, axis=1)) * 1e6
-
-    theta = jnp.array([0.1, -0.2, 0.05])
-    grad = np.asarray(jax.jit(jax.grad(loss))(theta))
-    f = jax.jit(loss)
-    h = 1e-5
-    for i in range(3):
-        e = np.zeros(3)
-        e[i] = h
-        fd = (float(f(theta + e)) - float(f(theta - e))) / (2 * h)
-        assert grad[i] == pytest.approx(fd, rel=1e-4, abs=1e-8), (i, grad[i], fd)
-    assert np.all(np.abs(grad) > 1e-6)  # each entry moves the loss
-
-
 def test_repeated_paths_keep_every_corner_and_the_lap_joins():
     two = fj.repeat_trajectory(fj.square_trajectory(), 2)
     assert np.asarray(two.times)[-1] == 120.0 and np.asarray(two.waypoints).shape == (9, 2)
@@ -197,3 +171,65 @@ def test_simulate_laps_reports_the_adaptive_gains_norm_per_lap(tmp_path, capsys)
     assert len(norms) == 3 and all(n > 0 for n in norms)
     assert result["last_over_first_lap"] == pytest.approx(norms[-1] / norms[0])
     assert len(result["corner_overshoots"]) == 8  # 2 corners a lap and the 2 lap joins
+
+
+@pytest.mark.xdist_group("loop")
+def test_a_sweep_over_a_scenario_runs_each_members_loop_and_key():
+    """fj.sweep and fj.simulate_batch on the same Scenario (loops and keys per member) give the same metrics."""
+    plants = fj.plant_batch(stiffness=[200.0, 200.0, 700.0])
+    scenario = fj.with_loop(fj.scenario_grid(plants, [fj.square_trajectory()]), fj.loop_settings(**NOISE, **DIST),
+                            keys=np.stack([np.asarray(jax.random.PRNGKey(i)) for i in (5, 6, 5)]))
+    config = fj.SimConfig(duration=DURATION)
+    swept = fj.sweep(scenario, fj.paper_gains(), config).metrics
+    runs = fj.simulate_batch(scenario, fj.paper_gains(), config)
+    direct = jax.vmap(fj.compute_metrics)(runs)
+    np.testing.assert_allclose(swept.model_error_rms, np.asarray(direct.model_error_rms), rtol=1e-9)
+    np.testing.assert_allclose(swept.torque_peak, np.asarray(direct.torque_peak), rtol=1e-9)
+    # Same plant, other key: another run; the loop is on (not the ideal run's numbers).
+    assert swept.model_error_rms[0] != swept.model_error_rms[1]
+    ideal = fj.sweep(plants, fj.paper_gains(), config).metrics
+    assert np.all(swept.model_error_rms != ideal.model_error_rms)
+
+
+@pytest.mark.xdist_group("loop")
+def test_tuning_loss_gradient_through_the_realistic_loop_matches_central_differences():
+    """The tuning objective over members on the realistic loop (fixed keys): jax.grad against central differences."""
+    from tuning.losses import LossWeights
+    from tuning.objective import make_objective
+    from tuning.parametrization import make_parametrization
+
+    start = fj.paper_gains()._replace(k_v=25.0)  # under the 500 Hz, one-period-delay limit J_m / h = 50
+    p = make_parametrization(start, "DSAC")
+    realistic = fj.loop_settings(**NOISE, **DIST, torque_limit=30.0)
+    members = fj.with_loop(fj.scenario_grid(fj.plant_batch(stiffness=[300.0, 700.0]), [fj.square_trajectory()]),
+                           realistic, keys=np.stack([np.asarray(jax.random.PRNGKey(i)) for i in (1, 2)]))
+    cfg = fj.SimConfig(duration=16.0, save_every=10, control_period=2e-3, delay=1)
+    obj = make_objective(p, members, cfg, aggregate_method="mean")
+    w = LossWeights()
+    theta = p.init()
+    (value, _), grad = obj.value_and_grad(theta, w)
+    assert np.isfinite(float(value))
+    h = 1e-5
+    for entry in ("gamma_pe[0]", "sigma_e[2]", "k_v[0]"):
+        i = p.names.index(entry)
+        e = jnp.zeros_like(theta).at[i].set(h)
+        fd = (float(obj.loss_jit(theta + e, w)[0]) - float(obj.loss_jit(theta - e, w)[0])) / (2 * h)
+        assert abs(float(grad[i])) > 1e-4, entry
+        assert float(grad[i]) == pytest.approx(fd, rel=1e-3), (entry, float(grad[i]), fd)
+
+
+@pytest.mark.xdist_group("loop")
+def test_sweep_at_500_hz_finds_the_paper_dsac_gains_unstable_and_dmsac_stable(tmp_path):
+    """K_v h / J_m: DSAC 120 · 0.002 / 0.1 = 2.4 > 2 (unstable), DMSAC 35 · 0.002 / 0.1 = 0.7 (stable)."""
+    import json
+
+    from experiments import sweep
+
+    out = tmp_path / "sweep"
+    assert sweep.main(["--duration", "1", "--num", "2", "--k-min", "300", "--k-max", "700", "--control-rate", "500",
+                       "--out", str(out)]) == 0
+    result = json.loads((out / "sweep.json").read_text())
+    counts = {name: entry["diverged_count"] for name, entry in result["gain_sets"].items()}
+    assert counts == {"paper DSAC": 2, "paper DMSAC": 0}
+    assert result["loop"]["control_period"] == pytest.approx(2e-3) and "control every 2 ms" in result["loop"][
+        "description"]

@@ -11,6 +11,7 @@ import numpy as np
 from jax.sharding import PartitionSpec
 
 from fjsac_jax.config import SimConfig
+from fjsac_jax.loop import is_ideal
 from fjsac_jax.params import PlantParams, validate_plant
 from fjsac_jax.reference_model import reference_from_config
 from fjsac_jax.scenario import Scenario, as_scenario, concat_scenarios, scenario_size, take_members
@@ -81,12 +82,13 @@ def make_objective(
     """
     def members(batch):
         batch = as_scenario(batch, None if isinstance(batch, Scenario) else trajectory)
-        return Scenario(validate_plant(batch.plant, batch=True), validate_trajectory(batch.trajectory))
+        return batch._replace(plant=validate_plant(batch.plant, batch=True),
+                              trajectory=validate_trajectory(batch.trajectory))
 
     train = members(plants)
     n_train = scenario_size(train)
     every = concat_scenarios([train] + ([members(guards)] if guards is not None else []))
-    static = static_config(config, remat=remat)
+    static = static_config(config, remat=remat, realistic=every.loop is not None and not is_ideal(every.loop))
     ref_model = reference_from_config(config)
     aggregate(jnp.zeros(n_train), aggregate_method, alpha=alpha)  # validates
 
@@ -100,7 +102,7 @@ def make_objective(
 
     def local_terms(gains, members_, torque_scale_):
         r = rollout_batch(members_.plant, gains, ref_model, members_.trajectory, config.dt,
-                          config.divergence_bound, static)
+                          config.divergence_bound, static, loop=members_.loop, key=members_.key)
         return jax.vmap(loss_terms)(r, torque_scale_)
 
     if n_dev > 1:
@@ -110,7 +112,8 @@ def make_objective(
         # typed replicated while the scan makes it per-device; the terms and the gradient
         # equal the one-device ones (tests/test_tuning.py checks it).
         spec = PartitionSpec("batch")
-        member_spec = Scenario(spec, spec if paths_batched else PartitionSpec())
+        member_spec = Scenario(spec, spec if paths_batched else PartitionSpec(),
+                               None if every.loop is None else spec, None if every.key is None else spec)
         local_terms = jax.shard_map(local_terms, mesh=mesh, in_specs=(PartitionSpec(), member_spec, spec),
                                     out_specs=spec, check_vma=False)
 
