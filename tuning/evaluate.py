@@ -245,10 +245,20 @@ def compare_held_out(paper: dict[str, list], tuned: dict[str, list], held: HeldO
 
 
 def evaluate_held_out(paper_gains: Gains, tuned_gains: Gains, held: HeldOutSet, config: SimConfig,
-                      requirements: dict[str, dict[str, Any]] | None = None) -> dict[str, Any]:
-    """Paper vs tuned gains on every path of ``held``: metrics, ratios, requirement checks, stable edges."""
-    return compare_held_out(held_out_metrics(paper_gains, held, config), held_out_metrics(tuned_gains, held, config),
-                            held, requirements)
+                      requirements: dict[str, dict[str, Any]] | None = None,
+                      reference_config: SimConfig | None = None) -> dict[str, Any]:
+    """Paper vs tuned gains on every path of ``held``: metrics, ratios, requirement checks, stable edges.
+
+    With ``reference_config`` (a realistic loop's tune) the paper's gains run the same members on the
+    ideal loop of that config instead: the ratios then say what tuning gives back on the real loop
+    against what the paper promised on a perfect one.
+    """
+    if reference_config is None:
+        return compare_held_out(held_out_metrics(paper_gains, held, config),
+                                held_out_metrics(tuned_gains, held, config), held, requirements)
+    ideal = dataclasses.replace(held, members=held.members._replace(loop=None, key=None))
+    return compare_held_out(held_out_metrics(paper_gains, ideal, reference_config),
+                            held_out_metrics(tuned_gains, held, config), held, requirements)
 
 
 def worst_over_paths(held: dict[str, Any], key: str, which: str = "ratios") -> float:
@@ -320,6 +330,10 @@ def write_evaluation_markdown(path, evaluation: dict[str, Any], paper_gains: Gai
              f"Tuned on {', '.join(tuned_paths)}; held-out paths: {', '.join(other) if other else 'none'}. "
              f"On every path: {plants}. Exact SPEC §7 metrics over the full horizon, the worst over the "
              "plants (any divergence makes it ∞).", ""]
+    if evaluation.get("loop"):
+        lines += [f"**The loop:** {evaluation['loop']['description']}. The paper column is the "
+                  f"{evaluation['loop']['reference']}: what tuning gives back on this loop against what the paper "
+                  "promised on a perfect one.", ""]
     reqs = held.get("requirements") or {}
     if reqs:
         verdict = "met on every path" if held["requirements_met"] else "**not met** on every path"

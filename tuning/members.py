@@ -16,7 +16,7 @@ import numpy as np
 
 from fjsac_jax.params import PlantParams, default_plant, plant_batch
 from fjsac_jax.paths import REVERSED, path_from_option
-from fjsac_jax.scenario import Scenario, scenario_grid, scenario_size
+from fjsac_jax.scenario import Scenario, concat_scenarios, scenario_grid, scenario_size
 from fjsac_jax.trajectory import Trajectory
 
 from .evaluate import EDGE_SWEEP, HeldOutSet, held_out_set
@@ -117,11 +117,37 @@ def build_members(settings: dict[str, Any], base: PlantParams | None = None) -> 
     guards = scenario_grid(guard_plants, train_paths) if guard_plants is not None else None
     edge = settings.get("edge_sweep", EDGE_SWEEP)
     held = held_out_set(paths, tuned, eval_plants, base, tuple(edge))
+    loop = settings.get("loop")
+    if loop is not None:
+        train, guards, held = _on_loop(loop, train, guards, held)
+        what += f", {loop['noise_samples']} noise key(s) per train member"
     n_guard = 0 if guards is None else scenario_size(guards)
     description = (f"{what}, on {len(tuned)} path{'s' if len(tuned) > 1 else ''} ({', '.join(tuned)}): "
                    f"{scenario_size(train)} train and {n_guard} guard members")
     table = _rows("train", tuned, train_plants) + ([] if guard_plants is None else _rows("guard", tuned, guard_plants))
     return Members(train, guards, held, paths, description, table)
+
+
+def _on_loop(loop: dict[str, Any], train: Scenario, guards: Scenario | None, held):
+    """Every member on the run's loop, each with its own keys.
+
+    Each train member runs once per noise sample with fixed keys (common random numbers, so the loss is a
+    deterministic function of the gains); the guards and the held-out members take keys of their own
+    streams (the held-out draws are fresh: never a train key).
+    """
+    import fjsac_jax as fj
+    from fjsac_jax.loop import member_keys
+
+    settings = fj.loop_settings(**loop["settings"]) if loop["settings"] else fj.ideal_loop()
+    seed, streams, n = loop["seed"], loop["key_streams"], scenario_size(train)
+    train = concat_scenarios([fj.with_loop(train, settings, member_keys(seed, n, stream))
+                              for stream in streams["train"]])
+    if guards is not None:
+        guards = fj.with_loop(guards, settings, member_keys(seed, scenario_size(guards), streams["guard"]))
+    members = held.members
+    held = dataclasses.replace(held, members=fj.with_loop(members, settings,
+                                              member_keys(seed, scenario_size(members), streams["held_out"])))
+    return train, guards, held
 
 
 def _fmt(values: list[float]) -> str:

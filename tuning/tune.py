@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import platform
 import sys
 import time
@@ -14,6 +15,7 @@ import numpy as np
 
 from fjsac_jax.compilation import use_compilation_cache
 from fjsac_jax.devices import use_cpu_cores
+from fjsac_jax.loop import add_loop_options
 from fjsac_jax.params import add_plant_option, plant_from_option
 from fjsac_jax.paths import add_path_option
 
@@ -200,6 +202,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="train plants of --uncertain (Latin hypercube, default 8)")
     p.add_argument("--eval-samples", type=int, default=64,
                    help="held-out plants of --uncertain (fresh uniform sample, default 64; plus the box corners)")
+    p.add_argument("--noise-samples", type=int, default=None, metavar="N",
+                   help="noise keys per train member on a noisy loop (common random numbers: fixed keys, so the "
+                   "loss is a deterministic function of the gains; default 2 with noise or a disturbance, else 1); "
+                   "the held-out check draws fresh keys")
+    add_loop_options(p, seed=False)
     p.add_argument("--quick", action="store_true",
                    help="tiny run for tests: 20 s horizon, 2 train / 3 held-out k, 4 iterations, short edge sweeps")
     return p
@@ -285,6 +292,7 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
         settings["samples"] = samples(box, args.train_samples, args.eval_samples, args.seed)
         settings["train_k"] = settings["eval_k"] = settings["guard_k"] = None
         settings["k_range"] = None
+    settings["loop"] = _loop_settings(args)
     if not settings["lr"] > 0:
         raise ValueError(f"--lr must be > 0, got {settings['lr']}")
     if settings["time_budget"] is not None and not settings["time_budget"] > 0:
@@ -297,6 +305,53 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
     if settings["pareto"] < 0:
         raise ValueError("--pareto must be >= 0")
     return settings
+
+
+#: Key streams of a noisy loop's draws (see fjsac_jax.loop.member_keys): train sample s, guards, held-out.
+TRAIN_KEY_STREAM, GUARD_KEY_STREAM, HELD_OUT_KEY_STREAM = 100, 200, 300
+
+
+def _loop_settings(args: argparse.Namespace) -> dict[str, Any] | None:
+    """The realistic loop of the flags, as JSON-ready settings (None: the ideal loop)."""
+    from fjsac_jax.loop import loop_from_args
+
+    loop, config, _ = loop_from_args(args, 1e-3)
+    if loop is None and "control_period" not in config and not config["delay"]:
+        if args.noise_samples is not None:
+            raise ValueError("--noise-samples needs a noisy loop (--noise or --disturbance)")
+        return None
+    noisy = loop is not None and any(float(getattr(loop, n)) > 0 for n in
+                                     ("noise_pos", "noise_vel", "noise_motor_vel", "disturbance"))
+    samples = args.noise_samples if args.noise_samples is not None else (2 if noisy else 1)
+    if samples < 1:
+        raise ValueError(f"--noise-samples must be >= 1, got {samples}")
+    h = config.get("control_period") or 1e-3
+    inertia = float(np.min(np.asarray(plant_from_option(args.plant).motor_inertias)))
+    return {"settings": None if loop is None else {k: np.asarray(v).tolist() for k, v in loop._asdict().items()},
+            "control_period": config.get("control_period"), "delay": config["delay"], "noise_samples": samples,
+            # The start's K_v: at most half the sampled motor-damping loop's limit (see _stable_start).
+            "k_v_sampling_limit": sampling_limit(config["delay"]) * inertia / h,
+            "seed": args.seed, "key_streams": {"train": [TRAIN_KEY_STREAM + i for i in range(samples)],
+                                               "guard": GUARD_KEY_STREAM, "held_out": HELD_OUT_KEY_STREAM}}
+
+
+def loop_of(settings: dict[str, Any]):
+    """The :class:`~fjsac_jax.LoopSettings` of a run's settings (None: ideal)."""
+    import fjsac_jax as fj
+
+    loop = settings.get("loop")
+    if loop is None:
+        return None
+    return fj.loop_settings(**loop["settings"]) if loop["settings"] else fj.ideal_loop()
+
+
+def sampling_limit(delay: int) -> float:
+    """The largest stable ``K_v h / J_m`` of the sampled motor-damping loop with ``delay`` periods.
+
+    ``v_{c+1} = v_c − a v_{c−D}`` is stable for ``0 < a < 2 sin(π / (2 (2D + 1)))``: 2 without delay, 1 with
+    one period.
+    """
+    return 2.0 * math.sin(math.pi / (2.0 * (2 * delay + 1)))
 
 
 def _kv_floor(text: str) -> str | float | None:
@@ -386,6 +441,7 @@ def loss_definition(settings: dict[str, Any], members, param, objective) -> dict
                             "kv_floor": settings.get("kv_floor"), "log_bounds": [lower.tolist(), upper.tolist()]},
         "simulation": {"duration": settings["duration"], "save_every": settings["save_every"],
                        "beta": settings["beta"], "dt": 1e-3},
+        "loop": settings.get("loop") or "ideal (SPEC §6)",
     }
 
 
@@ -403,10 +459,13 @@ def run(settings: dict[str, Any], out: Path, resume: bool) -> dict[str, Any]:
     from .optimizer import TuneResult, run_tuning
 
     controller = settings["controller"]
-    init = _start_gains(settings)
+    loop = settings.get("loop") or {}
     config = fj.SimConfig(duration=settings["duration"], controller=controller,
-                          save_every=settings["save_every"], beta=settings["beta"])
+                          save_every=settings["save_every"], beta=settings["beta"],
+                          control_period=loop.get("control_period"), delay=loop.get("delay", 0))
     base = plant_from_option(settings.get("plant"))
+    paper = _start_gains(settings)
+    init = _stable_start(paper, settings, base, config)
     param = build_parametrization(settings, init, base, config.dt)
     members = build_members(settings, base)
     print(f"fjsac-tune: {controller}, {param.size} free gains, {members.description}, method {settings['method']}, "
@@ -446,7 +505,10 @@ def run(settings: dict[str, Any], out: Path, resume: bool) -> dict[str, Any]:
     tuned = param.to_gains(jax.numpy.asarray(result.best_theta))
     print("checking paper vs tuned gains on held-out stiffness values and paths ...", file=sys.stderr)
     eval_config = config.replace(save_every=1)
-    held = evaluate_held_out(init, tuned, members.held_out, eval_config, settings["require"])
+    realistic = settings.get("loop") is not None
+    held = evaluate_held_out(paper, tuned, members.held_out, eval_config, settings["require"],
+                             reference_config=eval_config.replace(control_period=None, delay=0) if realistic
+                             else None)
     evaluation = _evaluation(settings, held, tune_seconds, result)
     evaluation["first_step_seconds"] = first_step[0] if first_step else None
     evaluation["plant"] = arm
@@ -477,6 +539,20 @@ def _start_gains(settings: dict[str, Any]):
     return init
 
 
+def _stable_start(paper, settings: dict[str, Any], base, config):
+    """The start of the tune: the paper's (or --init-gains) gains, K_v brought under a sampled loop's limit.
+
+    A control period h with a delay of D periods keeps the motor-damping loop stable only while
+    ``K_v h / J_m`` stays under :func:`sampling_limit`; the paper's K_v = 120 breaks it at 500 Hz. The start
+    takes half that limit on the lighter motor (and records it), and the tune moves on from there.
+    """
+    loop = settings.get("loop")
+    if loop is None or config.control_every == 1 and not config.delay:
+        return paper
+    k_v = np.minimum(np.broadcast_to(np.asarray(paper.k_v, float), (2,)), 0.5 * loop["k_v_sampling_limit"])
+    return paper._replace(k_v=k_v)
+
+
 def _evaluation(settings: dict[str, Any], held: dict[str, Any], tune_seconds: float, result) -> dict[str, Any]:
     """``evaluation.json``: the held-out check of every path, plus the tuned paths' worst case at the top level."""
     tuned_paths = [p for p in held["paths"] if p["tuned_on"]]
@@ -489,7 +565,21 @@ def _evaluation(settings: dict[str, Any], held: dict[str, Any], tune_seconds: fl
         "start_gains": settings["init_gains"] or "paper",
         "paper": first["paper"], "tuned": first["tuned"], "ratios": first["ratios"],
         "held_out": held, "tune_seconds": tune_seconds, "iterations_done": len(result.history),
+        "loop": _loop_summary(settings),
     }
+
+
+def _loop_summary(settings: dict[str, Any]) -> dict[str, Any] | None:
+    """The loop of a run, for the reports: its settings, and what the paper column means on it."""
+    loop = settings.get("loop")
+    if loop is None:
+        return None
+    from fjsac_jax.loop import describe_loop
+
+    text = describe_loop(loop_of(settings), loop["control_period"], loop["delay"], 1e-3)
+    return {**loop, "description": text,
+            "reference": "paper gains on the ideal loop (SPEC §6); tuned gains on this loop with fresh noise keys "
+                         f"(stream {loop['key_streams']['held_out']} of seed {loop['seed']})"}
 
 
 def _plot(out: Path, settings, members, evaluation, result, init, tuned, eval_config) -> None:
@@ -563,6 +653,9 @@ def _print_summary(evaluation: dict[str, Any]) -> None:
     held = evaluation["held_out"]
     n = len(evaluation["stiffness"])
     print(f"\nPaper vs tuned {evaluation['controller']} gains, worst over {n} held-out plants on each path:")
+    if evaluation.get("loop"):
+        print(f"loop: {evaluation['loop']['description']}\n{evaluation['loop']['reference']}; the start's K_v "
+              f"kept under the sampling limit {evaluation['loop']['k_v_sampling_limit']:.3g} N·m·s/rad")
     width = max(24, *(len(p["path"]) + 12 for p in held["paths"]))
     print(f"{'path':{width}s} {'metric':28s} {'paper':>10s} {'tuned':>10s} {'ratio':>7s}")
     for entry in held["paths"]:
