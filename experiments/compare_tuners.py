@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from fjsac_jax.loop import add_loop_options
 from fjsac_jax.params import add_plant_option, plant_from_option
 
 from .common import add_cpu_devices_option, jsonable, log, run_cli, versions
@@ -53,6 +54,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-k", default="150:900:25", help="held-out stiffness values ('A:B:N' or a list)")
     p.add_argument("--out", default="results/compare", help="output folder")
     add_plant_option(p)
+    add_loop_options(p)
     p.add_argument("--warm", action="store_true",
                    help="keep the persistent compilation cache on (a repeat run's warm start); by default every "
                    "method and seed starts with cold caches and pays its own compilation")
@@ -232,7 +234,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from tuning.losses import LossWeights
     from tuning.members import build_members
     from tuning.objective import make_objective
-    from tuning.tune import _settings, build_parametrization
+    from tuning.tune import _settings, _stable_start, build_parametrization
     from tuning.tune import build_parser as tune_parser
 
     quick = args.quick
@@ -251,10 +253,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     # fjsac-tune's default loss for this controller: its members, weights, parametrisation and bounds.
     tune_args = ["--controller", controller, "--duration", str(args.duration)] + (["--quick"] if quick else [])
     tune_args += ["--plant", args.plant] if args.plant else []
+    for flag, value in (("--noise", args.noise), ("--disturbance", args.disturbance),
+                        ("--torque-limit", args.torque_limit), ("--control-rate", args.control_rate)):
+        tune_args += [flag, str(value)] if value is not None else []
+    tune_args += ["--delay", str(args.delay), "--seed", str(args.seed)]
     settings = _settings(tune_parser().parse_args(tune_args))
-    start = fj.paper_gains(controller)
     base = plant_from_option(settings["plant"])
-    cfg = fj.SimConfig(duration=settings["duration"], controller=controller, save_every=settings["save_every"])
+    loop = settings.get("loop") or {}
+    cfg = fj.SimConfig(duration=settings["duration"], controller=controller, save_every=settings["save_every"],
+                       control_period=loop.get("control_period"), delay=loop.get("delay", 0))
+    # fjsac-tune's start: the paper's gains, K_v under a sampled loop's limit.
+    start = _stable_start(fj.paper_gains(controller), settings, base, cfg)
     param = build_parametrization(settings, start, base, cfg.dt)
     members = build_members(settings, base)
     objective = make_objective(param, members.train, cfg, guards=members.guards, alpha=settings["cvar_alpha"])

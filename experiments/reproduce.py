@@ -9,6 +9,7 @@ from typing import Any
 
 import numpy as np
 
+from fjsac_jax.loop import add_loop_options, describe_loop, loop_from_args
 from fjsac_jax.params import add_plant_option, plant_from_option
 from fjsac_jax.paths import add_path_option
 
@@ -29,25 +30,29 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-beta-one", action="store_true", help="skip the beta = 1 comparison")
     add_path_option(p)
     add_plant_option(p)
+    add_loop_options(p)
     return p
 
 
 def run_cases(
-    beta: float, dt: float, duration: float, record_gains: bool = True, plant=None, trajectory=None
+    beta: float, dt: float, duration: float, record_gains: bool = True, plant=None, trajectory=None,
+    loop=None, loop_config: dict | None = None, key=None,
 ) -> dict[str, Any]:
     """Simulate the four cases; returns ``{stem: (rollout, metrics dict)}``.
 
     ``plant`` (default: the SPEC §1 defaults) has its stiffness replaced per case;
-    ``trajectory`` is the desired path (default: the paper's square).
+    ``trajectory`` is the desired path (default: the paper's square); ``loop``, ``loop_config``
+    (``control_period``, ``delay``) and ``key`` put the cases on a realistic loop.
     """
     import fjsac_jax as fj
 
     base = plant if plant is not None else fj.default_plant()
     out = {}
     for _fig, controller, k, stem in PAPER_CASES:
-        cfg = fj.SimConfig(dt=dt, duration=duration, beta=beta, controller=controller, record_gains=record_gains)
+        cfg = fj.SimConfig(dt=dt, duration=duration, beta=beta, controller=controller, record_gains=record_gains,
+                           **(loop_config or {}))
         case_plant = base._replace(stiffness=np.array([k, k]))
-        r = fj.simulate(case_plant, fj.paper_gains(controller), cfg, trajectory=trajectory)
+        r = fj.simulate(case_plant, fj.paper_gains(controller), cfg, trajectory=trajectory, loop=loop, key=key)
         out[stem] = (r, fj.metrics_to_dict(fj.compute_metrics(r)))
     return out
 
@@ -149,10 +154,12 @@ def _timeseries(path: Path, cases: dict[str, Any]) -> None:
 
 
 def _report(path: Path, main: dict[str, Any], beta: float, beta_one: dict[str, Any] | None,
-            path_name: str = "square") -> None:
+            path_name: str = "square", loop_text: str = "ideal loop (SPEC §6)") -> None:
     square = path_name == "square"
     lines = ["# Reproduction of Ulrich & Sasiadek (2015), Figs. 1–4", "",
              f"Plant: SPEC §1 defaults; paper gains; reference model β = {beta:g}; dt = 1 ms, RK4 + Tustin.",
+             f"Loop: {loop_text}" + ("" if loop_text.startswith("ideal") else
+                                     " (the paper's loop is ideal: its numbers do not apply)."),
              f"Path: {path_name}" + ("" if square else " (the paper flew the square: its numbers do not apply)."),
              "Overshoots are the exact SPEC §7 metric of each rollout (nothing fitted afterwards).", "",
              "| case | ours (m) | paper (m) | ours − paper (m) |", "|---|---|---|---|"]
@@ -195,7 +202,7 @@ def _report(path: Path, main: dict[str, Any], beta: float, beta_one: dict[str, A
 
 
 def run(out: Path, beta: float, dt: float, duration: float, beta_one: bool,
-        path: str = "square", plant_file: str | None = None) -> dict[str, Any]:
+        path: str = "square", plant_file: str | None = None, loop_args=None) -> dict[str, Any]:
     """Run everything and write the outputs; returns the overshoots.json content.
 
     ``plant_file`` (``--plant``) replaces the SPEC §1 arm; each case still sets the stiffness.
@@ -205,20 +212,23 @@ def run(out: Path, beta: float, dt: float, duration: float, beta_one: bool,
 
     plant = plant_from_option(plant_file)
     trajectory = fj.path_from_option(path, duration, plant)
+    loop, loop_config, key = loop_from_args(loop_args, dt) if loop_args is not None else (None, {}, None)
+    loop_text = describe_loop(loop, loop_config.get("control_period"), loop_config.get("delay", 0), dt)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    log(f"four paper cases, beta = {beta:g}, path = {path}")
-    main = run_cases(beta, dt, duration, plant=plant, trajectory=trajectory)
+    log(f"four paper cases, beta = {beta:g}, path = {path}, {loop_text}")
+    kw = dict(plant=plant, trajectory=trajectory, loop=loop, loop_config=loop_config, key=key)
+    main = run_cases(beta, dt, duration, **kw)
     second = None
     if beta_one and beta != 1.0:
         log("four paper cases, beta = 1")
-        second = run_cases(1.0, dt, duration, record_gains=False, plant=plant, trajectory=trajectory)
+        second = run_cases(1.0, dt, duration, record_gains=False, **kw)
     result: dict[str, Any] = {**_table(main), "paper": PAPER_OVERSHOOTS, "beta": beta,
                               "metrics": {stem: main[stem][1] for stem in main}}
     if second is not None:
         result["beta_1"] = {**_table(second), "metrics": {stem: second[stem][1] for stem in second}}
     result["claims"] = [{"claim": c, "holds": h, "evidence": e} for c, h, e in claims(main)]
-    result["settings"] = {"dt": dt, "duration": duration, "path": path,
+    result["settings"] = {"dt": dt, "duration": duration, "path": path, "loop": loop_text,
                           "plant": plant_file or "SPEC §1 defaults", "plant_values": fj.plant_to_dict(plant)}
     result["versions"] = versions()
     log("figures")
@@ -228,7 +238,7 @@ def run(out: Path, beta: float, dt: float, duration: float, beta_one: bool,
     _timeseries(out / "timeseries.png", main)
     result["seconds"] = time.perf_counter() - t0
     write_json_atomic(out / "overshoots.json", jsonable(result))
-    _report(out / "report.md", main, beta, second, path)
+    _report(out / "report.md", main, beta, second, path, loop_text)
     log(f"done in {result['seconds']:.1f} s -> {out}")
     return result
 
@@ -238,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
     return run_cli(
         "fjsac-reproduce",
         build_parser(),
-        lambda a: run(Path(a.out), a.beta, a.dt, a.duration, not a.no_beta_one, a.path, a.plant),
+        lambda a: run(Path(a.out), a.beta, a.dt, a.duration, not a.no_beta_one, a.path, a.plant, a),
         argv,
         show="report.md",
     )
