@@ -63,7 +63,7 @@ class LoopState(NamedTuple):
     diverged: jax.Array  # () bool
     diverged_time: jax.Array  # () first divergence time, inf if none
     held: jax.Array | None = None  # (2,) torque held since the last control instant (sampled loop only)
-    buffer: jax.Array | None = None  # (delay + 1, 10) the measurements of the last instants (sampled loop only)
+    buffer: jax.Array | None = None  # (delay + 1, 12) the measurements of the last instants (sampled loop only)
 
 
 class _Static(NamedTuple):
@@ -139,7 +139,8 @@ def initial_state(
     )
     if delay is None:
         return state
-    at_rest = jnp.concatenate([p0, zeros2, q0, zeros2, zeros2])  # measured y, q, q̇, q̇_m
+    jac0 = jnp.stack(kinematic_terms(plant, q0)[2:]).astype(dtype)
+    at_rest = jnp.concatenate([p0, zeros2, jac0, zeros2, zeros2])  # measured y, J(q), q̇, q̇_m
     return state._replace(held=zeros2, buffer=jnp.tile(at_rest, (delay + 1, 1)))
 
 
@@ -214,12 +215,61 @@ def make_step(
     return step
 
 
+def step_draws(steps: jax.Array, loop: LoopSettings, key: jax.Array, dt: jax.Array, control_every: int) -> jax.Array:
+    """The standard-normal draws of the given steps, ``steps.shape + (8,)``, all at once.
+
+    Entries 0–5 perturb the measurement of each step's control instant, 6–7 are its disturbance
+    interval's torques (the very numbers of :func:`fjsac_jax.loop_draws`). Generated a chunk of steps
+    at a time, outside the step: drawn inside it, the counter-based generator cost 5× the rest of the
+    step on the CPU (measured with ``fjsac-bench``).
+    """
+    dtype = dt.dtype
+    noise_key, dist_key = split_key(key)
+    flat = steps.reshape(-1)
+    noise = jax.vmap(lambda c: measurement_draw(noise_key, c, dtype))(flat // control_every)
+    index = disturbance_index(flat.astype(dtype), dt, loop.disturbance_time)
+    dist = jax.vmap(lambda i: disturbance_draw(dist_key, i, dtype))(index)
+    return jnp.concatenate([noise, dist], axis=1).reshape(steps.shape + (8,))
+
+
+#: Steps whose draws are generated together by the realistic loop (memory ∝ this × members × 8).
+DRAW_CHUNK = 1000
+
+
+def _scan_with_draws(block, state, inputs, num_rows: int, se: int, unroll: int, loop, key, dt, static,
+                     batched: bool):
+    """``lax.scan(block, state, inputs + (draws,))``, the draws made chunk by chunk (:data:`DRAW_CHUNK` steps)."""
+    if batched:
+        make = jax.vmap(lambda s_, l_, k_: step_draws(s_, l_, k_, dt, static.control_every),
+                        in_axes=(None, -1, -1), out_axes=-1)
+    else:
+        def make(s_, l_, k_):
+            return step_draws(s_, l_, k_, dt, static.control_every)
+
+    def run(carry, part):
+        draws = make(part[0], loop, key)
+        return jax.lax.scan(block, carry, part + (draws,), unroll=unroll)
+
+    rows = max(1, min(num_rows, DRAW_CHUNK // se))
+    full, rest = divmod(num_rows, rows)
+
+    def chunk(carry, part):
+        return run(carry, part)
+
+    head = jax.tree_util.tree_map(lambda a: a[: full * rows].reshape((full, rows) + a.shape[1:]), inputs)
+    carry, packed = jax.lax.scan(chunk, state, head)
+    packed = packed.reshape((full * rows,) + packed.shape[2:])
+    if rest:
+        carry, tail = run(carry, jax.tree_util.tree_map(lambda a: a[full * rows:], inputs))
+        packed = jnp.concatenate([packed, tail])
+    return carry, packed
+
+
 def make_realistic_step(
     plant: PlantParams,
     gains: Gains,
     reference: ReferenceModel,
     loop: LoopSettings,
-    key: jax.Array,
     dt: jax.Array,
     bound: jax.Array,
     controller: str,
@@ -227,7 +277,10 @@ def make_realistic_step(
     control_every: int,
     delay: int,
 ):
-    """The step ``(state, (n, t_n, u_m,n)) -> (state, row)`` of the realistic loop (:mod:`fjsac_jax.loop`).
+    """The step ``(state, (n, t_n, u_m,n, ν_n)) -> (state, row)`` of the realistic loop (:mod:`fjsac_jax.loop`).
+
+    ``ν_n`` (8,) are the standard-normal draws of step n (:func:`step_draws`): 6 for the measurement
+    of its control instant, 2 for its disturbance interval.
 
     Every ``control_every`` steps the controller takes a noisy measurement into
     its buffer, reads the one ``delay`` periods old, updates its integrals by
@@ -239,24 +292,25 @@ def make_realistic_step(
     rows = adaptation_rows(controller)
     gamma_p, gamma_i, sigma = stacked_gains(gains, rows)
     period = dt * control_every
-    noise_key, dist_key = split_key(key)
     dtype = dt.dtype
     scale = jnp.stack([loop.noise_pos, loop.noise_pos, loop.noise_vel, loop.noise_vel,
                        loop.noise_motor_vel, loop.noise_motor_vel]).astype(dtype)
 
     def step(state: LoopState, inputs):
-        n, t, u_m = inputs
+        n, t, u_m, draws = inputs
         x, adapt = state.x, state.adapt
         q, qd, qd_m, x_m = x[0:2], x[2:4], x[6:8], x[8:12]
         px, py, j11, j12, j21, j22 = kinematic_terms(plant, q)
         y = jnp.stack([px, py, j11 * qd[0] + j12 * qd[1], j21 * qd[0] + j22 * qd[1]])
         control = (n % control_every) == 0
-        nu = measurement_draw(noise_key, n // control_every, dtype) * scale
-        measured = jnp.concatenate([y + nu[:4], q, qd, qd_m + nu[4:]])
+        nu = draws[:6] * scale
+        # What the controller keeps of an instant: the noisy output, J(q) of the exact link angles (kept
+        # rather than q, so the delayed Jacobian costs no second sin/cos), q̇ and the noisy q̇_m.
+        measured = jnp.concatenate([y + nu[:4], jnp.stack([j11, j12, j21, j22]), qd, qd_m + nu[4:]])
         buffer = jnp.where(control, jnp.concatenate([state.buffer[1:], measured[None]]), state.buffer)
         seen = buffer[0]  # the measurement `delay` control periods old
-        y_c, q_c, qd_c, qdm_c = seen[0:4], seen[4:6], seen[6:8], seen[8:10]
-        jac_c = kinematic_terms(plant, q_c)[2:]
+        y_c, qd_c, qdm_c = seen[0:4], seen[8:10], seen[10:12]
+        jac_c = (seen[4], seen[5], seen[6], seen[7])
         e = x_m - y_c
         z = jnp.stack([e, x_m, u_m][:rows])
         g = e * z
@@ -265,8 +319,7 @@ def make_realistic_step(
         commanded = joint_torque(jac_c, cartesian_force(k, z), gains.k_v, qd_c, qdm_c)
         held = jnp.where(control, commanded, state.held)
         tau = jnp.clip(held, -loop.torque_limit, loop.torque_limit)
-        hold_index = disturbance_index(n.astype(dtype), dt, loop.disturbance_time)
-        tau_plant = checkpoint_name(tau + loop.disturbance * disturbance_draw(dist_key, hold_index, dtype), TORQUE)
+        tau_plant = checkpoint_name(tau + loop.disturbance * draws[6:], TORQUE)
 
         def f(xx):
             return jnp.concatenate(
@@ -345,7 +398,7 @@ def run_loop(
     """
     def member(plant_, gains_, loop_, key_):
         if static.realistic:
-            return make_realistic_step(plant_, gains_, reference, loop_, key_, dt, bound, static.controller,
+            return make_realistic_step(plant_, gains_, reference, loop_, dt, bound, static.controller,
                                        static.record_gains, static.control_every, static.delay)
         return make_step(plant_, gains_, reference, trajectory, dt, bound, static.controller, static.record_gains)
 
@@ -353,7 +406,10 @@ def run_loop(
         def member_step(plant_, gains_, loop_, key_, state_, inputs_):
             return member(plant_, gains_, loop_, key_)(state_, inputs_)
 
-        input_axes = ((None, None, -1) if static.realistic else (None, -1)) if paths_batched else None
+        if static.realistic:  # (n, t, u_m, draws): the draws are every member's own
+            input_axes = (None, None, -1 if paths_batched else None, -1)
+        else:
+            input_axes = (None, -1) if paths_batched else None
         vstep = jax.vmap(member_step, in_axes=(-1, -1 if gains_batched else None, -1, -1, -1, input_axes),
                          out_axes=(-1, -1))
 
@@ -391,7 +447,10 @@ def run_loop(
         # block boundaries (a per-step policy measured 1.3–2× slower from B = 8 up).
         block = jax.checkpoint(block)
     unroll = static.unroll if skip == 0 else 1
-    final, packed = jax.lax.scan(block, state, inputs, length=num_rows, unroll=unroll)
+    if static.realistic:
+        final, packed = _scan_with_draws(block, state, inputs, num_rows, se, unroll, loop, key, dt, static, batched)
+    else:
+        final, packed = jax.lax.scan(block, state, inputs, length=num_rows, unroll=unroll)
     # The time and the command of each row are inputs, not outputs of the scan.
     return final, inputs[-2][:, 0], inputs[-1][:, 0], packed
 
