@@ -16,7 +16,7 @@ from .gains import CONTROLLERS, load_gains, paper_gains
 from .logs import LOG_COLUMNS, save_log
 from .loop import add_loop_options, loop_from_args
 from .params import add_plant_option, plant_from_option, validate_plant
-from .paths import add_path_option, path_from_option
+from .paths import add_path_option, lap_path, path_from_option
 from .simulate import simulate
 from .trajectory import repeat_trajectory
 
@@ -142,7 +142,10 @@ def main(argv: list[str] | None = None) -> int:
         plant = plant_from_option(args.plant)
         if args.stiffness is not None:
             plant = validate_plant(plant._replace(stiffness=np.broadcast_to(np.asarray(args.stiffness, float), (2,))))
-        lap = path_from_option(args.path, 60.0 if args.duration is None else args.duration / args.laps, plant)
+        if args.laps > 1:
+            lap = lap_path(args.path, plant, args.dt)
+        else:
+            lap = path_from_option(args.path, 60.0 if args.duration is None else args.duration, plant)
         trajectory = repeat_trajectory(lap, args.laps)
         duration = args.duration if args.duration is not None else (
             60.0 if args.laps == 1 else float(np.asarray(trajectory.times)[-1]))

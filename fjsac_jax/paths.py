@@ -36,6 +36,20 @@ def circle_path(duration: float, radius: float = CIRCLE_RADIUS, speed: float = S
     return circle_trajectory(radius=radius, period=period, segments=CIRCLE_SEGMENTS, turns=duration / period)
 
 
+def lap_path(text: str, plant: PlantParams | None = None, dt: float = 1e-3) -> Trajectory:
+    """One closed lap of a ``--path`` value, for ``--laps``: the square, one turn of the circle, a closed CSV path.
+
+    The circle's turn takes a whole number of steps ``dt`` (its speed changes by under 1e-5), so laps
+    split the rows evenly.
+    """
+    if text.endswith(REVERSED):
+        return reverse_trajectory(lap_path(text[: -len(REVERSED)], plant, dt))
+    if text == "circle":
+        period = round(2.0 * math.pi * CIRCLE_RADIUS / SQUARE_SPEED / dt) * dt
+        return circle_trajectory(radius=CIRCLE_RADIUS, period=period, segments=CIRCLE_SEGMENTS, turns=1.0)
+    return path_from_option(text, 60.0, plant)
+
+
 def reach_problem(point: np.ndarray, plant: PlantParams, margin: float = SINGULARITY_MARGIN) -> str | None:
     """Why ``point`` is not a safe end-effector position for ``plant`` (None if it is)."""
     l1, l2 = (float(v) for v in np.asarray(plant.link_lengths))
