@@ -148,8 +148,10 @@ def accuracy_table(duration: float, quick: bool = False) -> dict[str, Any]:
     return {"reference": "float64, dt = 1e-4 s, DSAC paper gains, k = 200", "settings": table}
 
 
-def realistic_loop_timing(duration: float, repeats: int, batch: int) -> dict[str, Any]:
+def realistic_loop_timing(duration: float, repeats: int, batch: int | None) -> dict[str, Any]:
     """The realistic loop's rollout beside the ideal one, same gains, one run and a batch (float64).
+
+    ``batch=None`` (``--quick``) times the single rollouts only.
 
     The realistic loop: 500 Hz control, one period of delay, noise 1 mm / 1 cm/s / 0.01 rad/s,
     disturbance 0.5 N·m over 50 ms, 30 N·m limits; the gains are the paper's with K_v = 40
@@ -164,21 +166,23 @@ def realistic_loop_timing(duration: float, repeats: int, batch: int) -> dict[str
                             disturbance_time=0.05, torque_limit=30.0)
     ideal_cfg = fj.SimConfig(duration=duration)
     real_cfg = fj.SimConfig(duration=duration, control_period=2e-3, delay=1)
-    plant, plants = fj.default_plant(350.0), fj.plant_batch(stiffness=np.linspace(150.0, 900.0, batch))
-    keys = jax.random.split(jax.random.PRNGKey(0), batch)
+    plant = fj.default_plant(350.0)
+    keys = jax.random.split(jax.random.PRNGKey(0), batch or 1)
     runs = {
         "ideal_single": lambda: fj.simulate(plant, gains, ideal_cfg).y,
         "realistic_single": lambda: fj.simulate(plant, gains, real_cfg, loop=loop, key=keys[0]).y,
-        "ideal_batch": lambda: fj.simulate_batch(plants, gains, ideal_cfg).y,
-        "realistic_batch": lambda: fj.simulate_batch(plants, gains, real_cfg, loop=loop, key=keys).y,
     }
+    if batch:
+        plants = fj.plant_batch(stiffness=np.linspace(150.0, 900.0, batch))
+        runs["ideal_batch"] = lambda: fj.simulate_batch(plants, gains, ideal_cfg).y
+        runs["realistic_batch"] = lambda: fj.simulate_batch(plants, gains, real_cfg, loop=loop, key=keys).y
     out: dict[str, Any] = {"batch": batch}
     for name, fn in runs.items():
         log(f"realistic loop: {name.replace('_', ' ')}")
         _block(fn())
         out[f"{name}_s"] = _median_time(lambda fn=fn: _block(fn()), repeats)
     out["ratio_single"] = out["realistic_single_s"] / out["ideal_single_s"]
-    out["ratio_batch"] = out["realistic_batch_s"] / out["ideal_batch_s"]
+    out["ratio_batch"] = out["realistic_batch_s"] / out["ideal_batch_s"] if batch else None
     return out
 
 
@@ -233,7 +237,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                      "compile_grad_plus_first_s": compile_grad,
                                      "compile_forward_plus_first_s": compile_loss}
         result[dtype] = entry
-    result["realistic_loop"] = realistic_loop_timing(duration, repeats, 4 if quick else 256)
+    result["realistic_loop"] = realistic_loop_timing(duration, repeats, None if quick else 256)
     result["accuracy"] = accuracy_table(duration, quick)
     mem_b = grad_batches[0] if quick else 16  # the issue's memory target is for B = 16
     log(f"peak memory of value_and_grad, batch {mem_b}, with and without jax.checkpoint (subprocesses)")
@@ -280,9 +284,10 @@ def _print_table(r: dict[str, Any]) -> None:
     print(f"peak RSS of value_and_grad B={m['batch']}: with checkpoint {m['remat_peak_rss_mb']} MB, "
           f"without {without}")
     rl = r["realistic_loop"]
+    batch = f", {rl['ratio_batch']:.2f}x batch of {rl['batch']}" if rl["batch"] else ""
     print(f"realistic loop (500 Hz, delay 1, noise, disturbance, limits) / ideal loop, same gains: "
-          f"{rl['ratio_single']:.2f}x one rollout ({rl['realistic_single_s']:.4f} vs {rl['ideal_single_s']:.4f} s), "
-          f"{rl['ratio_batch']:.2f}x batch of {rl['batch']}")
+          f"{rl['ratio_single']:.2f}x one rollout ({rl['realistic_single_s']:.4f} vs {rl['ideal_single_s']:.4f} s)"
+          f"{batch}")
     print("accuracy vs float64 at dt = 0.1 ms (DSAC, k = 200):")
     for name, v in r["accuracy"]["settings"].items():
         print(f"  {name:22s} max position error {v['max_position_error_m']:.2e} m, "

@@ -55,6 +55,8 @@ def test_benchmark_quick_writes_valid_json(tmp_path):
         assert data[dtype]["grad"]["1"]["ratio"] > 0
     assert data["grad_memory"]["remat_peak_rss_mb"] > 0
     assert data["numpy"]["speedup_single_float64"] > 0
+    loop = data["realistic_loop"]
+    assert loop["realistic_single_s"] > 0 and loop["ratio_single"] > 0 and loop["ratio_batch"] is None
 
 
 def test_benchmark_rejects_bad_batch_sizes(capsys):
