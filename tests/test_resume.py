@@ -12,10 +12,11 @@ import numpy as np
 import fjsac_jax as fj
 from experiments import sweep as sweep_cli
 
-#: Arguments of the small Monte-Carlo sweep that is interrupted (many short chunks, one gain set).
+#: Arguments of the small Monte-Carlo sweep that is interrupted (many short chunks, one gain set: with a
+#: warm compilation cache the 40 chunks after the first take a few seconds, time for the interrupt to land).
 #: In-process calls keep the test process's device count (the default --cpu-devices 0 after JAX has
 #: started); the subprocesses, which produce the compared files, all run on one CPU device.
-SWEEP_ARGS = ["--samples", "40", "--seed", "7", "--chunk-size", "2", "--duration", "30"]
+SWEEP_ARGS = ["--samples", "40", "--seed", "7", "--chunk-size", "1", "--duration", "60"]
 
 
 def _sweep_command(out, gains_file, *extra):
@@ -41,14 +42,14 @@ def test_interrupted_sweep_resumes_to_the_uninterrupted_result(tmp_path):
     assert proc.returncode == 130, err[-2000:]
     assert "--resume" in err
     saved = len(list(partial.glob("set*_chunk*.npz")))
-    assert 1 <= saved < 20, "the interrupt must land while chunks are still missing"
+    assert 1 <= saved < 40, "the interrupt must land while chunks are still missing"
     assert not (out / "sweep.csv").exists()
 
     # Resume in a second process: only the missing chunks run, and the partial folder goes away.
     done = subprocess.run(_sweep_command(out, gains_file, "--resume"), env=env, capture_output=True, text=True,
                           timeout=600)
     assert done.returncode == 0, done.stderr[-2000:]
-    assert f"({2 * saved} done before)" in done.stderr
+    assert f"({saved} done before)" in done.stderr
     assert not partial.exists()
 
     # The same sweep uninterrupted, in a third process.
