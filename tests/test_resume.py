@@ -29,8 +29,11 @@ def test_interrupted_sweep_resumes_to_the_uninterrupted_result(tmp_path):
     fj.save_gains(gains_file, fj.paper_gains(), "DSAC")
     out = tmp_path / "interrupted"
     env = dict(os.environ, JAX_PLATFORMS="cpu")
+    # The child gets the default SIGINT disposition even where this run inherited an ignored one (a suite
+    # started in the background by a non-interactive shell): Python only turns SIGINT into Ctrl-C then.
     proc = subprocess.Popen(_sweep_command(out, gains_file), env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     partial = out / "partial"
     deadline = time.monotonic() + 300
     while not list(partial.glob("set*_chunk*.npz")):  # wait for the first finished chunk
