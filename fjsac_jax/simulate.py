@@ -233,6 +233,8 @@ def step_draws(steps: jax.Array, loop: LoopSettings, key: jax.Array, dt: jax.Arr
 
 
 #: Steps whose draws are generated together by the realistic loop (memory ∝ this × members × 8).
+#: Measured on one 60 s rollout, interleaved over 21 runs: 1 000-step chunks and one chunk of the whole
+#: horizon cost the same (1.46× and 1.45× the ideal loop's best time); 4 000 was slower on a batch of 256.
 DRAW_CHUNK = 1000
 
 
