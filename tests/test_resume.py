@@ -19,8 +19,14 @@ from experiments import sweep as sweep_cli
 SWEEP_ARGS = ["--samples", "40", "--seed", "7", "--chunk-size", "1", "--duration", "60"]
 
 
+#: The sweep CLI with Ctrl-C turned on even where this run inherited an ignored SIGINT (a suite started in
+#: the background by a non-interactive shell): Python leaves an ignored SIGINT ignored.
+_SWEEP_MAIN = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+               "sys.argv[0] = 'experiments.sweep'; runpy.run_module('experiments.sweep', run_name='__main__')")
+
+
 def _sweep_command(out, gains_file, *extra):
-    return [sys.executable, "-m", "experiments.sweep", *SWEEP_ARGS, "--cpu-devices", "1", "--gains", str(gains_file),
+    return [sys.executable, "-c", _SWEEP_MAIN, *SWEEP_ARGS, "--cpu-devices", "1", "--gains", str(gains_file),
             "--out", str(out), *extra]
 
 
@@ -29,11 +35,8 @@ def test_interrupted_sweep_resumes_to_the_uninterrupted_result(tmp_path):
     fj.save_gains(gains_file, fj.paper_gains(), "DSAC")
     out = tmp_path / "interrupted"
     env = dict(os.environ, JAX_PLATFORMS="cpu")
-    # The child gets the default SIGINT disposition even where this run inherited an ignored one (a suite
-    # started in the background by a non-interactive shell): Python only turns SIGINT into Ctrl-C then.
     proc = subprocess.Popen(_sweep_command(out, gains_file), env=env, stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+                            stderr=subprocess.PIPE, text=True)
     partial = out / "partial"
     deadline = time.monotonic() + 300
     while not list(partial.glob("set*_chunk*.npz")):  # wait for the first finished chunk
