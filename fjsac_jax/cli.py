@@ -14,7 +14,7 @@ from .compilation import use_compilation_cache
 from .config import SimConfig
 from .gains import CONTROLLERS, load_gains, paper_gains
 from .logs import LOG_COLUMNS, save_log
-from .loop import add_loop_options, loop_from_args
+from .loop import add_loop_options, loop_from_args, parse_sigmas
 from .params import add_plant_option, plant_from_option, validate_plant
 from .paths import add_path_option, lap_path, path_from_option
 from .simulate import simulate
@@ -74,15 +74,7 @@ def _log_settings(args, dt: float, duration: float) -> tuple[int, list[str], dic
     if unknown or not columns or len(set(columns)) != len(columns):
         raise ValueError(f"--log-columns {args.log_columns!r}: give distinct names from {', '.join(LOG_COLUMNS)}")
     sigma = {c: 0.0 for c in columns}
-    for item in args.log_noise.split(","):
-        kind, sep, value = item.partition("=")
-        kind = kind.strip()
-        try:
-            s = float(value)
-        except ValueError:
-            s = float("nan")
-        if not sep or kind not in _NOISE_KINDS or not (np.isfinite(s) and s >= 0):
-            raise ValueError(f"--log-noise item {item!r}: expected pos=S, angle=S or torque=S with S >= 0")
+    for kind, s in parse_sigmas(args.log_noise, "--log-noise", tuple(_NOISE_KINDS)).items():
         for c in _NOISE_KINDS[kind]:
             if c in sigma:
                 sigma[c] = s

@@ -173,6 +173,26 @@ def add_loop_options(parser, seed: bool = True) -> None:
                        help="seed of the random draws (loop noise and disturbance, a --log's noise; default 0)")
 
 
+def parse_sigmas(text: str, flag: str, names: tuple[str, ...]) -> dict[str, float]:
+    """``"a=S,b=S"`` → ``{"a": S, "b": S}`` for a flag of standard deviations (each name at most ``names``).
+
+    Raises:
+        ValueError: naming the flag and the item, for an unknown name or a σ that is not a number >= 0.
+    """
+    out = {}
+    for item in text.split(","):
+        name, sep, value = item.partition("=")
+        name = name.strip()
+        try:
+            sigma = float(value)
+        except ValueError:
+            sigma = float("nan")
+        if not sep or name not in names or not (math.isfinite(sigma) and sigma >= 0):
+            raise ValueError(f"{flag} item {item!r}: expected {', '.join(f'{n}=S' for n in names)} with S >= 0")
+        out[name] = sigma
+    return out
+
+
 def _positive_numbers(text: str, flag: str, count: tuple[int, ...]) -> list[float]:
     try:
         values = [float(v) for v in text.split(",")]
@@ -214,16 +234,8 @@ def loop_from_args(args, dt: float) -> tuple[LoopSettings | None, dict, jax.Arra
     """
     kwargs: dict = {}
     if args.noise:
-        for item in args.noise.split(","):
-            name, sep, value = item.partition("=")
-            name = name.strip()
-            try:
-                sigma = float(value)
-            except ValueError:
-                sigma = float("nan")
-            if not sep or name not in ("pos", "vel", "motor_vel") or not (math.isfinite(sigma) and sigma >= 0):
-                raise ValueError(f"--noise item {item!r}: expected pos=S, vel=S or motor_vel=S with S >= 0")
-            kwargs[{"pos": "noise_pos", "vel": "noise_vel", "motor_vel": "noise_motor_vel"}[name]] = sigma
+        for name, sigma in parse_sigmas(args.noise, "--noise", ("pos", "vel", "motor_vel")).items():
+            kwargs[f"noise_{name}"] = sigma
     if args.disturbance:
         sigma, sep, hold = args.disturbance.partition(":")
         try:
