@@ -81,3 +81,19 @@ def require_nonnegative(name: str, arr) -> None:
     """Raise ``ValueError`` unless every entry of ``arr`` is >= 0 (skipped when traced)."""
     if not is_traced(arr) and not np.all(np.asarray(arr) >= 0):
         raise ValueError(f"{name} must be >= 0 everywhere, got {np.asarray(arr).tolist()}")
+
+
+def csv_lines(path, what: str) -> list[tuple[int, list[str]]]:
+    """The non-blank rows of a CSV file with their 1-based row numbers.
+
+    Raises:
+        ValueError: naming ``what`` (e.g. "log file") and the path when it cannot be read as text.
+    """
+    import csv
+
+    try:
+        with open(path, newline="") as fh:
+            rows = list(csv.reader(fh))
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"cannot read {what} {path}: {exc}") from None
+    return [(n, r) for n, r in enumerate(rows, start=1) if any(cell.strip() for cell in r)]

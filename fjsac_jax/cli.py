@@ -61,7 +61,7 @@ def build_parser() -> argparse.ArgumentParser:
 _NOISE_KINDS = {"pos": ("x", "y"), "angle": ("q1", "q2", "qm1", "qm2"), "torque": ("tau1", "tau2")}
 
 
-def _log_settings(args, dt: float, duration: float) -> tuple[int, list[str], dict[str, float]]:
+def _log_settings(args, dt: float) -> tuple[int, list[str], dict[str, float]]:
     """``--log-rate`` / ``--log-columns`` / ``--log-noise`` checked: (steps per sample, columns, σ per column)."""
     if not (np.isfinite(args.log_rate) and args.log_rate > 0):
         raise ValueError(f"--log-rate must be a positive number of samples per second, got {args.log_rate}")
@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
             60.0 if args.laps == 1 else float(np.asarray(trajectory.times)[-1]))
         config = SimConfig(dt=args.dt, duration=duration, beta=args.beta, controller=controller,
                            record_gains=args.laps > 1, **loop_config)
-        log_settings = _log_settings(args, config.dt, config.duration) if args.log else None
+        log_settings = _log_settings(args, config.dt) if args.log else None
         rollout = simulate(plant, gains, config, trajectory=trajectory, loop=loop, key=key)
         if bool(np.asarray(rollout.diverged)) and args.log:
             raise ValueError(f"the run diverged at t = {float(np.asarray(rollout.diverged_time)):g} s; "

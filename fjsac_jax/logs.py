@@ -17,6 +17,8 @@ from typing import NamedTuple
 
 import numpy as np
 
+from ._validate import csv_lines
+
 #: Measured columns a log may hold: name -> (what it is, unit, largest plausible magnitude).
 LOG_COLUMNS = {
     "x": ("end-effector x", "m", 1e3),
@@ -52,12 +54,7 @@ def load_log(path: str | Path, dt: float = 1e-3) -> RunLog:
             an angle above 100 rad (degrees, or a unit slip).
     """
     path = Path(path)
-    try:
-        with open(path, newline="") as fh:
-            rows = list(csv.reader(fh))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"cannot read log file {path}: {exc}") from None
-    lines = [(n, r) for n, r in enumerate(rows, start=1) if any(cell.strip() for cell in r)]
+    lines = csv_lines(path, "log file")
     if not lines:
         raise ValueError(f"{path} is empty; a log needs a header with 't' and measured columns")
     header_row, header = lines[0]

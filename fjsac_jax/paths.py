@@ -9,12 +9,12 @@ with a margin from the singular (stretched or folded) configurations.
 
 from __future__ import annotations
 
-import csv
 import math
 from pathlib import Path
 
 import numpy as np
 
+from ._validate import csv_lines
 from .params import PlantParams, default_plant
 from .trajectory import Trajectory, circle_trajectory, polyline_trajectory, reverse_trajectory, square_trajectory
 
@@ -109,12 +109,7 @@ def load_path_csv(path: str | Path, plant: PlantParams | None = None) -> Traject
             a first time other than 0, fewer than two rows, or a point out of reach.
     """
     path = Path(path)
-    try:
-        with open(path, newline="") as fh:
-            rows = list(csv.reader(fh))
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ValueError(f"cannot read path file {path}: {exc}") from None
-    lines = [(n, r) for n, r in enumerate(rows, start=1) if any(cell.strip() for cell in r)]
+    lines = csv_lines(path, "path file")
     if not lines:
         raise ValueError(f"{path} is empty; it needs a header 't,x,y' and at least two rows")
     header_line, header = lines[0]
