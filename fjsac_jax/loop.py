@@ -129,6 +129,23 @@ def disturbance_draw(dist_key: jax.Array, index: jax.Array, dtype) -> jax.Array:
     return jax.random.normal(jax.random.fold_in(dist_key, index), (2,), dtype)
 
 
+def step_draws(steps: jax.Array, loop: LoopSettings, key: jax.Array, dt: jax.Array, control_every: int) -> jax.Array:
+    """The standard-normal draws of the given steps, ``steps.shape + (8,)``, all at once.
+
+    Entries 0–5 perturb the measurement of each step's control instant, 6–7 are its disturbance
+    interval's torques (what :func:`loop_draws` returns). Generated a chunk of steps
+    at a time, outside the step: drawn inside it, the counter-based generator cost 5× the rest of the
+    step on the CPU (measured with ``fjsac-bench``).
+    """
+    dtype = dt.dtype
+    noise_key, dist_key = split_key(key)
+    flat = steps.reshape(-1)
+    noise = jax.vmap(lambda c: measurement_draw(noise_key, c, dtype))(flat // control_every)
+    index = disturbance_index(flat.astype(dtype), dt, loop.disturbance_time)
+    dist = jax.vmap(lambda i: disturbance_draw(dist_key, i, dtype))(index)
+    return jnp.concatenate([noise, dist], axis=1).reshape(steps.shape + (8,))
+
+
 def loop_draws(key: jax.Array, num_steps: int, control_every: int, dt: float, disturbance_time: float,
                dtype=None) -> tuple[np.ndarray, np.ndarray]:
     """The standard-normal draws a rollout with this key uses: ``(noise (C, 6), disturbance (num_steps, 2))``.
@@ -138,13 +155,10 @@ def loop_draws(key: jax.Array, num_steps: int, control_every: int, dt: float, di
     :class:`LoopSettings` to get the physical values.
     """
     dtype = dtype or jnp.zeros(()).dtype
-    noise_key, dist_key = split_key(jnp.asarray(key))
-    controls = -(-num_steps // control_every)
-    noise = jax.vmap(lambda c: measurement_draw(noise_key, c, dtype))(jnp.arange(controls))
-    steps = jnp.arange(num_steps)
-    idx = disturbance_index(steps.astype(dtype), jnp.asarray(dt, dtype), jnp.asarray(disturbance_time, dtype))
-    dist = jax.vmap(lambda i: disturbance_draw(dist_key, i, dtype))(idx)
-    return np.asarray(noise), np.asarray(dist)
+    hold = loop_settings(disturbance_time=disturbance_time)
+    draws = np.asarray(step_draws(jnp.arange(num_steps, dtype=jnp.int32), hold, jnp.asarray(key),
+                                  jnp.asarray(dt, dtype), control_every))
+    return draws[::control_every, :6], draws[:, 6:]
 
 
 def ideal_loop() -> LoopSettings:

@@ -15,16 +15,7 @@ from .config import SimConfig
 from .controller import adaptation_rows, cartesian_force, joint_torque, stacked_gains, tustin_integral
 from .dynamics import RK4_STAGE, inverse_kinematics, kinematic_terms, plant_derivative, rk4_step
 from .gains import Gains, validate_gains
-from .loop import (
-    LoopSettings,
-    disturbance_draw,
-    disturbance_index,
-    ideal_loop,
-    is_ideal,
-    measurement_draw,
-    split_key,
-    validate_loop,
-)
+from .loop import LoopSettings, ideal_loop, is_ideal, step_draws, validate_loop
 from .params import PlantParams, validate_plant
 from .reference_model import ReferenceModel, reference_derivative, reference_from_config, validate_reference
 from .scenario import Scenario, as_scenario
@@ -213,23 +204,6 @@ def make_step(
         return new_state, jnp.concatenate(parts)
 
     return step
-
-
-def step_draws(steps: jax.Array, loop: LoopSettings, key: jax.Array, dt: jax.Array, control_every: int) -> jax.Array:
-    """The standard-normal draws of the given steps, ``steps.shape + (8,)``, all at once.
-
-    Entries 0–5 perturb the measurement of each step's control instant, 6–7 are its disturbance
-    interval's torques (the very numbers of :func:`fjsac_jax.loop_draws`). Generated a chunk of steps
-    at a time, outside the step: drawn inside it, the counter-based generator cost 5× the rest of the
-    step on the CPU (measured with ``fjsac-bench``).
-    """
-    dtype = dt.dtype
-    noise_key, dist_key = split_key(key)
-    flat = steps.reshape(-1)
-    noise = jax.vmap(lambda c: measurement_draw(noise_key, c, dtype))(flat // control_every)
-    index = disturbance_index(flat.astype(dtype), dt, loop.disturbance_time)
-    dist = jax.vmap(lambda i: disturbance_draw(dist_key, i, dtype))(index)
-    return jnp.concatenate([noise, dist], axis=1).reshape(steps.shape + (8,))
 
 
 #: Steps whose draws are generated together by the realistic loop (memory ∝ this × members × 8).
