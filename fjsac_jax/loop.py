@@ -38,6 +38,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.extend.random import threefry_2x32
 from jax.typing import ArrayLike
 
 from ._validate import is_traced
@@ -114,9 +115,30 @@ def split_key(key: jax.Array) -> tuple[jax.Array, jax.Array]:
     return jax.random.fold_in(key, 0), jax.random.fold_in(key, 1)
 
 
-def measurement_draw(noise_key: jax.Array, control_index: jax.Array, dtype) -> jax.Array:
-    """Standard-normal draws (6,) at one control instant: position (2), velocity (2), motor velocity (2)."""
-    return jax.random.normal(jax.random.fold_in(noise_key, control_index), (6,), dtype)
+def standard_normals(stream: jax.Array, first: jax.Array, count: int) -> jax.Array:
+    """``count`` (even) standard-normal numbers, float32, numbered ``first, first + 1, ...`` in ``stream``.
+
+    Counter-based: number j is the Threefry-2x32 hash of j under the stream's key
+    (``jax.extend.random.threefry_2x32``, the hash behind ``jax.random``'s default
+    generator), taken as a 24-bit uniform in (0, 1), and pairs of uniforms become
+    normals by the Box–Muller transform. Number j depends on the stream and on j
+    alone: chunking, batching, device count and the run's float type do not change it.
+    One hash per two numbers, half what ``jax.random.normal(jax.random.fold_in(...))``
+    costs per draw, which made the draws the largest cost of a batched realistic run.
+    """
+    counts = first.astype(jnp.uint32)[..., None] + jnp.arange(count, dtype=jnp.uint32)
+    # Threefry hashes the pair (count[i], count[i + size/2]) of its input: laid out so that each hash
+    # takes the pair (2m, 2m + 1) (what number j is must not depend on how many are drawn at once).
+    even, odd = counts[..., 0::2].reshape(-1), counts[..., 1::2].reshape(-1)
+    keypair = jax.random.key_data(stream) if jnp.issubdtype(stream.dtype, jax.dtypes.prng_key) else stream
+    bits = threefry_2x32(keypair, jnp.concatenate([even, odd]))
+    shape = counts.shape[:-1] + (count // 2,)
+    u = ((bits >> 8).astype(jnp.float32) + 0.5) * (1.0 / 16777216.0)
+    u1, u2 = u[: even.size].reshape(shape), u[even.size:].reshape(shape)
+    radius = jnp.sqrt(-2.0 * jnp.log(u1))
+    angle = (2.0 * math.pi) * u2
+    pairs = jnp.stack([radius * jnp.cos(angle), radius * jnp.sin(angle)], axis=-1)
+    return pairs.reshape(counts.shape)
 
 
 def disturbance_index(step: jax.Array, dt: jax.Array, hold: jax.Array) -> jax.Array:
@@ -124,26 +146,23 @@ def disturbance_index(step: jax.Array, dt: jax.Array, hold: jax.Array) -> jax.Ar
     return jnp.floor(step * dt / hold * (1.0 + 1e-12)).astype(jnp.int32)
 
 
-def disturbance_draw(dist_key: jax.Array, index: jax.Array, dtype) -> jax.Array:
-    """Standard-normal joint-torque draws (2,) of one hold interval."""
-    return jax.random.normal(jax.random.fold_in(dist_key, index), (2,), dtype)
+def measurement_draws(key: jax.Array, instants: jax.Array) -> jax.Array:
+    """The standard-normal measurement draws ``instants.shape + (6,)`` (float32) of control instants ``c``.
 
-
-def step_draws(steps: jax.Array, loop: LoopSettings, key: jax.Array, dt: jax.Array, control_every: int) -> jax.Array:
-    """The standard-normal draws of the given steps, ``steps.shape + (8,)``, all at once.
-
-    Entries 0–5 perturb the measurement of each step's control instant, 6–7 are its disturbance
-    interval's torques (what :func:`loop_draws` returns). Generated a chunk of steps
-    at a time, outside the step: drawn inside it, the counter-based generator cost 5× the rest of the
-    step on the CPU (measured with ``fjsac-bench``).
+    Instant c takes numbers 6c … 6c + 5 of the key's noise stream (:func:`standard_normals`):
+    position (2), velocity (2), motor velocity (2). Made a chunk of steps at a time,
+    outside the step: drawn inside it, the generator cost 5× the rest of the step on the CPU.
     """
-    dtype = dt.dtype
-    noise_key, dist_key = split_key(key)
-    flat = steps.reshape(-1)
-    noise = jax.vmap(lambda c: measurement_draw(noise_key, c, dtype))(flat // control_every)
-    index = disturbance_index(flat.astype(dtype), dt, loop.disturbance_time)
-    dist = jax.vmap(lambda i: disturbance_draw(dist_key, i, dtype))(index)
-    return jnp.concatenate([noise, dist], axis=1).reshape(steps.shape + (8,))
+    return standard_normals(split_key(key)[0], instants * 6, 6)
+
+
+def disturbance_draws(key: jax.Array, steps: jax.Array, hold: jax.Array, dt: jax.Array) -> jax.Array:
+    """The standard-normal disturbance draws ``steps.shape + (2,)`` (float32) held over steps ``n``.
+
+    Step n takes numbers 2i and 2i + 1 of the key's disturbance stream, i = :func:`disturbance_index`.
+    """
+    index = disturbance_index(steps.astype(dt.dtype), dt, hold)
+    return standard_normals(split_key(key)[1], index * 2, 2)
 
 
 def loop_draws(key: jax.Array, num_steps: int, control_every: int, dt: float, disturbance_time: float,
@@ -155,10 +174,13 @@ def loop_draws(key: jax.Array, num_steps: int, control_every: int, dt: float, di
     :class:`LoopSettings` to get the physical values.
     """
     dtype = dtype or jnp.zeros(()).dtype
-    hold = loop_settings(disturbance_time=disturbance_time)
-    draws = np.asarray(step_draws(jnp.arange(num_steps, dtype=jnp.int32), hold, jnp.asarray(key),
-                                  jnp.asarray(dt, dtype), control_every))
-    return draws[::control_every, :6], draws[:, 6:]
+    loop_settings(disturbance_time=disturbance_time)  # checks it
+    key = jnp.asarray(key)
+    instants = jnp.arange(-(-num_steps // control_every), dtype=jnp.int32)
+    steps = jnp.arange(num_steps, dtype=jnp.int32)
+    return (np.asarray(measurement_draws(key, instants), dtype),
+            np.asarray(disturbance_draws(key, steps, jnp.asarray(disturbance_time, dtype),
+                                         jnp.asarray(dt, dtype)), dtype))
 
 
 def ideal_loop() -> LoopSettings:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import math
 from typing import NamedTuple
 
 import jax
@@ -15,7 +16,7 @@ from .config import SimConfig
 from .controller import adaptation_rows, cartesian_force, joint_torque, stacked_gains, tustin_integral
 from .dynamics import RK4_STAGE, inverse_kinematics, kinematic_terms, plant_derivative, rk4_step
 from .gains import Gains, validate_gains
-from .loop import LoopSettings, ideal_loop, is_ideal, step_draws, validate_loop
+from .loop import LoopSettings, disturbance_draws, ideal_loop, is_ideal, measurement_draws, validate_loop
 from .params import PlantParams, validate_plant
 from .reference_model import ReferenceModel, reference_derivative, reference_from_config, validate_reference
 from .scenario import Scenario, as_scenario
@@ -206,42 +207,16 @@ def make_step(
     return step
 
 
-#: Steps whose draws are generated together by the realistic loop (memory ∝ this × members × 8).
-#: Measured on one 60 s rollout, interleaved over 21 runs: 1 000-step chunks and one chunk of the whole
-#: horizon cost the same (1.46× and 1.45× the ideal loop's best time); 4 000 was slower on a batch of 256.
-DRAW_CHUNK = 1000
+#: Member-steps whose draws the realistic loop makes at once (float32, 32 bytes each): a chunk of
+#: ``DRAW_BUDGET // members`` steps, so a batch's draws stay in the cache while the steps read them.
+#: Measured with a batch of 256 over 60 s, beside the ideal loop in one run: chunks of 200 steps cost
+#: 1.29–1.30× the ideal loop, 1 000 steps 1.36×, 400 steps 1.39× (the VM's run-to-run spread is ±0.05).
+DRAW_BUDGET = 51_200
+#: A control period of at most this many steps has its plant steps unrolled (a ``lax.scan`` otherwise).
+UNROLL_PERIOD = 8
 
 
-def _scan_with_draws(block, state, inputs, num_rows: int, se: int, unroll: int, loop, key, dt, static,
-                     batched: bool):
-    """``lax.scan(block, state, inputs + (draws,))``, the draws made chunk by chunk (:data:`DRAW_CHUNK` steps)."""
-    if batched:
-        make = jax.vmap(lambda s_, l_, k_: step_draws(s_, l_, k_, dt, static.control_every),
-                        in_axes=(None, -1, -1), out_axes=-1)
-    else:
-        def make(s_, l_, k_):
-            return step_draws(s_, l_, k_, dt, static.control_every)
-
-    def run(carry, part):
-        draws = make(part[0], loop, key)
-        return jax.lax.scan(block, carry, part + (draws,), unroll=unroll)
-
-    rows = max(1, min(num_rows, DRAW_CHUNK // se))
-    full, rest = divmod(num_rows, rows)
-
-    def chunk(carry, part):
-        return run(carry, part)
-
-    head = jax.tree_util.tree_map(lambda a: a[: full * rows].reshape((full, rows) + a.shape[1:]), inputs)
-    carry, packed = jax.lax.scan(chunk, state, head)
-    packed = packed.reshape((full * rows,) + packed.shape[2:])
-    if rest:
-        carry, tail = run(carry, jax.tree_util.tree_map(lambda a: a[full * rows:], inputs))
-        packed = jnp.concatenate([packed, tail])
-    return carry, packed
-
-
-def make_realistic_step(
+def make_realistic_period(
     plant: PlantParams,
     gains: Gains,
     reference: ReferenceModel,
@@ -250,52 +225,38 @@ def make_realistic_step(
     bound: jax.Array,
     controller: str,
     record_gains: bool,
-    control_every: int,
     delay: int,
+    period: jax.Array,
 ):
-    """The step ``(state, (n, t_n, u_m,n, ν_n)) -> (state, row)`` of the realistic loop (:mod:`fjsac_jax.loop`).
+    """One control period of the realistic loop (:mod:`fjsac_jax.loop`): ``(state, inputs) -> (state, rows)``.
 
-    ``ν_n`` (8,) are the standard-normal draws of step n (:func:`step_draws`): 6 for the measurement
-    of its control instant, 2 for its disturbance interval.
+    ``inputs = (t, u_m, ν, d)``: the times (m,) and commands (m, 4) of the period's m steps, the
+    standard-normal measurement draws ν (6,) of its control instant and the disturbance draws d (m, 2)
+    of its steps (:func:`fjsac_jax.loop.measurement_draws`, :func:`fjsac_jax.loop.disturbance_draws`).
+    m is the control period in steps, or fewer for a horizon's last, partial period.
 
-    Every ``control_every`` steps the controller takes a noisy measurement into
-    its buffer, reads the one ``delay`` periods old, updates its integrals by
-    the Tustin rule over the control period and holds its torque until the next
-    instant; the motors clip it at the limit and the held disturbance draw is
-    added at the plant. The rows record the true output and the clipped torque.
-    With every non-ideality off it computes what :func:`make_step` does.
+    At the period's first step the controller takes a noisy measurement into its
+    buffer, reads the one ``delay`` periods old, updates its integrals by the
+    Tustin rule over ``period`` and computes its torque; the motors clip it at
+    the limit, and it is held over the m plant steps, each with its own
+    disturbance draw added at the plant. The rows (m, F) record the true output
+    and the clipped torque. With every non-ideality off and m = 1 it computes
+    what :func:`make_step` does.
     """
     rows = adaptation_rows(controller)
     gamma_p, gamma_i, sigma = stacked_gains(gains, rows)
-    period = dt * control_every
     dtype = dt.dtype
     scale = jnp.stack([loop.noise_pos, loop.noise_pos, loop.noise_vel, loop.noise_vel,
                        loop.noise_motor_vel, loop.noise_motor_vel]).astype(dtype)
 
-    def step(state: LoopState, inputs):
-        n, t, u_m, draws = inputs
-        x, adapt = state.x, state.adapt
-        q, qd, qd_m, x_m = x[0:2], x[2:4], x[6:8], x[8:12]
+    def output(x):
+        q, qd = x[0:2], x[2:4]
         px, py, j11, j12, j21, j22 = kinematic_terms(plant, q)
-        y = jnp.stack([px, py, j11 * qd[0] + j12 * qd[1], j21 * qd[0] + j22 * qd[1]])
-        control = (n % control_every) == 0
-        nu = draws[:6] * scale
-        # What the controller keeps of an instant: the noisy output, J(q) of the exact link angles (kept
-        # rather than q, so the delayed Jacobian costs no second sin/cos), q̇ and the noisy q̇_m.
-        measured = jnp.concatenate([y + nu[:4], jnp.stack([j11, j12, j21, j22]), qd, qd_m + nu[4:]])
-        buffer = jnp.where(control, jnp.concatenate([state.buffer[1:], measured[None]]), state.buffer)
-        seen = buffer[0]  # the measurement `delay` control periods old
-        y_c, qd_c, qdm_c = seen[0:4], seen[8:10], seen[10:12]
-        jac_c = (seen[4], seen[5], seen[6], seen[7])
-        e = x_m - y_c
-        z = jnp.stack([e, x_m, u_m][:rows])
-        g = e * z
-        k_int = tustin_integral(adapt[0], adapt[1], g, gamma_i, sigma, period)
-        k = gamma_p * g + k_int
-        commanded = joint_torque(jac_c, cartesian_force(k, z), gains.k_v, qd_c, qdm_c)
-        held = jnp.where(control, commanded, state.held)
-        tau = jnp.clip(held, -loop.torque_limit, loop.torque_limit)
-        tau_plant = checkpoint_name(tau + loop.disturbance * draws[6:], TORQUE)
+        return jnp.stack([px, py, j11 * qd[0] + j12 * qd[1], j21 * qd[0] + j22 * qd[1]]), (j11, j12, j21, j22)
+
+    def plant_step(x, y, t, u_m, tau, disturbance, diverged, diverged_time, extra_ok=True):
+        """One RK4 step under a held torque; divergence is judged on the true error."""
+        tau_plant = checkpoint_name(tau + loop.disturbance * disturbance.astype(dtype), TORQUE)
 
         def f(xx):
             return jnp.concatenate(
@@ -303,28 +264,157 @@ def make_realistic_step(
             )
 
         x_new = rk4_step(f, x, dt)
-        new_adapt = jnp.where(control, jnp.stack([k_int, g]), adapt)
-        # Divergence is judged on the true error, so sensor noise alone never trips it.
-        ok = (
-            (_max_abs(x_new) < STATE_BOUND)
-            & (_max_abs(k_int.reshape(-1)) < jnp.inf)
-            & (_max_abs(x_m - y) <= bound)
-        )
-        diverged = state.diverged | ~ok
+        ok = (_max_abs(x_new) < STATE_BOUND) & (_max_abs(x[8:12] - y) <= bound) & extra_ok
+        now = diverged | ~ok
+        return jnp.where(now, x, x_new), now, jnp.where(now & ~diverged, t, diverged_time)
+
+    def row(x, y, tau, k):
+        parts = [y, x[8:12], tau, x[0:2], x[4:6]] + ([k.reshape(-1)] if record_gains else [])
+        return jnp.concatenate(parts)
+
+    def step_period(state: LoopState, inputs):
+        t, u_m, nu, disturbance = inputs
+        x, adapt = state.x, state.adapt
+        qd, qd_m, x_m = x[2:4], x[6:8], x[8:12]
+        y, jac = output(x)
+        nu = nu.astype(dtype) * scale
+        # What the controller keeps of an instant: the noisy output, J(q) of the exact link angles (kept
+        # rather than q, so the delayed Jacobian costs no second sin/cos), q̇ and the noisy q̇_m.
+        measured = jnp.concatenate([y + nu[:4], jnp.stack(jac), qd, qd_m + nu[4:]])
+        buffer = jnp.concatenate([state.buffer[1:], measured[None]])
+        seen = buffer[0]  # the measurement `delay` control periods old
+        y_c, qd_c, qdm_c = seen[0:4], seen[8:10], seen[10:12]
+        jac_c = (seen[4], seen[5], seen[6], seen[7])
+        e = x_m - y_c
+        z = jnp.stack([e, x_m, u_m[0]][:rows])
+        g = e * z
+        k_int = tustin_integral(adapt[0], adapt[1], g, gamma_i, sigma, period)
+        k = gamma_p * g + k_int
+        commanded = joint_torque(jac_c, cartesian_force(k, z), gains.k_v, qd_c, qdm_c)
+        tau = jnp.clip(commanded, -loop.torque_limit, loop.torque_limit)
+        first = row(x, y, tau, k)
+        x, diverged, diverged_time = plant_step(x, y, t[0], u_m[0], tau, disturbance[0], state.diverged,
+                                                state.diverged_time, _max_abs(k_int.reshape(-1)) < jnp.inf)
+        # The controller's state is committed with the first step (frozen with it on divergence).
+        adapt = jnp.where(diverged, adapt, jnp.stack([k_int, g]))
         new_state = LoopState(
-            x=jnp.where(diverged, x, x_new),
-            adapt=jnp.where(diverged, adapt, new_adapt),
-            diverged=diverged,
-            diverged_time=jnp.where(diverged & ~state.diverged, t, state.diverged_time),
-            held=jnp.where(diverged, state.held, held),
+            x=x, adapt=adapt, diverged=diverged, diverged_time=diverged_time,
+            held=jnp.where(diverged, state.held, commanded),
             buffer=jnp.where(diverged, state.buffer, buffer),
         )
-        parts = [y, x_m, tau, q, x[4:6]]
-        if record_gains:  # the gains in force: this instant's, else the last instant's
-            parts.append(jnp.where(control, k, gamma_p * adapt[1] + adapt[0]).reshape(-1))
-        return new_state, jnp.concatenate(parts)
+        steps = t.shape[0]
+        if steps == 1:
+            return new_state, first[None]
+        k_held = gamma_p * adapt[1] + adapt[0]  # the gains in force until the next instant
 
-    return step
+        def hold(carry, inp):
+            x_, diverged_, diverged_time_ = carry
+            t_, u_m_, d_ = inp
+            y_, _ = output(x_)
+            out = row(x_, y_, tau, k_held)
+            return plant_step(x_, y_, t_, u_m_, tau, d_, diverged_, diverged_time_), out
+
+        carry = (x, diverged, diverged_time)
+        if steps <= UNROLL_PERIOD:
+            later = []
+            for j in range(1, steps):
+                carry, out = hold(carry, (t[j], u_m[j], disturbance[j]))
+                later.append(out)
+            later = jnp.stack(later)
+        else:
+            carry, later = jax.lax.scan(hold, carry, (t[1:], u_m[1:], disturbance[1:]))
+        x, diverged, diverged_time = carry
+        new_state = new_state._replace(x=x, diverged=diverged, diverged_time=diverged_time)
+        return new_state, jnp.concatenate([first[None], later])
+
+    return step_period
+
+
+def _run_realistic(period_step, state, inputs, num_steps: int, se: int, ce: int, unroll: int, loop, key, dt,
+                   batched: bool, remat: bool):
+    """The realistic loop's scan over control periods, recording every ``se``-th step.
+
+    ``inputs = (n, t, u_m)`` per step. The scan's unit is a block of ``lcm(se, ce)`` steps
+    (whole periods, a whole number of rows); the draws are made a chunk of steps (:data:`DRAW_BUDGET`)
+    at a time, outside the step. A horizon that ends inside a block ends with a shorter
+    block, and one that ends inside a period with a partial period.
+    """
+    def measure(key_, instants):
+        return measurement_draws(key_, instants)
+
+    def disturb(key_, hold, steps):
+        return disturbance_draws(key_, steps, hold, dt)
+
+    if batched:  # every member's own draws, batch-last
+        measure = jax.vmap(measure, in_axes=(-1, None), out_axes=-1)
+        disturb = jax.vmap(disturb, in_axes=(-1, -1, None), out_axes=-1)
+    block_steps = math.lcm(se, ce)
+
+    def draws(n):
+        """The measurement draws of the periods starting in steps ``n``, the disturbance draws of every step."""
+        return measure(key, n[::ce] // ce), disturb(key, loop.disturbance_time, n)
+    if remat and not batched:  # as run_loop's step, a period: keep the RK4 stages and the torque
+        period_step = jax.checkpoint(period_step,
+                                     policy=jax.checkpoint_policies.save_only_these_names(RK4_STAGE, TORQUE))
+
+    def periods(carry, part):
+        """Run the whole periods (then a partial one) of ``part``, steps starting on a control instant."""
+        t, u_m, nu, dist = part
+        steps = t.shape[0]
+        full = steps // ce
+        out = []
+        if full:
+            def split(a):
+                return a[: full * ce].reshape((full, ce) + a.shape[1:])
+
+            if full == 1:
+                carry, r = period_step(carry, (t[:ce], u_m[:ce], nu[0], dist[:ce]))
+                out.append(r)
+            else:
+                carry, r = jax.lax.scan(period_step, carry, (split(t), split(u_m), nu[:full], split(dist)))
+                out.append(r.reshape((full * ce,) + r.shape[2:]))
+        if steps - full * ce:
+            a = full * ce
+            carry, r = period_step(carry, (t[a:], u_m[a:], nu[full], dist[a:]))
+            out.append(r)
+        rows = out[0] if len(out) == 1 else jnp.concatenate(out)
+        return carry, rows[::se]
+
+    def blocks(carry, part):
+        """A segment of whole blocks: the draws made at once, one scan over its blocks."""
+        n, t, u_m = part
+        nu, dist = draws(n)
+        count = t.shape[0] // block_steps
+
+        block = jax.checkpoint(periods) if remat and batched else periods
+
+        def split(a, size=block_steps):
+            return a.reshape((count, size) + a.shape[1:])
+
+        carry, rows = jax.lax.scan(block, carry, (split(t), split(u_m), split(nu, block_steps // ce), split(dist)),
+                                   unroll=max(1, unroll // block_steps))
+        return carry, rows.reshape((-1,) + rows.shape[2:])
+
+    members = state.diverged.shape[-1] if batched else 1
+    per_chunk = max(1, DRAW_BUDGET // members // block_steps) * block_steps
+    chunks, rest = divmod(num_steps, per_chunk)
+    out = []
+    if chunks:
+        head = jax.tree_util.tree_map(lambda a: a[: chunks * per_chunk].reshape((chunks, per_chunk) + a.shape[1:]),
+                                      inputs)
+        state, rows = jax.lax.scan(blocks, state, head)
+        out.append(rows.reshape((-1,) + rows.shape[2:]))
+    if rest:
+        tail = jax.tree_util.tree_map(lambda a: a[chunks * per_chunk:], inputs)
+        whole = (rest // block_steps) * block_steps
+        if whole:
+            state, rows = blocks(state, jax.tree_util.tree_map(lambda a: a[:whole], tail))
+            out.append(rows)
+        if rest - whole:
+            last = jax.tree_util.tree_map(lambda a: a[whole:], tail)
+            state, rows = periods(state, last[1:] + draws(last[0]))
+            out.append(rows)
+    return state, out[0] if len(out) == 1 else jnp.concatenate(out)
 
 
 #: Layout of the packed per-step row: name -> (first, last) feature index.
@@ -351,8 +441,9 @@ def run_loop(
 ):
     """Run ``num_rows * save_every`` steps from step index ``start``.
 
-    With ``static.realistic`` the step is :func:`make_realistic_step` with ``loop``
-    and ``key`` (batch-last per member when ``batched``).
+    With ``static.realistic`` the loop is :func:`make_realistic_period`'s, one scan step a
+    control period, with ``loop`` and ``key`` (batch-last per member when ``batched``);
+    ``start`` must then be a control instant.
 
     Returns ``(final_state, t, u_m, packed)``: the times (num_rows,) and
     commands (num_rows, 4) of the recorded rows, and the packed rows
@@ -372,34 +463,7 @@ def run_loop(
     contiguous (B,) vector, which XLA vectorizes (about 1.25× faster on the CPU
     than batch-first). ``packed`` is then (num_rows, F, B).
     """
-    def member(plant_, gains_, loop_, key_):
-        if static.realistic:
-            return make_realistic_step(plant_, gains_, reference, loop_, dt, bound, static.controller,
-                                       static.record_gains, static.control_every, static.delay)
-        return make_step(plant_, gains_, reference, trajectory, dt, bound, static.controller, static.record_gains)
-
-    if batched:
-        def member_step(plant_, gains_, loop_, key_, state_, inputs_):
-            return member(plant_, gains_, loop_, key_)(state_, inputs_)
-
-        if static.realistic:  # (n, t, u_m, draws): the draws are every member's own
-            input_axes = (None, None, -1 if paths_batched else None, -1)
-        else:
-            input_axes = (None, -1) if paths_batched else None
-        vstep = jax.vmap(member_step, in_axes=(-1, -1 if gains_batched else None, -1, -1, -1, input_axes),
-                         out_axes=(-1, -1))
-
-        def step(carry, inputs_):
-            return vstep(plant, gains, loop, key, carry, inputs_)
-    else:
-        step = member(plant, gains, loop, key)
-    if static.remat and not batched:
-        # One run: checkpoint each step, keeping only the RK4 stage derivatives and the
-        # torque (about 50 numbers a step). JAX would otherwise stash some 80 separate
-        # intermediates per step, each a kernel of its own: 2× slower backward on the CPU.
-        step = jax.checkpoint(step, policy=jax.checkpoint_policies.save_only_these_names(RK4_STAGE, TORQUE))
     se = static.save_every
-    skip = se - 1
     # t_n = n·dt as a product (SPEC §6), and the desired state, for every step at once.
     t = (start + jnp.arange(num_rows * se)).astype(state.x.dtype) * dt
     desired = jax.vmap(desired_state, in_axes=(None, 0))
@@ -407,10 +471,32 @@ def run_loop(
         desired = jax.vmap(desired, in_axes=(-1, None), out_axes=-1)
     x_rd, xd_rd = desired(trajectory, t)
     u_m = jnp.concatenate([x_rd, xd_rd], axis=1)
+    if static.realistic:
+        final, packed = _realistic_loop(plant, gains, reference, dt, bound, state, static, num_rows, start, t, u_m,
+                                        batched, gains_batched, paths_batched, loop, key)
+        return final, t[::se], u_m[::se], packed
+
+    def member(plant_, gains_):
+        return make_step(plant_, gains_, reference, trajectory, dt, bound, static.controller, static.record_gains)
+
+    if batched:
+        def member_step(plant_, gains_, state_, inputs_):
+            return member(plant_, gains_)(state_, inputs_)
+
+        vstep = jax.vmap(member_step, in_axes=(-1, -1 if gains_batched else None, -1,
+                                               (None, -1) if paths_batched else None), out_axes=(-1, -1))
+
+        def step(carry, inputs_):
+            return vstep(plant, gains, carry, inputs_)
+    else:
+        step = member(plant, gains)
+    if static.remat and not batched:
+        # One run: checkpoint each step, keeping only the RK4 stage derivatives and the
+        # torque (about 50 numbers a step). JAX would otherwise stash some 80 separate
+        # intermediates per step, each a kernel of its own: 2× slower backward on the CPU.
+        step = jax.checkpoint(step, policy=jax.checkpoint_policies.save_only_these_names(RK4_STAGE, TORQUE))
+    skip = se - 1
     inputs = (t.reshape(num_rows, se), u_m.reshape((num_rows, se) + u_m.shape[1:]))
-    if static.realistic:  # the realistic step also takes the step index n
-        n = (start + jnp.arange(num_rows * se, dtype=jnp.int32)).reshape(num_rows, se)
-        inputs = (n,) + inputs
 
     def block(carry, blk):
         carry, row = step(carry, tuple(b[0] for b in blk))
@@ -423,12 +509,40 @@ def run_loop(
         # block boundaries (a per-step policy measured 1.3–2× slower from B = 8 up).
         block = jax.checkpoint(block)
     unroll = static.unroll if skip == 0 else 1
-    if static.realistic:
-        final, packed = _scan_with_draws(block, state, inputs, num_rows, se, unroll, loop, key, dt, static, batched)
-    else:
-        final, packed = jax.lax.scan(block, state, inputs, length=num_rows, unroll=unroll)
+    final, packed = jax.lax.scan(block, state, inputs, length=num_rows, unroll=unroll)
     # The time and the command of each row are inputs, not outputs of the scan.
-    return final, inputs[-2][:, 0], inputs[-1][:, 0], packed
+    return final, inputs[0][:, 0], inputs[1][:, 0], packed
+
+
+def _realistic_loop(plant, gains, reference, dt, bound, state, static: _Static, num_rows: int, start, t, u_m,
+                    batched: bool, gains_batched: bool, paths_batched: bool, loop, key):
+    """:func:`run_loop` on the realistic loop: its period step, vmapped over a batch, run by :func:`_run_realistic`."""
+    ce = static.control_every
+    if isinstance(start, int) and start % ce:
+        raise ValueError(f"a realistic-loop segment must start on a control instant: step {start}, "
+                         f"control every {ce} steps")
+    period = dt * ce
+
+    def member(plant_, gains_, loop_):
+        return make_realistic_period(plant_, gains_, reference, loop_, dt, bound, static.controller,
+                                     static.record_gains, static.delay, period)
+
+    if batched:
+        def member_period(plant_, gains_, loop_, state_, inputs_):
+            return member(plant_, gains_, loop_)(state_, inputs_)
+
+        # (t, u_m, ν, d): the draws are every member's own, the commands too when the paths are.
+        input_axes = (None, -1 if paths_batched else None, -1, -1)
+        vperiod = jax.vmap(member_period, in_axes=(-1, -1 if gains_batched else None, -1, -1, input_axes),
+                           out_axes=(-1, -1))
+
+        def period_step(carry, inputs_):
+            return vperiod(plant, gains, loop, carry, inputs_)
+    else:
+        period_step = member(plant, gains, loop)
+    n = start + jnp.arange(num_rows * static.save_every, dtype=jnp.int32)
+    return _run_realistic(period_step, state, (n, t, u_m), num_rows * static.save_every, static.save_every, ce,
+                          static.unroll, loop, key, dt, batched, static.remat)
 
 
 def row_field(packed: jax.Array, name: str) -> jax.Array:

@@ -1,5 +1,7 @@
 """The realistic loop (noise, disturbance, torque limits, sampled control with delay) against the NumPy reference."""
 
+import importlib
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -264,3 +266,57 @@ def test_tuning_members_on_a_noisy_loop_use_fixed_train_keys_and_fresh_held_out_
     np.testing.assert_array_equal(np.asarray(again.train.key), np.asarray(members.train.key))
     other = build_members(tune._settings(argparse.Namespace(**{**vars(args), "seed": 1})))
     assert not {tuple(k) for k in np.asarray(other.train.key)} & train_keys
+
+
+def test_the_draws_are_standard_normal_independent_and_held():
+    """What the generator promises: N(0, 1), uncorrelated numbers and streams, one disturbance per hold."""
+    steps, hold = 60_000, 0.05
+    noise, dist = fj.loop_draws(jax.random.PRNGKey(11), steps, 2, 1e-3, hold)
+    n = noise.shape[0]
+    assert noise.shape == (30_000, 6) and dist.shape == (steps, 2)
+    # Moments of every entry, within four standard errors.
+    assert np.all(np.abs(noise.mean(axis=0)) < 4 / np.sqrt(n))
+    assert np.all(np.abs(noise.std(axis=0) - 1) < 4 / np.sqrt(2 * n))
+    p2 = 2 * 0.0227501  # P(|ν| > 2) of the standard normal
+    assert abs(np.mean(np.abs(noise) > 2) - p2) < 4 * np.sqrt(p2 * (1 - p2) / noise.size)
+    # No correlation between entries, between instants, or with the disturbance stream.
+    corr = np.corrcoef(np.concatenate([noise[:-1], noise[1:]], axis=1), rowvar=False)
+    assert np.max(np.abs(corr - np.eye(12))) < 4 / np.sqrt(n)
+    # The disturbance: constant over each 50-step hold, a fresh N(0, 1) pair for each.
+    blocks = dist.reshape(-1, 50, 2)
+    np.testing.assert_array_equal(blocks, np.broadcast_to(blocks[:, :1], blocks.shape))
+    per_hold = blocks[:, 0]
+    assert np.all(np.abs(per_hold.mean(axis=0)) < 4 / np.sqrt(len(per_hold)))
+    assert np.all(np.abs(per_hold.std(axis=0) - 1) < 4 / np.sqrt(2 * len(per_hold)))
+    assert np.all(np.abs(np.diff(per_hold, axis=0)) > 0)
+    assert abs(np.corrcoef(per_hold[:, 0], noise[::25, 0][: len(per_hold)])[0, 1]) < 4 / np.sqrt(len(per_hold))
+    # The same numbers in a float32 run.
+    noise32, dist32 = fj.loop_draws(jax.random.PRNGKey(11), 1000, 2, 1e-3, hold, dtype=jnp.float32)
+    np.testing.assert_array_equal(noise32, noise[:500].astype(np.float32))
+    np.testing.assert_array_equal(dist32, dist[:1000].astype(np.float32))
+
+
+@pytest.mark.xdist_group("loop")
+def test_recording_and_batching_do_not_change_a_sampled_run(monkeypatch):
+    """Rows every 7th step (control every 2nd, a horizon that ends mid-period), small draw chunks, a batch."""
+    sim = importlib.import_module("fjsac_jax.simulate")  # the module (fj.simulate is the function)
+
+    settings = fj.loop_settings(**NOISE, **DIST, torque_limit=[4.0, 2.0])
+    gains = fj.paper_gains()._replace(k_v=40.0)
+    every = fj.SimConfig(duration=0.301, control_period=2e-3, delay=1, record_gains=True)
+    sparse = every.replace(save_every=7)
+    keys = jnp.stack([jax.random.PRNGKey(5), jax.random.PRNGKey(6)])
+    full = fj.simulate(fj.default_plant(K), gains, every, loop=settings, key=keys[0])
+    monkeypatch.setattr(sim, "DRAW_BUDGET", 6)  # draws made 6 steps at a time: a fresh program
+    p, g, trajectory, reference = prepare(fj.default_plant(K), gains, sparse, None, None)
+    fresh = jax.jit(sim.rollout, static_argnames=("static",))
+    decimated = fresh(p, g, reference, trajectory, sparse.dt, sparse.divergence_bound, static_config(sparse),
+                      settings, keys[0])
+    monkeypatch.undo()
+    batch = fj.simulate_batch(fj.plant_batch(stiffness=[K, 2 * K]), gains, sparse, loop=settings, key=keys)
+    assert full.y.shape == (301, 4) and decimated.y.shape == (43, 4)
+    for name in ("y", "y_m", "tau", "q", "q_m", "adaptive_gains", "t"):
+        a, b = np.asarray(getattr(full, name))[::7], np.asarray(getattr(decimated, name))
+        np.testing.assert_allclose(b, a, atol=1e-12, rtol=0, err_msg=name)
+        np.testing.assert_allclose(np.asarray(getattr(batch, name))[0], b, atol=1e-12, rtol=0, err_msg=name)
+    assert np.max(np.abs(np.asarray(batch.y[1]) - np.asarray(batch.y[0]))) > 1e-6
