@@ -54,7 +54,6 @@ class LoopState(NamedTuple):
     adapt: jax.Array  # (2, rows, 4) integral gains K_I and last products g = e ⊙ z
     diverged: jax.Array  # () bool
     diverged_time: jax.Array  # () first divergence time, inf if none
-    held: jax.Array | None = None  # (2,) torque held since the last control instant (sampled loop only)
     buffer: jax.Array | None = None  # (delay + 1, 12) the measurements of the last instants (sampled loop only)
 
 
@@ -115,7 +114,7 @@ def initial_state(
 ) -> LoopState:
     """At rest on the first waypoint (elbow q2 < 0), zero deflection, K_I = 0 (SPEC §1, §4).
 
-    With ``delay`` (the realistic loop) also no torque held and every earlier measurement the rest state's.
+    With ``delay`` (the realistic loop) also every earlier measurement the rest state's.
     """
     dtype = dtype or _float_dtype(None)
     q0 = inverse_kinematics(plant, trajectory.waypoints[0]).astype(dtype)
@@ -133,7 +132,7 @@ def initial_state(
         return state
     jac0 = jnp.stack(kinematic_terms(plant, q0)[2:]).astype(dtype)
     at_rest = jnp.concatenate([p0, zeros2, jac0, zeros2, zeros2])  # measured y, J(q), q̇, q̇_m
-    return state._replace(held=zeros2, buffer=jnp.tile(at_rest, (delay + 1, 1)))
+    return state._replace(buffer=jnp.tile(at_rest, (delay + 1, 1)))
 
 
 def _max_abs(v: jax.Array) -> jax.Array:
@@ -299,7 +298,6 @@ def make_realistic_period(
         adapt = jnp.where(diverged, adapt, jnp.stack([k_int, g]))
         new_state = LoopState(
             x=x, adapt=adapt, diverged=diverged, diverged_time=diverged_time,
-            held=jnp.where(diverged, state.held, commanded),
             buffer=jnp.where(diverged, state.buffer, buffer),
         )
         steps = t.shape[0]
@@ -353,6 +351,7 @@ def _run_realistic(period_step, state, inputs, num_steps: int, se: int, ce: int,
     def draws(n):
         """The measurement draws of the periods starting in steps ``n``, the disturbance draws of every step."""
         return measure(key, n[::ce] // ce), disturb(key, loop.disturbance_time, n)
+
     if remat and not batched:  # as run_loop's step, a period: keep the RK4 stages and the torque
         period_step = jax.checkpoint(period_step,
                                      policy=jax.checkpoint_policies.save_only_these_names(RK4_STAGE, TORQUE))
@@ -385,7 +384,6 @@ def _run_realistic(period_step, state, inputs, num_steps: int, se: int, ce: int,
         n, t, u_m = part
         nu, dist = draws(n)
         count = t.shape[0] // block_steps
-
         block = jax.checkpoint(periods) if remat and batched else periods
 
         def split(a, size=block_steps):

@@ -84,6 +84,21 @@ def test_sampled_control_with_delay_and_everything_on_matches_the_reference():
 
 
 @pytest.mark.xdist_group("loop")
+def test_a_slow_controller_with_two_periods_of_delay_matches_the_reference():
+    """100 Hz control (10 plant steps a period, the scanned hold) and two periods of delay."""
+    settings = {**NOISE, **DIST, **LIMIT}
+    key = jax.random.PRNGKey(4)
+    config = fj.SimConfig(duration=DURATION, control_period=1e-2, delay=2)
+    # Under the sampled motor loop's limit 2 sin(π/10) J_m / h = 6.2 (docs/loop.md).
+    gains = fj.paper_gains()._replace(k_v=3.0)
+    r = fj.simulate(fj.default_plant(K), gains, config, loop=fj.loop_settings(**settings), key=key)
+    assert not bool(r.diverged)
+    _agree(r, _reference(settings, key, control_every=10, delay=2, gains=gains))
+    tau = np.asarray(r.tau).reshape(-1, 10, 2)
+    np.testing.assert_array_equal(tau, np.broadcast_to(tau[:, :1], tau.shape))
+
+
+@pytest.mark.xdist_group("loop")
 def test_the_realistic_step_with_everything_off_is_the_ideal_step():
     """Off is the SPEC §6 program itself (bit for bit); the realistic step forced on computes it to round-off."""
     config = fj.SimConfig(duration=1.0)
