@@ -40,12 +40,18 @@ class SweepResult(NamedTuple):
     devices: int  # number of devices the batch was sharded over
 
 
-def _time_chunk(num_steps: int, requested: int) -> int:
-    """Largest divisor of ``num_steps`` not above ``requested``."""
-    for size in range(min(requested, num_steps), 0, -1):
+def _time_chunk(num_steps: int, requested: int, multiple: int = 1) -> int:
+    """Largest divisor of ``num_steps`` that is a multiple of ``multiple`` and not above ``requested``.
+
+    ``multiple`` is the control period in steps: every chunk then starts on a control
+    instant. With no such divisor (a horizon that ends inside a period) the horizon is one chunk.
+    """
+    if num_steps % multiple:
+        return num_steps
+    for size in range(max(multiple, min(requested, num_steps) // multiple * multiple), 0, -multiple):
         if num_steps % size == 0:
             return size
-    return 1
+    return num_steps
 
 
 def sweep_batch(
@@ -205,7 +211,7 @@ def sweep(
     total = int(np.shape(plants.stiffness)[0])
     chunks = sweep_chunks(total, chunk_size, n_dev)
     size = _padded_chunk(total, chunk_size, n_dev)
-    tc = _time_chunk(config.num_steps, time_chunk)
+    tc = _time_chunk(config.num_steps, time_chunk, config.control_every)
     static = static_config(config, realistic=not is_ideal(loop))
     shard = NamedSharding(mesh, PartitionSpec("batch"))
     done = dict(done or {})

@@ -335,3 +335,20 @@ def test_recording_and_batching_do_not_change_a_sampled_run(monkeypatch):
         np.testing.assert_allclose(b, a, atol=1e-12, rtol=0, err_msg=name)
         np.testing.assert_allclose(np.asarray(getattr(batch, name))[0], b, atol=1e-12, rtol=0, err_msg=name)
     assert np.max(np.abs(np.asarray(batch.y[1]) - np.asarray(batch.y[0]))) > 1e-6
+
+
+@pytest.mark.xdist_group("loop")
+def test_a_sweep_keeps_the_control_instants_when_its_time_chunk_is_not_a_whole_number_of_periods():
+    """3 ms control and 1 000-step metric chunks: the chunks must still start on control instants."""
+    plants = fj.plant_batch(stiffness=[300.0, 600.0])
+    loop = fj.loop_settings(**NOISE, **DIST, torque_limit=30.0)
+    keys = np.stack([np.asarray(jax.random.PRNGKey(i)) for i in (8, 9)])
+    scenario = fj.with_loop(fj.scenario_grid(plants, [fj.square_trajectory()]), loop, keys=keys)
+    # K_v = 20: under the limit 2 sin(π/6) J_m / h = 33 of 3 ms with one period of delay.
+    gains = fj.paper_gains()._replace(k_v=20.0)
+    config = fj.SimConfig(duration=DURATION, control_period=3e-3, delay=1)
+    swept = fj.sweep(scenario, gains, config, time_chunk=1000).metrics
+    direct = jax.vmap(fj.compute_metrics)(fj.simulate_batch(scenario, gains, config))
+    assert not np.any(swept.diverged)
+    np.testing.assert_allclose(swept.model_error_rms, np.asarray(direct.model_error_rms), rtol=1e-9)
+    np.testing.assert_allclose(swept.torque_peak, np.asarray(direct.torque_peak), rtol=1e-9)
