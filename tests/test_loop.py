@@ -68,33 +68,22 @@ def test_each_non_ideality_matches_the_numpy_reference(each_alone):
     assert np.all(np.max(np.abs(ideal["tau"]), axis=0) > LIMIT["torque_limit"])  # the limit binds on both
 
 
+# K_v under the sampled motor loop's limit 2 sin(π / (2(2D + 1))) J_m / h (docs/loop.md): 50 at 500 Hz with
+# one period of delay (the paper's 120 is unstable there), 6.2 at 100 Hz with two. At 100 Hz the ten plant
+# steps of a period run in the scanned hold, at 500 Hz in the unrolled one.
 @pytest.mark.xdist_group("loop")
-def test_sampled_control_with_delay_and_everything_on_matches_the_reference():
+@pytest.mark.parametrize("period, delay, k_v, seed", [(2e-3, 1, 40.0, 3), (1e-2, 2, 3.0, 4)],
+                         ids=["500 Hz, one period of delay", "100 Hz, two periods of delay"])
+def test_sampled_control_with_delay_and_everything_on_matches_the_reference(period, delay, k_v, seed):
     settings = {**NOISE, **DIST, **LIMIT}
-    key = jax.random.PRNGKey(3)
-    config = fj.SimConfig(duration=DURATION, control_period=2e-3, delay=1)
-    # K_v = 40: the paper's 120 makes the sampled motor loop unstable at 500 Hz (K_v h / J_m = 2.4 > 2).
-    gains = fj.paper_gains()._replace(k_v=40.0)
+    key = jax.random.PRNGKey(seed)
+    config = fj.SimConfig(duration=DURATION, control_period=period, delay=delay)
+    gains = fj.paper_gains()._replace(k_v=k_v)
     r = fj.simulate(fj.default_plant(K), gains, config, loop=fj.loop_settings(**settings), key=key)
     assert not bool(r.diverged)
-    _agree(r, _reference(settings, key, control_every=2, delay=1, gains=gains))
-    # Zero-order hold: the torque changes only at the control instants (every second step).
-    tau = np.asarray(r.tau)
-    np.testing.assert_array_equal(tau[1::2], tau[0::2])
-
-
-@pytest.mark.xdist_group("loop")
-def test_a_slow_controller_with_two_periods_of_delay_matches_the_reference():
-    """100 Hz control (10 plant steps a period, the scanned hold) and two periods of delay."""
-    settings = {**NOISE, **DIST, **LIMIT}
-    key = jax.random.PRNGKey(4)
-    config = fj.SimConfig(duration=DURATION, control_period=1e-2, delay=2)
-    # Under the sampled motor loop's limit 2 sin(π/10) J_m / h = 6.2 (docs/loop.md).
-    gains = fj.paper_gains()._replace(k_v=3.0)
-    r = fj.simulate(fj.default_plant(K), gains, config, loop=fj.loop_settings(**settings), key=key)
-    assert not bool(r.diverged)
-    _agree(r, _reference(settings, key, control_every=10, delay=2, gains=gains))
-    tau = np.asarray(r.tau).reshape(-1, 10, 2)
+    _agree(r, _reference(settings, key, control_every=config.control_every, delay=delay, gains=gains))
+    # Zero-order hold: the torque changes only at the control instants.
+    tau = np.asarray(r.tau).reshape(-1, config.control_every, 2)
     np.testing.assert_array_equal(tau, np.broadcast_to(tau[:, :1], tau.shape))
 
 
