@@ -337,20 +337,15 @@ def _run_realistic(period_step, state, inputs, num_steps: int, se: int, ce: int,
     at a time, outside the step. A horizon that ends inside a block ends with a shorter
     block, and one that ends inside a period with a partial period.
     """
-    def measure(key_, instants):
-        return measurement_draws(key_, instants)
-
-    def disturb(key_, hold, steps):
-        return disturbance_draws(key_, steps, hold, dt)
-
+    measure, disturb = measurement_draws, disturbance_draws
     if batched:  # every member's own draws, batch-last
         measure = jax.vmap(measure, in_axes=(-1, None), out_axes=-1)
-        disturb = jax.vmap(disturb, in_axes=(-1, -1, None), out_axes=-1)
+        disturb = jax.vmap(disturb, in_axes=(-1, None, -1, None), out_axes=-1)
     block_steps = math.lcm(se, ce)
 
     def draws(n):
         """The measurement draws of the periods starting in steps ``n``, the disturbance draws of every step."""
-        return measure(key, n[::ce] // ce), disturb(key, loop.disturbance_time, n)
+        return measure(key, n[::ce] // ce), disturb(key, n, loop.disturbance_time, dt)
 
     if remat and not batched:  # as run_loop's step, a period: keep the RK4 stages and the torque
         period_step = jax.checkpoint(period_step,

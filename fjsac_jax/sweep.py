@@ -48,10 +48,8 @@ def _time_chunk(num_steps: int, requested: int, multiple: int = 1) -> int:
     """
     if num_steps % multiple:
         return num_steps
-    for size in range(max(multiple, min(requested, num_steps) // multiple * multiple), 0, -multiple):
-        if num_steps % size == 0:
-            return size
-    return num_steps
+    largest = max(multiple, min(requested, num_steps) // multiple * multiple)
+    return next(size for size in range(largest, 0, -multiple) if num_steps % size == 0)  # ends at `multiple`
 
 
 def sweep_batch(
