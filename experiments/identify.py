@@ -1,10 +1,15 @@
-"""``fjsac-identify``: fit the arm's uncertain parameters to a logged closed-loop run.
+"""``fjsac-identify``: fit the arm's uncertain parameters to a logged run.
 
-Replays the logged run through the simulator (same gains, path, reference
-model) and fits the named parameters by Levenberg–Marquardt on JAX's
-forward-mode Jacobian (:mod:`fjsac_jax.identify`), or by CMA-ES on the same
-residual (``--method cmaes``). Writes a plant file of the fitted arm, the
-estimates with standard errors and correlations, a report and a figure.
+By default the fit is multiple shooting on the link side (:mod:`fjsac_jax.shooting`):
+the logged motor angles drive the links, so the noise, disturbances and torque
+limits of the loop the arm ran cannot bias it, and its standard errors come from
+the windows as independent clusters. ``--method replay`` fits the closed-loop replay instead
+(:mod:`fjsac_jax.identify`; right for an ideal loop, biased by noise in the loop),
+``--method cmaes`` the same replay by CMA-ES. Beside the fit, the closed loop
+(the gains, the path and the loop flags) is replayed on the fitted arm as a check
+of the stated loop (``--delay auto`` picks the delay by it), and the residuals
+are analysed for whiteness and correlation with the torque. Writes a plant file,
+the estimates with standard errors, a report and two figures.
 """
 
 from __future__ import annotations
@@ -24,20 +29,28 @@ from .common import jsonable, log, run_cli, versions
 
 #: Parameters fitted unless ``--fit`` names others.
 DEFAULT_FIT = ["k1", "k2", "payload"]
+#: Parameters that need the whole arm (the motor side) and so the logged torques.
+MOTOR_SIDE = ("motor_inertia", "motor_inertia1", "motor_inertia2")
+#: A fit whose cluster-robust standard errors exceed the white-residual ones by this factor says so.
+COLOURED = 3.0
+#: Fewer windows than this make the cluster-robust standard errors rough; the report says so.
+FEW_WINDOWS = 10
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``fjsac-identify``."""
     from fjsac_jax.identify import FIT_PARAMETERS
+    from fjsac_jax.shooting import WINDOW_S
 
     p = argparse.ArgumentParser(
         prog="fjsac-identify",
-        description="Identify your arm from a logged run under known gains: replay it in closed loop through the "
-        "simulator and fit the named parameters (Levenberg-Marquardt on JAX's Jacobian), with standard errors.",
+        description="Identify your arm from a logged run: fit the named parameters (default k1, k2, payload) "
+        "by multiple shooting on the logged signals, with standard errors that hold for a real loop's log, "
+        "check the stated loop by replaying it, and analyse the residuals.",
     )
     p.add_argument("--log", required=True, metavar="FILE.csv",
                    help="the logged run: a header row, a column t [s] from 0 strictly increasing (at most 1 kHz), and "
-                   "any of x, y [m], q1, q2, qm1, qm2 [rad], tau1, tau2 [N·m]")
+                   "any of x, y [m], q1, q2, qm1, qm2 [rad], tau1, tau2 [N·m] (the torques the motors received)")
     p.add_argument("--gains", help="the gains the run used (JSON; default: the paper's for --controller)")
     p.add_argument("--controller", choices=("DSAC", "DMSAC"), default="DSAC")
     add_path_option(p)
@@ -46,17 +59,53 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fit", nargs="+", default=DEFAULT_FIT, metavar="NAME",
                    help=f"parameters to fit (default {' '.join(DEFAULT_FIT)}): {', '.join(FIT_PARAMETERS)}; "
                    "stiffness in N·m/rad and payload in kg, inertias and masses as factors on the --plant values")
-    p.add_argument("--method", choices=("lm", "cmaes"), default="lm",
-                   help="'lm' (default): Levenberg-Marquardt on the forward-mode Jacobian over windows growing "
-                   "to the whole log; 'cmaes': pycma on the same residual (needs the compare extra)")
+    p.add_argument("--method", choices=("auto", "shooting", "replay", "cmaes"), default="auto",
+                   help="'shooting': multiple shooting, the logged motor angles driving the links (the motor "
+                   "inertias need the whole arm, driven by the logged torques); 'replay': Levenberg-Marquardt on the "
+                   "closed-loop replay of the whole log (consistent only for a loop without noise or disturbances, "
+                   "and then the more precise); 'auto' (default): shooting, then the replay from its estimate where "
+                   "the replay explains the log down to its sensor noise; 'cmaes': pycma on the replay (needs the "
+                   "compare extra)")
+    p.add_argument("--window", type=float, default=WINDOW_S, metavar="S",
+                   help=f"shooting window [s] (default {WINDOW_S:g})")
     p.add_argument("--start", choices=("auto", "plant"), default="auto",
                    help="'auto' (default): start from a linear least-squares fit of the equations of motion to the "
-                   "smoothed log (needs qm1, qm2, tau1, tau2 and q1, q2 or x, y; then one fit to the whole log), "
-                   "else from the --plant values with windows growing to the whole log; 'plant': always the latter")
+                   "smoothed log (needs qm1, qm2, tau1, tau2 and q1, q2 or x, y), else from the --plant values; "
+                   "'plant': always the latter (the replay then takes the log in windows growing to the whole run)")
+    g = p.add_argument_group("the loop the arm ran (for the closed-loop replay; default: the ideal loop of SPEC §6)")
+    g.add_argument("--control-rate", type=float, metavar="HZ",
+                   help="the controller ran at HZ with a zero-order hold (1/HZ a whole number of 1 ms steps)")
+    g.add_argument("--delay", default="0", metavar="N|auto",
+                   help="its measurement delay in control periods, or 'auto': try 0-4 and keep the one whose "
+                   "replay fits the log best (default 0)")
+    g.add_argument("--torque-limit", metavar="L or L1,L2", help="the motors clipped |τ_i| at L_i [N·m]")
+    g.add_argument("--log-start", type=float, default=0.0, metavar="T",
+                   help="where on the run the log's first sample sits [s] (a log cut from a run that started at "
+                   "rest on the path at 0; default 0)")
     p.add_argument("--budget-seconds", type=float, default=300.0, help="CMA-ES time budget (default 300 s)")
     p.add_argument("--seed", type=int, default=0, help="CMA-ES seed")
     p.add_argument("--out", default="results/identify", help="output folder (default results/identify)")
     return p
+
+
+def _replay_loop(args: argparse.Namespace, dt: float = 1e-3):
+    """The loop flags as a :class:`ReplayLoop` (the delay 0 for 'auto'), and whether the delay is 'auto'."""
+    from fjsac_jax.identify import ReplayLoop
+    from fjsac_jax.loop import loop_from_args
+
+    auto = args.delay == "auto"
+    try:
+        delay = 0 if auto else int(args.delay)
+    except ValueError:
+        raise ValueError(f"--delay must be a whole number of control periods >= 0 or 'auto', got {args.delay!r}") \
+            from None
+    flags = argparse.Namespace(noise=None, disturbance=None, torque_limit=args.torque_limit,
+                               control_rate=args.control_rate, delay=delay, seed=0)
+    loop, config, _ = loop_from_args(flags, dt)
+    if not (math.isfinite(args.log_start) and args.log_start >= 0):
+        raise ValueError(f"--log-start must be a time >= 0 s, got {args.log_start}")
+    limit = None if loop is None else tuple(float(v) for v in np.asarray(loop.torque_limit))
+    return ReplayLoop(config.get("control_period"), config["delay"], limit, float(args.log_start)), auto
 
 
 def _inputs(args: argparse.Namespace):
@@ -64,6 +113,7 @@ def _inputs(args: argparse.Namespace):
     import fjsac_jax as fj
     from fjsac_jax.identify import check_fit_names
     from fjsac_jax.logs import load_log
+    from fjsac_jax.shooting import check_subsystem
 
     names = check_fit_names(args.fit)
     base = plant_from_option(args.plant)
@@ -73,63 +123,217 @@ def _inputs(args: argparse.Namespace):
             raise ValueError(f"{args.gains} holds {controller} gains, not --controller {args.controller}")
     else:
         gains = fj.paper_gains(args.controller)
+    loop, auto = _replay_loop(args)
     run_log = load_log(args.log)
-    trajectory = fj.path_from_option(args.path, float(run_log.t[-1]), base)
+    trajectory = fj.path_from_option(args.path, loop.log_start + float(run_log.t[-1]), base)
     if args.method == "cmaes" and not args.budget_seconds > 0:
         raise ValueError(f"--budget-seconds must be > 0, got {args.budget_seconds}")
-    return names, base, gains, run_log, trajectory
+    if args.method in ("auto", "shooting"):
+        if not (math.isfinite(args.window) and args.window > 0):
+            raise ValueError(f"--window must be a time > 0 s, got {args.window}")
+        check_subsystem(_subsystem(names), names, run_log.columns)
+    return names, base, gains, run_log, trajectory, loop, auto
+
+
+def _subsystem(names: list[str]) -> str:
+    return "arm" if any(n in MOTOR_SIDE for n in names) else "link"
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
-    """Fit, then write plant.json, identification.json / .md and fit.png."""
+    """Fit, check the loop, analyse the residuals, then write plant.json, identification.json / .md and figures."""
     import fjsac_jax as fj
     from fjsac_jax.gains import write_json_atomic
-    from fjsac_jax.identify import make_problem, plant_with, start_values
+    from fjsac_jax.identify import plant_with, start_values
+    from fjsac_jax.loopcheck import rate_warnings
 
     t_start = time.perf_counter()
-    names, base, gains, run_log, trajectory = _inputs(args)
+    names, base, gains, run_log, trajectory, loop, auto = _inputs(args)
+    warnings = rate_warnings(run_log, loop.control_period, 1e-3)
+    for w in warnings:
+        log(f"warning: {w}")
+    shooting = f"multiple shooting ({_subsystem(names)} side, {args.window:g} s windows)"
+    how = {"auto": shooting + ", then the closed-loop replay if it explains the log", "shooting": shooting,
+           "replay": "Levenberg-Marquardt on the closed-loop replay", "cmaes": "CMA-ES on the closed-loop replay"}
     log(f"{run_log.source}: {len(run_log.t)} samples over {run_log.t[-1]:g} s of {', '.join(run_log.columns)}; "
-        f"fitting {', '.join(names)} by {'Levenberg-Marquardt' if args.method == 'lm' else 'CMA-ES'}")
-    problem = make_problem(base, names, run_log, gains, args.controller, trajectory, args.beta)
+        f"fitting {', '.join(names)} by {how[args.method]}")
     start = start_values(base, names)
-    from fjsac_jax.identify import WINDOWS, EquationErrorStart, equation_error_start
-
-    if args.start == "auto":
-        first = equation_error_start(base, names, run_log, start)
-        if first.used:
-            log("equation-error start (" + first.reason + "): " +
-                ", ".join(f"{n} {v:.5g}" for n, v in zip(names, first.values, strict=True)))
-        else:
-            log(f"no equation-error start ({first.reason}); starting from the --plant values")
-    else:
-        first = EquationErrorStart(start, False, "--start plant", 0.0)
-    # From the equation-error estimate one fit to the whole log converges (measured on logs of arms far from
-    # the start); from the plant values the log is taken in growing windows.
-    windows = () if first.used else WINDOWS
-    if args.method == "lm":
-        from fjsac_jax.identify import fit
-
-        result = fit(problem, first.values, windows=windows, progress=log)
-        history = [{"seconds": None, "values": s["values"], "window_end_s": s["window_end_s"]}
-                   for s in result.stages]
-    else:
-        result, history = _fit_cmaes(problem, first.values, args.budget_seconds, args.seed)
-    fitted = fj.validate_plant(fj.PlantParams(*(np.asarray(a) for a in plant_with(base, names, result.values))))
-    report = _report_dict(args, names, base, fitted, start, result, history, run_log,
+    first = _first_estimate(args, base, names, run_log, start)
+    if auto and args.method in ("replay", "cmaes"):  # the replay's delay first, on the starting estimate
+        loop = loop._replace(delay=_pick_delay(args, base, names, first.values, run_log, gains, trajectory, loop)[1])
+    fit = _fit(args, args.method, names, base, run_log, gains, trajectory, loop, first)
+    check, loop = _loop_check(args, base, names, fit["values"], run_log, gains, trajectory, loop, auto)
+    if args.method == "auto" and _replay_explains(check, loop, fit):
+        log("the closed-loop replay explains the log down to its sensor noise: refining by the replay")
+        shot = fit
+        fit = _fit(args, "replay", names, base, run_log, gains, trajectory, loop, first._replace(values=shot["values"],
+                                                                                                  used=True))
+        fit["shooting_estimate"] = {n: {"value": float(v), "std_error": float(e)} for n, v, e in
+                                    zip(names, shot["values"], shot["std_errors"], strict=True)}
+        check, loop = _loop_check(args, base, names, fit["values"], run_log, gains, trajectory, loop, False)
+    warnings += _trust(args, fit, check, loop, auto)
+    fitted = fj.validate_plant(fj.PlantParams(*(np.asarray(a) for a in plant_with(base, names, fit["values"]))))
+    report = _report_dict(args, names, base, fitted, start, fit, run_log, loop, check, warnings, first,
                           time.perf_counter() - t_start)
-    report["equation_error_start"] = {"used": first.used, "how": first.reason, "seconds": first.seconds,
-                                      "values": dict(zip(names, np.asarray(first.values, float).tolist(),
-                                                         strict=True))}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     fj.save_plant(out / "plant.json", fitted)
     write_json_atomic(out / "identification.json", jsonable(report))
     _markdown(out / "identification.md", report)
-    _figure(out / "fit.png", problem, start, result.values, run_log)
-    for name in result.undetermined:
-        log(f"warning: the log does not determine {name} (standard error {report['estimates'][name]['std_error']:.3g}"
-            f" against a value of {report['estimates'][name]['value']:.4g}); keep it uncertain when you tune")
+    _figure(out / "fit.png", fit["plot"])
+    _residual_figure(out / "residuals.png", fit["analysis"])
+    for w in warnings[len(rate_warnings(run_log, loop.control_period, 1e-3)):]:
+        log(f"warning: {w}")
     return report
+
+
+def _first_estimate(args, base, names, run_log, start):
+    from fjsac_jax.identify import EquationErrorStart, equation_error_start
+
+    if args.start == "plant":
+        return EquationErrorStart(start, False, "--start plant", 0.0)
+    first = equation_error_start(base, names, run_log, start)
+    if first.used:
+        log("equation-error start (" + first.reason + "): " +
+            ", ".join(f"{n} {v:.5g}" for n, v in zip(names, first.values, strict=True)))
+    else:
+        log(f"no equation-error start ({first.reason}); starting from the --plant values")
+    return first
+
+
+def _fit(args, method, names, base, run_log, gains, trajectory, loop, first) -> dict[str, Any]:
+    """A method's fit as one dict: values, standard errors, residuals and what the figures need."""
+    if method in ("auto", "shooting"):
+        return _fit_shooting(args, names, base, run_log, first)
+    from fjsac_jax.identify import WINDOWS, fit, make_problem, to_internal
+
+    problem = make_problem(base, names, run_log, gains, args.controller, trajectory, args.beta, loop=loop)
+    if method == "replay":
+        # From the equation-error estimate one fit to the whole log converges; from the plant values the log is
+        # taken in growing windows.
+        result = fit(problem, first.values, windows=() if first.used else WINDOWS, progress=log)
+        history = [{"seconds": None, "values": s["values"], "window_end_s": s["window_end_s"]} for s in result.stages]
+    else:
+        result, history = _fit_cmaes(problem, first.values, args.budget_seconds, args.seed)
+    sim = np.asarray(problem.columns(to_internal(names, result.values))[0])
+    start_sim = np.asarray(problem.columns(to_internal(names, first.values))[0])
+    res = sim - problem.replay.measured
+    analysis = _analysis(res[None], np.ones((1, len(run_log.t))), problem.replay.columns, run_log, len(run_log.t), 1)
+    return {"method": method, "values": result.values, "std_errors": result.std_errors,
+            "white_std_errors": result.white_std_errors,
+            "correlation": result.correlation, "noise": result.noise, "residual_rms": result.residual_rms,
+            "undetermined": result.undetermined, "condition": result.condition, "iterations": result.iterations,
+            "seconds": result.seconds, "windows": None, "history": history, "stages": result.stages,
+            "analysis": analysis,
+            "plot": {"t": run_log.t, "columns": problem.replay.columns, "measured": problem.replay.measured,
+                     "start": start_sim, "fitted": sim}}
+
+
+def _fit_shooting(args, names, base, run_log, first) -> dict[str, Any]:
+    from fjsac_jax.identify import UNDETERMINED, to_internal
+    from fjsac_jax.shooting import fit_shooting, make_shooting_problem, make_windows
+
+    sub = _subsystem(names)
+    hold = sub == "arm" and args.control_rate is not None and float(np.median(np.diff(run_log.t))) <= \
+        1.0 / args.control_rate + 1e-9
+    windows = make_windows(base, run_log, 1e-3, args.window, sub, hold)
+    problem = make_shooting_problem(base, names, windows, 1e-3)
+    result = fit_shooting(problem, first.values, progress=log)
+    size = windows.measured.shape[1]
+    undetermined = [n for n, v, s in zip(names, result.values, result.std_errors, strict=True)
+                    if not np.isfinite(s) or s > UNDETERMINED * (1.0 if n == "payload" else abs(v))]
+    analysis = _analysis(result.residuals, windows.mask, windows.columns, run_log, size, windows.measured.shape[0])
+    fitted = np.asarray(problem.predict(to_internal(names, result.values), result.delta))
+    started = np.asarray(problem.predict(to_internal(names, first.values), np.zeros_like(result.delta)))
+    count = len(run_log.t)
+
+    def series(a):  # windows back to the log's samples (NaN at each window's end, so lines break there)
+        flat = a.reshape(-1, a.shape[-1]).copy()
+        flat[size - 1::size] = np.nan
+        return flat[:count]
+
+    t = (windows.t0[:, None] + (run_log.t[1] - run_log.t[0]) * np.arange(size)[None]).reshape(-1)[:count]
+    measured = windows.measured.reshape(-1, windows.measured.shape[-1])[:count]
+    return {"method": "shooting", "values": result.values, "std_errors": result.std_errors,
+            "white_std_errors": result.white_std_errors,
+            "correlation": result.correlation, "noise": result.noise, "residual_rms": result.residual_rms,
+            "undetermined": undetermined, "condition": result.condition, "iterations": result.evaluations,
+            "seconds": result.seconds, "windows": int(windows.measured.shape[0]), "window_s": args.window,
+            "subsystem": sub, "history": [], "stages": [], "analysis": analysis,
+            "plot": {"t": t, "columns": windows.columns, "measured": measured, "start": series(started),
+                     "fitted": series(fitted)}}
+
+
+def _analysis(residuals, mask, columns, run_log, size: int, count: int) -> dict[str, Any]:
+    """The residual analysis against the logged torques (the arm's input), windowed like the fit."""
+    from fjsac_jax.residuals import correlation_analysis, window_series
+
+    if "tau1" in run_log.columns and "tau2" in run_log.columns:
+        tau = np.stack([run_log.columns["tau1"], run_log.columns["tau2"]], axis=1)
+        inputs, input_names = window_series(tau, size, count), ["tau1", "tau2"]
+    else:
+        inputs, input_names = np.zeros(residuals.shape[:2] + (0,)), []
+    return correlation_analysis(residuals, mask, list(columns), inputs, input_names)
+
+
+def _replay_explains(check, loop, fit) -> bool:
+    from fjsac_jax.loopcheck import replay_explains
+
+    return replay_explains(check, loop.delay, fit["noise"])
+
+
+def _pick_delay(args, base, names, values, run_log, gains, trajectory, loop):
+    from fjsac_jax.loopcheck import AUTO_DELAYS, replay_check
+
+    check = replay_check(base, names, values, run_log, gains, args.controller, trajectory, args.beta, loop,
+                         AUTO_DELAYS)
+    shown = ", ".join(f"{c['delay']}: " + ("diverged" if c["diverged"] else f"{c['score']:.3f}")
+                      for c in check["candidates"])
+    log(f"--delay auto, replay score per delay (lower fits better): {shown} -> delay {check['best']}")
+    return check, check["best"]
+
+
+def _loop_check(args, base, names, values, run_log, gains, trajectory, loop, auto):
+    """The closed-loop replay on the fitted arm: each candidate delay with ``auto``, else the stated one."""
+    from fjsac_jax.loopcheck import AUTO_DELAYS, replay_check
+
+    if auto:
+        check, best = _pick_delay(args, base, names, values, run_log, gains, trajectory, loop)
+        return check, loop._replace(delay=best)
+    check = replay_check(base, names, values, run_log, gains, args.controller, trajectory, args.beta, loop)
+    if args.method in ("auto", "shooting"):  # the neighbouring delays too: a stated delay the log contradicts
+        neighbours = tuple(d for d in AUTO_DELAYS if abs(d - loop.delay) == 1)
+        more = replay_check(base, names, values, run_log, gains, args.controller, trajectory, args.beta, loop,
+                            neighbours)
+        check["candidates"] = sorted(check["candidates"] + more["candidates"], key=lambda c: c["delay"])
+        check["best"] = min(check["candidates"], key=lambda c: c["score"])["delay"]
+    return check, loop
+
+
+def _trust(args, fit, check, loop, auto) -> list[str]:
+    """Plain warnings where the fit or the stated loop is not to be trusted."""
+    out = list(fit["analysis"]["flags"])
+    stated = [c for c in check["candidates"] if c["delay"] == loop.delay][0]
+    best = min(check["candidates"], key=lambda c: c["score"])
+    if not auto and best["delay"] != loop.delay and best["score"] < stated["score"] - 0.05:
+        out.append(f"the closed-loop replay fits the log better with --delay {best['delay']} than with the stated "
+                   f"--delay {loop.delay} (score {best['score']:.3f} against {stated['score']:.3f}); check the loop "
+                   "flags (--delay auto tries 0-4)")
+    if stated["diverged"]:
+        out.append("the closed-loop replay of the stated loop diverges on the fitted arm: the gains, the path or "
+                   "the loop flags are not the ones the log was made with")
+    ratio = np.asarray(fit["std_errors"]) / np.maximum(np.asarray(fit["white_std_errors"]), 1e-300)
+    if fit["method"] == "shooting" and np.max(ratio) > COLOURED:
+        out.append(f"the residuals are far from white noise (standard errors {np.max(ratio):.1f}x those white "
+                   "noise would give): the errors account for it, but look at residuals.png")
+    if fit["windows"] is not None and fit["windows"] < FEW_WINDOWS:
+        out.append(f"the standard errors rest on {fit['windows']} windows of {fit['window_s']:g} s: rough; a longer "
+                   f"log (at least {FEW_WINDOWS} windows) makes them reliable")
+    if args.method in ("replay", "cmaes") and not _replay_explains(check, loop, fit):
+        out.append("the closed-loop replay is consistent only for a log from a loop without noise or disturbances; "
+                   "for a real loop's log the default --method shooting is (docs/identification.md)")
+    for name in fit["undetermined"]:
+        out.append(f"the log does not determine {name}: keep it uncertain when you tune")
+    return out
 
 
 def _fit_cmaes(problem, start: np.ndarray, budget: float, seed: int):
@@ -172,7 +376,8 @@ def _fit_cmaes(problem, start: np.ndarray, budget: float, seed: int):
     return result._replace(seconds=time.perf_counter() - t0, iterations=generation), history
 
 
-def _report_dict(args, names, base, fitted, start, result, history, run_log, seconds: float) -> dict[str, Any]:
+def _report_dict(args, names, base, fitted, start, fit, run_log, loop, check, warnings, first,
+                 seconds: float) -> dict[str, Any]:
     import fjsac_jax as fj
     from fjsac_jax.identify import FIT_PARAMETERS
 
@@ -180,20 +385,35 @@ def _report_dict(args, names, base, fitted, start, result, history, run_log, sec
     for i, name in enumerate(names):
         _, unit = FIT_PARAMETERS[name]
         physical = _physical(name, base)
-        estimates[name] = {"value": float(result.values[i]), "std_error": float(result.std_errors[i]), "unit": unit,
-                           "start": float(start[i]),
+        value, se = float(fit["values"][i]), float(fit["std_errors"][i])
+        estimates[name] = {"value": value, "std_error": se, "white_noise_std_error": float(fit["white_std_errors"][i]),
+                           "unit": unit, "start": float(start[i]),
                            # Factors refer to the --plant value: these are the physical ones.
-                           "physical_value": None if physical is None else float(result.values[i] * physical[0]),
-                           "physical_std_error": None if physical is None else float(result.std_errors[i] *
-                                                                                     physical[0]),
+                           "physical_value": None if physical is None else value * physical[0],
+                           "physical_std_error": None if physical is None else se * physical[0],
                            "physical_unit": None if physical is None else physical[1],
-                           "determined": name not in result.undetermined}
+                           "determined": name not in fit["undetermined"]}
+    analysis = {k: v for k, v in fit["analysis"].items()}
     return {"log": run_log.source, "samples": len(run_log.t), "duration_s": float(run_log.t[-1]),
-            "columns": list(run_log.columns), "method": args.method, "fit": names, "estimates": estimates,
-            "correlation": result.correlation.tolist(), "noise": result.noise, "residual_rms": result.residual_rms,
-            "undetermined": result.undetermined, "condition_number": result.condition,
-            "iterations": result.iterations, "fit_seconds": result.seconds, "seconds": seconds,
-            "stages": result.stages, "history": history, "seed": args.seed if args.method == "cmaes" else None,
+            "columns": list(run_log.columns), "method": args.method, "method_used": fit["method"],
+            "shooting_estimate": fit.get("shooting_estimate"),
+            "shooting": None if fit["method"] != "shooting" else {
+                "subsystem": fit["subsystem"], "window_s": fit["window_s"], "windows": fit["windows"]},
+            "fit": names, "estimates": estimates,
+            "correlation": np.asarray(fit["correlation"]).tolist(), "noise": fit["noise"],
+            "residual_rms": fit["residual_rms"], "undetermined": fit["undetermined"],
+            "condition_number": fit["condition"], "iterations": fit["iterations"], "fit_seconds": fit["seconds"],
+            "seconds": seconds, "stages": fit["stages"], "history": fit["history"],
+            "seed": args.seed if args.method == "cmaes" else None,
+            "loop": {"control_rate_hz": None if loop.control_period is None else 1.0 / loop.control_period,
+                     "delay": loop.delay, "delay_auto": args.delay == "auto",
+                     "torque_limit": None if loop.torque_limit is None else list(loop.torque_limit),
+                     "log_start_s": loop.log_start},
+            "loop_check": check, "residual_analysis": analysis, "warnings": warnings,
+            "trusted": not warnings,
+            "equation_error_start": {"used": first.used, "how": first.reason, "seconds": first.seconds,
+                                     "values": dict(zip(names, np.asarray(first.values, float).tolist(),
+                                                        strict=True))},
             "start_plant": {"file": args.plant, "values": fj.plant_to_dict(base)},
             "fitted_plant": fj.plant_to_dict(fitted), "gains": args.gains or "paper", "controller": args.controller,
             "path": args.path, "beta": args.beta, "versions": versions()}
@@ -210,70 +430,151 @@ def _physical(name: str, base) -> tuple[float, str] | None:
     return None
 
 
+def _describe_loop(loop: dict[str, Any]) -> str:
+    rate = "every 1 ms step" if loop["control_rate_hz"] is None else f"{loop['control_rate_hz']:g} Hz"
+    limit = "no torque limit" if loop["torque_limit"] is None else f"torque limit {loop['torque_limit']} N·m"
+    auto = " (picked by --delay auto)" if loop["delay_auto"] else ""
+    start = f", log from t = {loop['log_start_s']:g} s of the run" if loop["log_start_s"] else ""
+    return f"control {rate}, delay {loop['delay']} period(s){auto}, {limit}{start}"
+
+
 def _markdown(path: Path, report: dict[str, Any]) -> None:
     from fjsac_jax.identify import FIT_PARAMETERS
+    from fjsac_jax.logs import LOG_COLUMNS
 
+    sh = report["shooting"]
+    if sh:
+        side = ("link side (the logged motor angles drive the links)" if sh["subsystem"] == "link" else
+                "whole arm (the logged torques drive it)")
+        method = f"multiple shooting on the {side}, {sh['windows']} windows of {sh['window_s']:g} s"
+    elif report["shooting_estimate"]:
+        method = ("multiple shooting, then Levenberg-Marquardt on the closed-loop replay (the replay explains the "
+                  "log down to its sensor noise, so the loop ran without noise that matters)")
+    else:
+        method = {"replay": "Levenberg-Marquardt on the closed-loop replay",
+                  "cmaes": "CMA-ES on the closed-loop replay"}[report["method"]]
     lines = [f"# Identification from {report['log']}", "",
-             f"{report['samples']} samples over {report['duration_s']:g} s of {', '.join(report['columns'])}, "
-             f"replayed in closed loop ({report['controller']}, gains {report['gains']}, path {report['path']}, "
-             f"β = {report['beta']:g}); method {report['method']}, {report['iterations']} "
-             f"{'Jacobian evaluations' if report['method'] == 'lm' else 'generations'}, {report['seconds']:.1f} s "
-             "in all.", ""]
+             f"{report['samples']} samples over {report['duration_s']:g} s of {', '.join(report['columns'])}; "
+             f"{method}; {report['seconds']:.1f} s in all.", "",
+             f"The loop the log was made on: {report['controller']}, gains {report['gains']}, path {report['path']}, "
+             f"β = {report['beta']:g}, {_describe_loop(report['loop'])}.", ""]
+    if report["warnings"]:
+        lines += ["## Warnings", ""] + [f"* {w}" for w in report["warnings"]] + [""]
+    else:
+        lines += ["No warnings: the residuals look like sensor noise and the stated loop explains the log.", ""]
     first = report["equation_error_start"]
-    lines += [f"Started from a linear least-squares fit of the equations of motion to the smoothed log "
-              f"({first['how']}, {first['seconds']:.1f} s), then fitted to the whole log." if first["used"] else
-              f"Started from the --plant values ({first['how']}), the log taken in windows growing to the whole run.",
-              "", "| parameter | --plant value | equation-error estimate | estimate | standard error | unit | "
+    se_note = ("cluster-robust over the windows (they hold for coloured residuals), at least the white-noise ones"
+               if sh else "cluster-robust over 4 s blocks of the log, at least the white-noise ones")
+    lines += ["| parameter | --plant value | equation-error start | estimate | standard error | unit | "
               "determined by the log |", "|---|---|---|---|---|---|---|"]
     for name, e in report["estimates"].items():
         ee = f"{first['values'][name]:.5g}" if first["used"] else "—"
         lines.append(f"| {name} ({FIT_PARAMETERS[name][0]}) | {e['start']:.5g} | {ee} | {e['value']:.5g} | "
                      f"{e['std_error']:.3g} | {e['unit']} | {'yes' if e['determined'] else '**no**'} |")
-    if report["undetermined"]:
-        lines += ["", f"**Not determined by this log:** {', '.join(report['undetermined'])} (standard error above "
-                  "the value, or a near-singular Jacobian). Keep them uncertain when you tune "
-                  "(`fjsac-tune --uncertain-from identification.json` does)."]
+    lines += ["", f"Standard errors: {se_note}."]
+    lines.append("White-noise standard errors for comparison: " + ", ".join(
+        f"{n} {e['white_noise_std_error']:.3g}" for n, e in report["estimates"].items()) + ".")
+    if report["shooting_estimate"]:
+        lines.append("Multiple shooting alone gave " + ", ".join(
+            f"{n} {e['value']:.5g} ± {e['std_error']:.3g}" for n, e in report["shooting_estimate"].items()) + ".")
     names = list(report["estimates"])
     lines += ["", "## Correlation of the estimates", "", "| | " + " | ".join(names) + " |",
               "|---|" + "---|" * len(names)]
     for name, row in zip(names, report["correlation"], strict=True):
         lines.append(f"| {name} | " + " | ".join(f"{v:+.2f}" for v in row) + " |")
-    lines += ["", "## Residuals", "", "| column | estimated noise | residual RMS |", "|---|---|---|"]
-    from fjsac_jax.logs import LOG_COLUMNS
-
+    lines += ["", "## Residuals of the fit", "", "| column | estimated noise | residual RMS | autocorrelation, lags "
+              "1-25 outside the 99 % bound | largest cross-correlation with the torque, input leading (bound) |",
+              "|---|---|---|---|---|"]
+    analysis = report["residual_analysis"]
     for column, rms in report["residual_rms"].items():
         unit = LOG_COLUMNS[column][1]
-        lines.append(f"| {column} | {report['noise'][column]:.3g} {unit} | {rms:.3g} {unit} |")
+        entry = analysis["columns"].get(column)
+        cross = "—"
+        if entry and entry["cross"]:
+            lags = np.asarray(analysis["cross_lags"])
+            parts = []
+            for u, c in entry["cross"].items():
+                values = np.where(lags > 0, np.abs(c["correlation"]), 0.0)
+                k = int(np.argmax(values))
+                parts.append(f"{u}: {c['correlation'][k]:+.3f} at {lags[k]} (±{c['bound']:.3f})")
+            cross = "; ".join(parts)
+        outside = "—" if entry is None else f"{entry['autocorrelation_outside']} of {len(analysis['lags']) - 1}"
+        lines.append(f"| {column} | {report['noise'][column]:.3g} {unit} | {rms:.3g} {unit} | {outside} | {cross} |")
+    lines += ["", "`residuals.png` draws the correlations with their bounds.", "",
+              "## The closed-loop replay on the fitted arm", "",
+              "The stated gains, path and loop replayed without noise from rest, RMS residual per column "
+              "(a loop that ran with noise leaves some the replay cannot remove; a wrong delay leaves more). "
+              "Score: the mean log of the column RMS, lower is better.", ""]
+    cols = list(report["loop_check"]["candidates"][0]["residual_rms"])
+    lines += ["| delay | score | " + " | ".join(cols) + " |", "|---|---|" + "---|" * len(cols)]
+    for c in report["loop_check"]["candidates"]:
+        mark = " (used)" if c["delay"] == report["loop"]["delay"] else ""
+        score = "diverged" if c["diverged"] else f"{c['score']:.3f}"
+        lines.append(f"| {c['delay']}{mark} | {score} | " + " | ".join(
+            f"{c['residual_rms'][k]:.3g}" for k in cols) + " |")
     lines += ["", "The fitted arm is in `plant.json` (`--plant plant.json` in every command)."]
     path.write_text("\n".join(lines) + "\n")
 
 
-def _figure(path: Path, problem, start: np.ndarray, values: np.ndarray, run_log) -> None:
+def _figure(path: Path, plot: dict[str, Any]) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from fjsac_jax.identify import to_internal
     from fjsac_jax.logs import LOG_COLUMNS
     from tuning.plots import save_figure
 
-    names, replay = problem.names, problem.replay
-    sims = {label: np.asarray(problem.columns(to_internal(names, v))[0]) for label, v in
-            (("starting model", start), ("fitted", values))}
-    cols = replay.columns
+    cols = plot["columns"]
     fig, axes = plt.subplots(len(cols), 1, figsize=(11, 2.1 * len(cols) + 0.8), sharex=True, squeeze=False)
     for i, c in enumerate(cols):
         ax = axes[i, 0]
-        ax.plot(replay.t, replay.measured[:, i], ".", ms=1.5, color="0.5", label="measured")
-        ax.plot(replay.t, sims["starting model"][:, i], "C0-", lw=0.9, label="starting model")
-        ax.plot(replay.t, sims["fitted"][:, i], "C3-", lw=1.0, label="fitted")
+        ax.plot(plot["t"], plot["measured"][:, i], ".", ms=1.5, color="0.5", label="measured")
+        ax.plot(plot["t"], plot["start"][:, i], "C0-", lw=0.9, label="starting model")
+        ax.plot(plot["t"], plot["fitted"][:, i], "C3-", lw=1.0, label="fitted")
         what, unit, _ = LOG_COLUMNS[c]
         ax.set_ylabel(f"{c} [{unit}]")
         ax.set_title(what, fontsize=9)
         if i == 0:
             ax.legend(fontsize=8, loc="upper right")
     axes[-1, 0].set_xlabel("t [s]")
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def _residual_figure(path: Path, analysis: dict[str, Any]) -> None:
+    """Per column: the residual's autocorrelation and its cross-correlation with each torque, with the 99 % bounds."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from tuning.plots import save_figure
+
+    cols = list(analysis["columns"])
+    lags, cross_lags = np.asarray(analysis["lags"]), np.asarray(analysis["cross_lags"])
+    fig, axes = plt.subplots(len(cols), 2, figsize=(11, 1.9 * len(cols) + 0.9), squeeze=False, sharex="col")
+    for i, c in enumerate(cols):
+        entry = analysis["columns"][c]
+        ax = axes[i, 0]
+        ax.bar(lags[1:], np.asarray(entry["autocorrelation"])[1:], color="C0", width=0.7)
+        ax.axhspan(-entry["autocorrelation_bound"], entry["autocorrelation_bound"], color="0.85", zorder=0)
+        ax.set_ylabel(c)
+        ax.set_ylim(-1, 1)
+        ax = axes[i, 1]
+        for j, (u, v) in enumerate(entry["cross"].items()):
+            ax.plot(cross_lags, v["correlation"], f"C{j + 1}.-", ms=3, lw=0.8, label=u)
+            ax.axhline(v["bound"], color=f"C{j + 1}", ls=":", lw=0.8)
+            ax.axhline(-v["bound"], color=f"C{j + 1}", ls=":", lw=0.8)
+        ax.axvline(0, color="0.6", lw=0.6)
+        ax.set_ylim(-1, 1)
+        if i == 0:
+            axes[i, 0].set_title("autocorrelation of the residual (99 % bound shaded)", fontsize=9)
+            ax.set_title("cross-correlation with the torque (lag > 0: torque leads; 99 % bounds dotted)", fontsize=9)
+            if entry["cross"]:
+                ax.legend(fontsize=8, loc="upper right")
+    axes[-1, 0].set_xlabel("lag [samples]")
+    axes[-1, 1].set_xlabel("lag [samples]")
     fig.tight_layout()
     save_figure(fig, path)
 

@@ -14,7 +14,7 @@ from .compilation import use_compilation_cache
 from .config import SimConfig
 from .gains import CONTROLLERS, load_gains, paper_gains
 from .logs import LOG_COLUMNS, save_log
-from .loop import add_loop_options, loop_from_args, parse_sigmas
+from .loop import add_loop_options, loop_draws, loop_from_args, parse_sigmas
 from .params import add_plant_option, plant_from_option, validate_plant
 from .paths import add_path_option, lap_path, path_from_option
 from .simulate import simulate
@@ -53,7 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help=f"measured columns, any of {','.join(LOG_COLUMNS)} (default x,y,qm1,qm2,tau1,tau2)")
     g.add_argument("--log-noise", default="pos=0,angle=0,torque=0", metavar="pos=S,angle=S,torque=S",
                    help="standard deviation of white Gaussian sensor noise added to the log: pos on x, y [m], "
-                   "angle on q1, q2, qm1, qm2 [rad], torque on tau1, tau2 [N·m] (default none)")
+                   "angle on q1, q2, qm1, qm2 [rad], torque on tau1, tau2 [N·m] (default none); with the loop's "
+                   "--noise pos, x and y are logged as the controller measured them instead")
+    g.add_argument("--log-start", type=float, default=0.0, metavar="T",
+                   help="start the log T seconds into the run (a log cut from a moving arm; its times restart at 0)")
     add_loop_options(p)
     return p
 
@@ -81,17 +84,50 @@ def _log_settings(args, dt: float) -> tuple[int, list[str], dict[str, float]]:
     return round(every), columns, sigma
 
 
-def _write_log(path: str, rollout, every: int, columns: list[str], sigma: dict[str, float], seed: int) -> int:
-    """The rollout's rows every ``every`` steps, with seeded Gaussian noise, as a log CSV; returns the sample count."""
-    y, q, q_m, tau = (np.asarray(getattr(rollout, n))[::every] for n in ("y", "q", "q_m", "tau"))
+def _write_log(path: str, rollout, every: int, columns: list[str], sigma: dict[str, float], seed: int,
+               start: int = 0, measured_xy: np.ndarray | None = None) -> int:
+    """The rollout's rows every ``every`` steps from step ``start``, as a log CSV; returns the sample count.
+
+    Seeded Gaussian noise of ``sigma`` is added to each column, except x, y when ``measured_xy``
+    (the controller's own noisy position samples, (steps, 2)) is given: those are logged as it had them.
+    """
+    rows = slice(start, None, every)
+    y, q, q_m, tau = (np.asarray(getattr(rollout, n))[rows] for n in ("y", "q", "q_m", "tau"))
     clean = {"x": y[:, 0], "y": y[:, 1], "q1": q[:, 0], "q2": q[:, 1], "qm1": q_m[:, 0], "qm2": q_m[:, 1],
              "tau1": tau[:, 0], "tau2": tau[:, 1]}
     rng = np.random.default_rng(seed)
     noisy = {c: clean[c] + sigma[c] * rng.standard_normal(clean[c].shape) for c in columns}
+    if measured_xy is not None:
+        for i, c in enumerate(("x", "y")):
+            if c in noisy:
+                noisy[c] = measured_xy[rows, i]
+    t = np.asarray(rollout.t)[rows]
     tmp = f"{path}.tmp"
-    save_log(tmp, np.asarray(rollout.t)[::every], noisy)
+    save_log(tmp, t - t[0], noisy)
     os.replace(tmp, path)
-    return len(clean["x"])
+    return len(t)
+
+
+def controller_positions(rollout, loop, config: SimConfig, key) -> np.ndarray:
+    """(steps, 2): the end-effector position the controller last measured at each step (its noisy sample).
+
+    The measurement of control instant c is taken at step c·N (N steps a period) with
+    the draws of :func:`fjsac_jax.loop_draws`; between instants a logger holds the last one.
+    """
+    y = np.asarray(rollout.y)
+    steps, every = y.shape[0], config.control_every
+    noise, _ = loop_draws(key, steps, every, config.dt, float(loop.disturbance_time))
+    instant = np.arange(steps) // every
+    return y[instant * every, :2] + float(loop.noise_pos) * noise[instant, :2]
+
+
+def _log_start(args, config: SimConfig) -> int:
+    """``--log-start`` checked, in steps."""
+    start = args.log_start / config.dt
+    if not (np.isfinite(args.log_start) and 0 <= args.log_start < config.duration) or abs(start - round(start)) > 1e-6:
+        raise ValueError(f"--log-start must be a whole number of steps dt = {config.dt:g} s in [0, "
+                         f"{config.duration:g}) s, got {args.log_start}")
+    return round(start)
 
 
 def _shown(name: str, value):
@@ -144,11 +180,15 @@ def main(argv: list[str] | None = None) -> int:
         config = SimConfig(dt=args.dt, duration=duration, beta=args.beta, controller=controller,
                            record_gains=args.laps > 1, **loop_config)
         log_settings = _log_settings(args, config.dt) if args.log else None
+        log_start = _log_start(args, config) if args.log else 0
         rollout = simulate(plant, gains, config, trajectory=trajectory, loop=loop, key=key)
         if bool(np.asarray(rollout.diverged)) and args.log:
             raise ValueError(f"the run diverged at t = {float(np.asarray(rollout.diverged_time)):g} s; "
                              f"no log written to {args.log}")
-        samples = _write_log(args.log, rollout, *log_settings, args.seed) if args.log else 0
+        measured_xy = None
+        if args.log and loop is not None and float(loop.noise_pos) > 0:
+            measured_xy = controller_positions(rollout, loop, config, key)
+        samples = _write_log(args.log, rollout, *log_settings, args.seed, log_start, measured_xy) if args.log else 0
     except (ValueError, OSError) as exc:
         print(f"fjsac-simulate: error: {exc}", file=sys.stderr)
         return 2
@@ -177,8 +217,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.out:
             print(f"saved {args.out}")
         if args.log:
-            print(f"saved {args.log} ({samples} samples at {args.log_rate:g} Hz of {args.log_columns}, "
-                  f"noise {args.log_noise}, seed {args.seed})")
+            xy = "x, y as the controller measured them, " if measured_xy is not None else ""
+            start = f", from t = {args.log_start:g} s of the run" if args.log_start else ""
+            print(f"saved {args.log} ({samples} samples at {args.log_rate:g} Hz of {args.log_columns}{start}, "
+                  f"{xy}noise {args.log_noise}, seed {args.seed})")
     return 1 if result["diverged"] else 0
 
 

@@ -14,8 +14,13 @@ first seconds of the log and grows the window to the whole run, each stage
 warm-started from the last (:data:`WINDOWS`). Every stage runs the full
 simulation with the samples beyond the window weighted 0, so one compiled
 program serves all of them. The noise level of each column is re-estimated
-from the residuals after each stage, and the standard errors come from
-``(JᵀJ)⁻¹`` at the solution.
+from the residuals after each stage; the standard errors are cluster-robust over
+blocks of the log (:func:`cluster_covariance`), with ``(JᵀJ)⁻¹ s²`` reported
+beside them.
+
+The replay runs the loop the log states (:class:`ReplayLoop`) but without its
+noise and disturbances, so it is consistent only for a log from a loop without
+them; :mod:`fjsac_jax.shooting` is the fit for a real loop's log.
 """
 
 from __future__ import annotations
@@ -34,6 +39,7 @@ from .config import SimConfig
 from .dynamics import coriolis_matrix, inverse_kinematics, mass_matrix
 from .gains import Gains
 from .logs import LOG_COLUMNS, RunLog
+from .loop import loop_settings
 from .params import PlantParams, validate_plant
 from .reference_model import reference_from_config
 from .simulate import prepare, rollout, static_config
@@ -60,6 +66,8 @@ PRIMARY = ("k", "k1", "k2", "payload")
 MAX_REWEIGHTINGS = 3
 #: The fit's windows [s]: it starts on the first seconds of the log and grows to the whole run.
 WINDOWS = (3.0, 6.0, 12.0, 24.0, 48.0)
+#: Blocks of the log [s] that the replay's standard errors take as independent.
+BLOCK_S = 4.0
 #: A parameter whose standard error exceeds this fraction of its value (or of 1 kg for the payload) is
 #: reported as not determined by the log.
 UNDETERMINED = 1.0
@@ -133,9 +141,12 @@ class Replay(NamedTuple):
     weight: np.ndarray  # (N,) interpolation weight of the next row
 
 
-def make_replay(log: RunLog, dt: float) -> Replay:
-    """Sample indices and interpolation weights of the log's times on the simulator's rows."""
-    pos = log.t / dt
+def make_replay(log: RunLog, dt: float, log_start: float = 0.0) -> Replay:
+    """Sample indices and interpolation weights of the log's times on the simulator's rows.
+
+    ``log_start``: where on the run (and the desired path) the log's first sample sits [s].
+    """
+    pos = (log.t + log_start) / dt
     lower = np.floor(pos + 1e-9).astype(np.int64)
     weight = np.clip(pos - lower, 0.0, 1.0)
     weight[weight < 1e-9] = 0.0
@@ -168,24 +179,40 @@ class Problem:
     batch_columns: Callable  # (B, P) u -> ((B, N, C), (B,) diverged), for black-box methods
 
 
+class ReplayLoop(NamedTuple):
+    """The loop the logged run ran, as the closed-loop replay needs it (the ideal loop by default)."""
+
+    control_period: float | None = None  # the controller's period [s]; None: every step
+    delay: int = 0  # measurement delay in control periods
+    torque_limit: tuple[float, float] | None = None  # the motors' limits [N·m]; None: none
+    log_start: float = 0.0  # where on the run the log's first sample sits [s] (the run starts at rest at 0)
+
+
 def make_problem(base: PlantParams, names: list[str], log: RunLog, gains: Gains, controller: str,
-                 trajectory: Trajectory, beta: float = 0.0, dt: float = 1e-3) -> Problem:
-    """The output-error problem of ``log`` replayed with ``gains`` on ``trajectory``.
+                 trajectory: Trajectory, beta: float = 0.0, dt: float = 1e-3,
+                 loop: ReplayLoop = ReplayLoop()) -> Problem:
+    """The output-error problem of ``log`` replayed with ``gains`` on ``trajectory`` in closed loop.
+
+    The replay runs the loop the arm ran (``loop``: the control period, the delay, the
+    torque limits), without noise or disturbances, from rest at t = 0; the log's samples
+    sit at ``loop.log_start`` on.
 
     Raises:
         ValueError: for bad names or inputs (as :func:`fjsac_jax.simulate`).
     """
     names = check_fit_names(names)
     base = validate_plant(base)
-    steps = int(math.floor(log.t[-1] / dt + 1e-9)) + 2  # rows up to and past the last sample
-    config = SimConfig(dt=dt, duration=steps * dt, controller=controller, beta=beta)
+    steps = int(math.floor((loop.log_start + log.t[-1]) / dt + 1e-9)) + 2  # rows up to and past the last sample
+    config = SimConfig(dt=dt, duration=steps * dt, controller=controller, beta=beta,
+                       control_period=loop.control_period, delay=loop.delay)
     base, gains, trajectory, reference = prepare(base, gains, config, trajectory, reference_from_config(config))
-    static = static_config(config)
-    replay = make_replay(log, dt)
+    settings = None if loop.torque_limit is None else loop_settings(torque_limit=jnp.asarray(loop.torque_limit))
+    static = static_config(config, realistic=settings is not None)
+    replay = make_replay(log, dt, loop.log_start)
 
     def columns(u):
         plant = plant_with(base, names, from_internal(names, u))
-        r = rollout(plant, gains, reference, trajectory, config.dt, config.divergence_bound, static)
+        r = rollout(plant, gains, reference, trajectory, config.dt, config.divergence_bound, static, settings)
         return simulated_columns(r, replay), r.diverged
 
     return Problem(names, base, replay, jax.jit(columns), jax.jit(_forward_jacobian(columns)),
@@ -218,6 +245,7 @@ class FitResult(NamedTuple):
     undetermined: list[str]  # parameters the log does not pin down
     condition: float  # condition number of JᵀJ at the solution
     seconds: float
+    white_std_errors: np.ndarray | None = None  # (P,) what (JᵀJ)⁻¹ s² would say (white residuals)
 
 
 def fit(problem: Problem, start: np.ndarray, *, windows: tuple[float, ...] = WINDOWS, max_iterations: int = 12,
@@ -291,13 +319,22 @@ def fit(problem: Problem, start: np.ndarray, *, windows: tuple[float, ...] = WIN
     jtj = jw.T @ jw
     dof = max(r.size - len(names), 1)
     scale = float(r @ r) / dof  # ≈ 1 when the noise levels are right
-    cov_u = np.linalg.pinv(jtj) * scale
+    white_u = np.linalg.pinv(jtj) * scale
+    # Blocks of BLOCK_S seconds of the log as the clusters of a cluster-robust covariance: it holds when the
+    # residuals are coloured (a loop that ran with noise leaves residuals the replay cannot remove).
+    block = np.repeat(np.floor(replay.t / BLOCK_S).astype(int), len(replay.columns))
+    groups = [np.flatnonzero(block == b) for b in np.unique(block)]
+    cov_u = cluster_covariance([jw[g] for g in groups], [r[g] for g in groups]) if len(groups) > 2 else white_u
     values = np.asarray(from_internal(names, u))
     # Chain rule to result units: d value / d u is the value itself for the log-fitted ones.
     grad = np.asarray([1.0 if n == "payload" else v for n, v in zip(names, values, strict=True)])
     cov = cov_u * np.outer(grad, grad)
-    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    corr = cov / np.maximum(np.outer(se, se), 1e-300)
+    white_se = np.sqrt(np.maximum(np.diag(white_u), 0.0)) * np.abs(grad)
+    # The larger of the two: a cluster-robust estimate over a few blocks is itself uncertain; white noise's
+    # is the floor.
+    se = np.maximum(np.sqrt(np.maximum(np.diag(cov), 0.0)), white_se)
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    corr = cov / np.maximum(np.outer(sd, sd), 1e-300)
     cond = float(np.linalg.cond(jtj))
     undetermined = [n for n, v, s in zip(names, values, se, strict=True)
                     if not np.isfinite(s) or s > UNDETERMINED * (1.0 if n == "payload" else abs(v))]
@@ -307,7 +344,31 @@ def fit(problem: Problem, start: np.ndarray, *, windows: tuple[float, ...] = WIN
     res = sim - replay.measured
     return FitResult(values, se, corr, {c: float(v) for c, v in zip(replay.columns, noise, strict=True)},
                      {c: float(np.sqrt(np.mean(res[:, i] ** 2))) for i, c in enumerate(replay.columns)},
-                     evaluations, stages, undetermined, cond, time.perf_counter() - t0)
+                     evaluations, stages, undetermined, cond, time.perf_counter() - t0, white_se)
+
+
+def cluster_covariance(jacobians: list[np.ndarray], residuals: list[np.ndarray]) -> np.ndarray:
+    """The cluster-robust covariance of a least-squares estimate, with the bias-reduced ("CR2") correction.
+
+    For clusters g with Jacobian ``A_g`` (K_g, P) and residual ``r_g`` (K_g,) at the
+    solution: ``H = Σ A_gᵀ A_g`` and ``H⁻¹ (Σ s_g s_gᵀ) H⁻¹`` with the scores
+    ``s_g = A_gᵀ (I − P_g)^(−1/2) r_g``, ``P_g = A_g H⁻¹ A_gᵀ`` the cluster's leverage
+    (Bell and McCaffrey). Unlike ``(JᵀJ)⁻¹ s²`` it needs neither white residuals nor
+    the right noise levels, only clusters that are nearly independent. The correction
+    undoes most of the plain sandwich's downward bias, which is large when a few clusters
+    carry much of the information (a cluster fits its own noise); the stronger
+    jackknife correction ``(I − P_g)⁻¹`` was measured too wide with ten clusters.
+    """
+    h_inv = np.linalg.pinv(sum(a.T @ a for a in jacobians))
+    scores = []
+    for a, r in zip(jacobians, residuals, strict=True):
+        q, upper = np.linalg.qr(a)
+        lam, vec = np.linalg.eigh(upper @ h_inv @ upper.T)  # the nonzero eigenvalues of P_g
+        u = q @ vec
+        scale = 1.0 / np.sqrt(np.clip(1.0 - lam, 1e-6, None)) - 1.0
+        scores.append(a.T @ (r + u @ (scale * (u.T @ r))))
+    scores = np.stack(scores)
+    return h_inv @ (scores.T @ scores) @ h_inv
 
 
 class EquationErrorStart(NamedTuple):

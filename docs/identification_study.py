@@ -1,0 +1,169 @@
+"""The identification study behind docs/identification.md: estimates, coverage and methods over many logs.
+
+Logs of 60 s of the square at 100 Hz are simulated (the JAX simulator, one batch
+of noise seeds per case) on arms that differ from SPEC §1, with log noise 1 mm /
+1e-4 rad / 0.05 N·m; each is identified by multiple shooting on the link side
+(the default) and, on a few, by the closed-loop replay. Writes
+``identification_study.json`` and ``.md`` to ``--out``.
+
+    python docs/identification_study.py --seeds 20 --out results/identification_study
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import jax
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+import fjsac_jax as fj  # noqa: E402
+from fjsac_jax.cli import controller_positions  # noqa: E402
+from fjsac_jax.identify import ReplayLoop, equation_error_start, fit, make_problem, start_values  # noqa: E402
+from fjsac_jax.logs import RunLog  # noqa: E402
+from fjsac_jax.loopcheck import replay_check, replay_explains  # noqa: E402
+from fjsac_jax.shooting import WINDOW_S, fit_shooting, make_shooting_problem, make_windows  # noqa: E402
+
+NAMES = ["k1", "k2", "payload"]
+ARMS = {"A": (420.0, 560.0, 0.5), "B": (340.0, 655.0, 0.85)}
+LOG_NOISE = {"x": 1e-3, "y": 1e-3, "qm1": 1e-4, "qm2": 1e-4, "tau1": 0.05, "tau2": 0.05}
+#: name -> (control period [s] or None, delay, loop settings or None)
+LOOPS = {
+    "ideal": (None, 0, None),
+    "500 Hz, delay 1, no noise": (2e-3, 1, None),
+    "realistic": (2e-3, 1, dict(noise_pos=1e-3, noise_vel=1e-2, noise_motor_vel=1e-2, disturbance=0.5,
+                                disturbance_time=0.05, torque_limit=30.0)),
+}
+
+
+def make_logs(arm, loop_name: str, gains, seeds: list[int], duration: float = 60.0, rate: float = 100.0):
+    """One log per seed: the loop's own draws from the seed's key, the log noise from a NumPy generator."""
+    period, delay, settings = LOOPS[loop_name]
+    config = fj.SimConfig(duration=duration + 0.01, control_period=period, delay=delay)
+    loop = None if settings is None else fj.loop_settings(**settings)
+    plant = fj.default_plant(stiffness=np.array(arm[:2]), payload_mass=arm[2])
+    plants = fj.stack_plants([plant] * len(seeds))
+    keys = np.stack([np.asarray(jax.random.PRNGKey(s)) for s in seeds])
+    batch = fj.simulate_batch(plants, gains, config, loop=loop, key=keys if loop is not None else None)
+    every = round(1.0 / (rate * config.dt))
+    logs = []
+    for i, seed in enumerate(seeds):
+        one = jax.tree_util.tree_map(lambda a, i=i: np.asarray(a)[i], batch._replace(trajectory=None))
+        rows = slice(0, round(duration / config.dt) + 1, every)
+        clean = {"x": one.y[rows, 0], "y": one.y[rows, 1], "qm1": one.q_m[rows, 0], "qm2": one.q_m[rows, 1],
+                 "tau1": one.tau[rows, 0], "tau2": one.tau[rows, 1]}
+        rng = np.random.default_rng(1000 + seed)
+        cols = {c: v + LOG_NOISE[c] * rng.standard_normal(v.shape) for c, v in clean.items()}
+        if loop is not None and float(loop.noise_pos) > 0:
+            xy = controller_positions(one, loop, config, keys[i])
+            cols["x"], cols["y"] = xy[rows, 0], xy[rows, 1]
+        logs.append(RunLog(one.t[rows], cols, f"{loop_name} seed {seed}"))
+    return logs, (period, delay, settings)
+
+
+def shoot(log, window_s=WINDOW_S):
+    """Multiple shooting on the link side from the equation-error start."""
+    base = fj.default_plant()
+    first = equation_error_start(base, NAMES, log, start_values(base, NAMES))
+    windows = make_windows(base, log, 1e-3, window_s)
+    return fit_shooting(make_shooting_problem(base, NAMES, windows, 1e-3), first.values)
+
+
+def _replay_loop(loop):
+    period, delay, settings = loop
+    return ReplayLoop(period, delay, None if settings is None else (settings["torque_limit"],) * 2)
+
+
+def replay(log, gains, loop, start=None):
+    """The closed-loop replay fit of the whole log (the loop's period, delay and limits, no noise)."""
+    base = fj.default_plant()
+    if start is None:
+        start = equation_error_start(base, NAMES, log, start_values(base, NAMES)).values
+    trajectory = fj.path_from_option("square", float(log.t[-1]), base)
+    problem = make_problem(base, NAMES, log, gains, "DSAC", trajectory, loop=_replay_loop(loop))
+    return fit(problem, start, windows=())
+
+
+def auto(log, gains, loop, shot):
+    """fjsac-identify's default: the shooting estimate, refined by the replay where the replay explains the log."""
+    base = fj.default_plant()
+    trajectory = fj.path_from_option("square", float(log.t[-1]), base)
+    check = replay_check(base, NAMES, shot.values, log, gains, "DSAC", trajectory, 0.0, _replay_loop(loop))
+    return replay(log, gains, loop, shot.values) if replay_explains(check, loop[1], shot.noise) else shot
+
+
+def summarise(truth, fits, label):
+    """Per parameter: errors, spread, median standard error and coverage within 2 SE."""
+    values = np.array([f.values for f in fits])
+    ses = np.array([f.std_errors for f in fits])
+    rows = []
+    for j, name in enumerate(NAMES):
+        err = values[:, j] - truth[j]
+        rows.append({"method": label, "parameter": name, "fits": len(fits), "truth": truth[j],
+                     "mean_error": float(np.mean(err)), "max_abs_error": float(np.max(np.abs(err))),
+                     "relative_max_error": float(np.max(np.abs(err)) / truth[j]),
+                     "spread": float(np.std(values[:, j], ddof=1)) if len(fits) > 1 else None,
+                     "median_se": float(np.median(ses[:, j])),
+                     "within_2se": float(np.mean(np.abs(err) <= 2 * ses[:, j]))})
+    return rows
+
+
+def main() -> None:
+    """Run the study and write its tables."""
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--seeds", type=int, default=20)
+    p.add_argument("--gains", default=None, help="gains JSON (default: a fresh fjsac-tune's, else the paper's "
+                   "with K_v = 15)")
+    p.add_argument("--arms", nargs="+", default=list(ARMS))
+    p.add_argument("--loops", nargs="+", default=list(LOOPS))
+    p.add_argument("--replay", type=int, default=3, help="logs per case also fitted by the closed-loop replay")
+    p.add_argument("--windows", nargs="*", type=float, default=[], help="other window lengths to compare [s]")
+    p.add_argument("--out", default="results/identification_study")
+    args = p.parse_args()
+    gains = fj.load_gains(args.gains)[0] if args.gains else fj.paper_gains("DSAC")._replace(k_v=np.array([15.0, 15.0]))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    rows, started = [], time.perf_counter()
+    for arm_name in args.arms:
+        truth = ARMS[arm_name]
+        for loop_name in args.loops:
+            logs, loop = make_logs(truth, loop_name, gains, list(range(args.seeds)))
+            t0 = time.perf_counter()
+            fits = [shoot(log) for log in logs]
+            seconds = (time.perf_counter() - t0) / len(logs)
+            for r in summarise(truth, fits, f"shooting {WINDOW_S:g} s"):
+                rows.append({"arm": arm_name, "loop": loop_name, "seconds_per_fit": seconds, **r})
+            t0 = time.perf_counter()
+            chosen = [auto(log, gains, loop, shot) for log, shot in zip(logs, fits, strict=True)]
+            seconds = (time.perf_counter() - t0) / len(logs)
+            for r in summarise(truth, chosen, "default (shooting, replay where it explains the log)"):
+                rows.append({"arm": arm_name, "loop": loop_name, "seconds_extra_per_fit": seconds, **r})
+            for w in args.windows:
+                for r in summarise(truth, [shoot(log, w) for log in logs], f"shooting {w:g} s"):
+                    rows.append({"arm": arm_name, "loop": loop_name, **r})
+            if args.replay:
+                t0 = time.perf_counter()
+                fits = [replay(log, gains, loop) for log in logs[: args.replay]]
+                seconds = (time.perf_counter() - t0) / len(fits)
+                for r in summarise(truth, fits, "closed-loop replay"):
+                    rows.append({"arm": arm_name, "loop": loop_name, "seconds_per_fit": seconds, **r})
+            print(f"{arm_name} {loop_name}: done ({time.perf_counter() - started:.0f} s)", flush=True)
+    (out / "identification_study.json").write_text(json.dumps({"rows": rows, "seeds": args.seeds,
+                                                               "gains": args.gains or "paper, K_v = 15"}, indent=1))
+    lines = ["| arm | loop | method | parameter | truth | max error | mean error | spread | median SE | "
+             "within 2 SE |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        spread = "—" if r["spread"] is None else f"{r['spread']:.3g}"
+        lines.append(f"| {r['arm']} | {r['loop']} | {r['method']} | {r['parameter']} | {r['truth']:g} | "
+                     f"{r['max_abs_error']:.3g} ({100 * r['relative_max_error']:.2f} %) | {r['mean_error']:+.3g} | "
+                     f"{spread} | {r['median_se']:.3g} | {r['within_2se'] * r['fits']:.0f}/{r['fits']} |")
+    (out / "identification_study.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,407 @@
+"""Identify the plant from a log by multiple shooting on measured inputs (Bock's method, open loop).
+
+A closed-loop replay (:mod:`fjsac_jax.identify`) runs the controller again
+without the noise and disturbances the real loop had, so it cannot reproduce
+the torques the real controller computed: its residual is correlated with the
+input and the fit is biased. This fit leaves the controller out and simulates
+a part of the arm under a signal the log measured:
+
+* ``"link"`` (the default): the link side ``M(q) q̈ + C(q, q̇) q̇ = k (q_m − q)``
+  (SPEC §1) driven by the logged motor angles. Neither the motor torque nor a
+  disturbance at the motors enters it, so whatever the loop did (its noise,
+  its disturbances, its torque limits, its rate and delay) is in the input, and
+  the output error is only the sensors' noise. It determines the stiffnesses,
+  the payload and the link masses (everything in M and k).
+* ``"arm"``: all eight states driven by the logged torque, which the motor
+  inertias need. A disturbance torque at the motors is then unmodelled process
+  noise and biases the fit (see ``docs/identification.md``).
+
+The log is cut into short windows; each starts from a state of its own,
+fitted with the plant parameters, so what happened before a window costs
+nothing and the drift within one stays small. The problem
+``min Σ_w Σ_i ‖(ŷ_w,i(θ, s_w) − y_w,i) / σ‖²`` over the plant parameters θ
+and the window states s_w is solved by Levenberg–Marquardt with the window
+states eliminated by their Schur complement; the Jacobian comes from JAX in
+forward mode, every window at once (``vmap`` over windows of ``jacfwd``).
+
+The standard errors come from the fit's own structure: the windows are nearly
+independent, so the cluster-robust covariance ``H⁻¹ (Σ_w g_w g_wᵀ) H⁻¹``, with
+``H`` the normal matrix of θ with the window states profiled out and ``g_w``
+each window's leverage-corrected score
+(:func:`fjsac_jax.identify.cluster_covariance`), holds when the residuals
+within a window are coloured or their levels misjudged; the white-residual
+errors are its floor.
+"""
+
+from __future__ import annotations
+
+import functools
+import time
+from collections.abc import Callable
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .dynamics import inverse_kinematics, kinematic_terms, plant_derivative
+from .identify import cluster_covariance, from_internal, plant_with, savitzky_golay, to_internal
+from .logs import RunLog
+from .params import PlantParams, validate_plant
+
+#: Window length [s]: several periods of the joint oscillations, short enough that a window's drift
+#: (the motor angles' sensor noise integrated by the links) stays small (docs/identification.md).
+WINDOW_S = 2.0
+#: What each subsystem predicts, its state size and the parameters it determines.
+SUBSYSTEMS = {
+    "link": (("x", "y", "q1", "q2"), 4, ("k", "k1", "k2", "payload", "link_mass1", "link_mass2")),
+    "arm": (("x", "y", "q1", "q2", "qm1", "qm2"), 8, None),
+}
+#: Scale of the window-state unknowns (angles [rad], then rates [rad/s]) for a well-conditioned step.
+STATE_SCALE = {"link": np.array([1e-3, 1e-3, 1e-2, 1e-2]),
+               "arm": np.array([1e-3, 1e-3, 1e-2, 1e-2, 1e-3, 1e-3, 1e-2, 1e-2])}
+
+
+class Windows(NamedTuple):
+    """The log cut into G windows of S samples (the last padded; ``mask`` marks the real samples)."""
+
+    subsystem: str  # "link" or "arm" (SUBSYSTEMS)
+    columns: list[str]  # predicted columns, in the subsystem's order
+    measured: np.ndarray  # (G, S, C)
+    mask: np.ndarray  # (G, S) 1 for a real sample, 0 for padding
+    drive: np.ndarray  # (G, S - 1, m, 3, 2) the input at each integration step's RK4 stage times (t, mid, end)
+    start: np.ndarray  # (G, n) first guess of each window's state from the log (n = 4 or 8)
+    t0: np.ndarray  # (G,) each window's first sample time [s]
+    steps_per_sample: int  # m, integration steps between two samples
+
+
+def check_subsystem(subsystem: str, names: list[str], columns) -> None:
+    """Whether ``subsystem`` can fit ``names`` from a log with ``columns``.
+
+    Raises:
+        ValueError: naming what is missing or which parameter the subsystem cannot determine.
+    """
+    if subsystem not in SUBSYSTEMS:
+        raise ValueError(f"unknown subsystem {subsystem!r}; allowed: {', '.join(SUBSYSTEMS)}")
+    cols = set(columns)
+    position = {"q1", "q2"} <= cols or {"x", "y"} <= cols
+    if not ({"qm1", "qm2"} <= cols and position):
+        raise ValueError("multiple shooting needs the motor angles qm1, qm2 and q1, q2 or x, y in the log")
+    if subsystem == "arm" and not {"tau1", "tau2"} <= cols:
+        raise ValueError("multiple shooting of the whole arm needs the logged torques tau1, tau2 (its input)")
+    allowed = SUBSYSTEMS[subsystem][2]
+    if allowed is not None:
+        for name in names:
+            if name not in allowed:
+                raise ValueError(f"{name} does not enter the link-side equations; fit it on the whole arm "
+                                 "(it needs the logged torques)")
+
+
+def make_windows(base: PlantParams, log: RunLog, dt: float, window_s: float = WINDOW_S,
+                 subsystem: str = "link", hold: bool = False) -> Windows:
+    """Cut ``log`` into windows, build each window's input and guess its starting state from the log.
+
+    ``hold`` (the arm only): the logged torque was held between samples, as when the log
+    samples every control instant; otherwise it is interpolated linearly (the controller
+    changed it at instants the log does not show). The motor angles of the link side are
+    interpolated by cubic Hermite splines through the samples.
+
+    Raises:
+        ValueError: when the log lacks a needed column, is not uniformly sampled on the
+            step ``dt``, or is shorter than two windows.
+    """
+    check_subsystem(subsystem, [], log.columns)
+    steps = np.diff(log.t)
+    h = float(np.median(steps))
+    m = int(round(h / dt))
+    if m < 1 or not np.allclose(steps, m * dt, rtol=1e-6, atol=1e-9):
+        raise ValueError(f"multiple shooting needs samples a whole number of steps dt = {dt:g} s apart, "
+                         f"uniformly (got intervals of {steps.min():g} to {steps.max():g} s)")
+    size = max(3, int(round(window_s / h)))
+    n = len(log.t)
+    if n < 2 * size:
+        raise ValueError(f"the log ({log.t[-1]:g} s) is shorter than two windows of {window_s:g} s")
+    cols = log.columns
+    columns = [c for c in SUBSYSTEMS[subsystem][0] if c in cols]
+    measured = np.stack([cols[c] for c in columns], axis=1)
+    guess = _state_guess(base, log, h)
+    if subsystem == "link":
+        drive = _hermite_stages(np.stack([cols["qm1"], cols["qm2"]], axis=1), m)
+        guess = guess[:, :4]
+    else:
+        drive = _torque_stages(np.stack([cols["tau1"], cols["tau2"]], axis=1), m, hold)
+    count, rest = divmod(n, size)
+    if rest >= size // 2:  # the samples past the last whole window: a padded window of their own
+        pad = size - rest
+        count += 1
+        measured = np.concatenate([measured, np.repeat(measured[-1:], pad, axis=0)])
+        drive = np.concatenate([drive, np.repeat(drive[-1:], pad, axis=0)])
+        guess = np.concatenate([guess, np.repeat(guess[-1:], pad, axis=0)])
+    total = count * size
+    mask = (np.arange(total) < n).astype(float)
+    drive = np.concatenate([drive, drive[-1:]])[:total]  # one more interval than needed, dropped per window
+    shape = (count, size)
+    windows_drive = drive.reshape(shape + drive.shape[1:])[:, : size - 1]
+    t0 = log.t[0] + h * size * np.arange(count)
+    return Windows(subsystem, columns, measured[:total].reshape(shape + (-1,)), mask.reshape(shape), windows_drive,
+                   guess[:total][::size], t0, m)
+
+
+def _torque_stages(tau: np.ndarray, m: int, hold: bool) -> np.ndarray:
+    """(N − 1, m, 3, 2): the torque at the stage times of each step between samples."""
+    frac = (np.arange(m)[:, None] + np.array([0.0, 0.5, 1.0])[None]) / m  # (m, 3)
+    if hold:
+        frac = np.zeros_like(frac)
+    return tau[:-1, None, None, :] + frac[None, :, :, None] * (tau[1:] - tau[:-1])[:, None, None, :]
+
+
+def _hermite_stages(signal: np.ndarray, m: int) -> np.ndarray:
+    """(N − 1, m, 3, 2): a signal at the stage times of each step, on Catmull–Rom splines through its samples."""
+    padded = np.concatenate([2 * signal[:1] - signal[1:2], signal, 2 * signal[-1:] - signal[-2:-1]])
+    p0, p1, p2, p3 = padded[:-3], padded[1:-2], padded[2:-1], padded[3:]
+    s = ((np.arange(m)[:, None] + np.array([0.0, 0.5, 1.0])[None]) / m)[None, :, :, None]  # (1, m, 3, 1)
+
+    def at(a):
+        return a[:, None, None, :]
+
+    m1, m2 = 0.5 * (at(p2) - at(p0)), 0.5 * (at(p3) - at(p1))
+    h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
+    return h00 * at(p1) + h10 * m1 + h01 * at(p2) + h11 * m2
+
+
+def _state_guess(base: PlantParams, log: RunLog, h: float) -> np.ndarray:
+    """(N, 8) link and motor angles and rates from the log, smoothed and differentiated by a local cubic fit."""
+    cols = log.columns
+    if "q1" in cols and "q2" in cols:
+        q = np.stack([cols["q1"], cols["q2"]], axis=1)
+    else:
+        xy = jnp.asarray(np.stack([cols["x"], cols["y"]], axis=1))
+        q = np.unwrap(np.asarray(jax.vmap(lambda p: inverse_kinematics(base, p))(xy)), axis=0)
+    q_m = np.stack([cols["qm1"], cols["qm2"]], axis=1)
+    half = max(2, int(round(0.05 / h)))
+    rows = savitzky_golay(h, half)
+
+    def smooth(signal, which):
+        pad = np.pad(signal, ((half, half), (0, 0)), mode="edge")
+        return np.stack([np.correlate(pad[:, j], rows[which], "valid") for j in range(2)], axis=1)
+
+    return np.concatenate([smooth(q, 0), smooth(q, 1), smooth(q_m, 0), smooth(q_m, 1)], axis=1)
+
+
+class ShootingProblem(NamedTuple):
+    """The jitted pieces of the fit."""
+
+    names: list[str]
+    base: PlantParams
+    windows: Windows
+    predict: Callable  # (u (P,), delta (G, n)) -> (G, S, C) predicted columns
+    jacobian: Callable  # (u, delta) -> (pred, d/du (G, S, C, P), d/ddelta (G, S, C, n))
+
+
+def make_shooting_problem(base: PlantParams, names: list[str], windows: Windows, dt: float) -> ShootingProblem:
+    """The windows' predictions and their forward-mode Jacobian for this log.
+
+    The compiled programs depend only on the fitted names, the columns, the subsystem and
+    the windows' shapes, so logs of one shape share them.
+
+    Raises:
+        ValueError: for a parameter the subsystem does not determine.
+    """
+    names = list(names)
+    check_subsystem(windows.subsystem, names, windows.columns + ["qm1", "qm2", "tau1", "tau2"])
+    base = validate_plant(base)
+    static = (tuple(names), tuple(windows.columns), windows.subsystem)
+    dtype = jnp.zeros(()).dtype
+    data = (jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype), base), jnp.asarray(windows.start, dtype),
+            jnp.asarray(windows.drive, dtype), jnp.asarray(dt, dtype))
+
+    def predict(u, delta):
+        return _predict(static, u, delta, *data)
+
+    def jacobian(u, delta):
+        return _jacobian(static, u, delta, *data)
+
+    return ShootingProblem(names, base, windows, predict, jacobian)
+
+
+def _window(static, u, delta, base, start, drive, dt):
+    """One window's predicted columns (S, C) from its state offset ``delta`` under the plant ``u``."""
+    names, columns, subsystem = static
+    dtype = start.dtype
+    plant = plant_with(base, list(names), from_internal(list(names), u))
+    x0 = start + jnp.asarray(STATE_SCALE[subsystem], dtype) * delta
+
+    def derivative(x, given):
+        if subsystem == "link":  # the link rows of SPEC §1 with the motor angles given (no torque in them)
+            full = jnp.concatenate([x, given, jnp.zeros(2, dtype)])
+            return plant_derivative(plant, full, jnp.zeros(2, dtype))[:4]
+        return plant_derivative(plant, x, given)
+
+    def integrate(x, stages):  # one RK4 step, the input at its stage times (start, middle, end)
+        k1 = derivative(x, stages[0])
+        k2 = derivative(x + 0.5 * dt * k1, stages[1])
+        k3 = derivative(x + 0.5 * dt * k2, stages[1])
+        k4 = derivative(x + dt * k3, stages[2])
+        return x + (dt / 6.0) * (k1 + 2.0 * k2 + 2.0 * k3 + k4), None
+
+    def interval(x, stages):
+        x, _ = jax.lax.scan(integrate, x, stages)
+        return x, x
+
+    _, states = jax.lax.scan(interval, x0, drive)
+    states = jnp.concatenate([x0[None], states])  # (S, n)
+    return jax.vmap(lambda s: _outputs(plant, s, columns))(states)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _predict(static, u, delta, base, start, drive, dt):
+    return jax.vmap(_window, in_axes=(None, None, 0, None, 0, 0, None))(static, u, delta, base, start, drive, dt)
+
+
+@functools.partial(jax.jit, static_argnums=0)
+def _jacobian(static, u, delta, base, start, drive, dt):
+    def per_window(d, s, dr):
+        value = _window(static, u, d, base, s, dr, dt)
+        du, dd = jax.jacfwd(_window, argnums=(1, 2))(static, u, d, base, s, dr, dt)
+        return value, du, dd
+
+    return jax.vmap(per_window)(delta, start, drive)
+
+
+def _outputs(plant: PlantParams, state: jax.Array, columns: list[str]) -> jax.Array:
+    px, py = kinematic_terms(plant, state[0:2])[:2]
+    table = {"x": px, "y": py, "q1": state[0], "q2": state[1]}
+    if state.shape[0] == 8:
+        table.update(qm1=state[4], qm2=state[5])
+    return jnp.stack([table[c] for c in columns])
+
+
+class ShootingFit(NamedTuple):
+    """The outcome of :func:`fit_shooting`."""
+
+    values: np.ndarray  # (P,) estimates in result units
+    std_errors: np.ndarray  # (P,) the larger of the windows' cluster-robust and the white-residual ones
+    white_std_errors: np.ndarray  # (P,) what (JᵀJ)⁻¹ s² (white residuals) would say
+    correlation: np.ndarray  # (P, P) of the sandwich covariance
+    noise: dict[str, float]  # estimated noise level per column
+    residual_rms: dict[str, float]  # RMS residual per column
+    residuals: np.ndarray  # (G, S, C) at the solution, in the columns' units (padding zero)
+    delta: np.ndarray  # (G, n) the window states' scaled offsets from the log's guess
+    evaluations: int  # simulations of all windows (with or without the Jacobian)
+    condition: float  # condition number of the profiled normal matrix
+    seconds: float
+
+
+def fit_shooting(problem: ShootingProblem, start: np.ndarray, *, max_iterations: int = 30,
+                 tolerance: float = 1e-10, progress: Callable[[str], None] | None = None) -> ShootingFit:
+    """Levenberg–Marquardt on the windows' noise-weighted output error, from ``start`` (result units).
+
+    The noise level of each column is re-estimated from the residuals and the fit
+    repeated until the levels settle (within 2 %), so the estimate is the weighted
+    least-squares one.
+    """
+    t0 = time.perf_counter()
+    names, win = problem.names, problem.windows
+    u = to_internal(names, np.asarray(start, float))
+    delta = np.zeros(win.start.shape)
+    lower_u = np.where(np.array([n == "payload" for n in names]), 0.0, -np.inf)
+    noise = np.maximum(np.std(win.measured[win.mask > 0], axis=0) * 1e-2, 1e-9)
+    evaluations = 0
+    for round_ in range(5):
+        pred, ju, jd = _host(problem.jacobian(u, delta))
+        evaluations += 1
+        cost, lam = _cost(pred, win, noise), 1e-3
+        for _ in range(max_iterations):
+            system = _weighted(pred, ju, jd, win, noise)
+            improved = False
+            while lam < 1e10:
+                step_u, step_d = _lm_step(*system, lam)
+                trial_u, trial_d = np.maximum(u + step_u, lower_u), delta + step_d
+                pred_t = np.asarray(problem.predict(trial_u, trial_d))
+                evaluations += 1
+                cost_t = _cost(pred_t, win, noise)
+                if np.isfinite(cost_t) and cost_t < cost:
+                    rel = (cost - cost_t) / max(cost, 1e-300)
+                    u, delta, cost, lam, improved = trial_u, trial_d, cost_t, max(lam / 5.0, 1e-9), True
+                    break
+                lam *= 8.0
+            if not improved:
+                break
+            pred, ju, jd = _host(problem.jacobian(u, delta))
+            evaluations += 1
+            if rel < tolerance:
+                break
+        used, noise = noise, _noise_levels(pred, win)
+        if progress is not None:
+            progress(f"multiple shooting ({win.subsystem}), pass {round_ + 1}: " + ", ".join(
+                f"{n} {v:.6g}" for n, v in zip(names, np.asarray(from_internal(names, u)), strict=True)))
+        if np.max(np.abs(np.log(noise / used))) < 0.02:
+            break
+    r, a, b = _weighted(pred, ju, jd, win, noise)
+    values = np.asarray(from_internal(names, u))
+    grad = np.asarray([1.0 if n == "payload" else v for n, v in zip(names, values, strict=True)])
+    cov_u, white_u, cond = _covariances(r, a, b, win.mask)
+    cov = cov_u * np.outer(grad, grad)
+    white = np.sqrt(np.maximum(np.diag(white_u), 0.0)) * np.abs(grad)
+    # The larger of the two: the cluster-robust one holds for coloured residuals, but with a few
+    # tens of windows it is itself uncertain by a third, and then white noise's is the floor.
+    se = np.maximum(np.sqrt(np.maximum(np.diag(cov), 0.0)), white)
+    res = (pred - win.measured) * win.mask[..., None]
+    count = np.sum(win.mask)
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    return ShootingFit(values, se, white, cov / np.maximum(np.outer(sd, sd), 1e-300),
+                       dict(zip(win.columns, noise.tolist(), strict=True)),
+                       {c: float(np.sqrt(np.sum(res[..., i] ** 2) / count)) for i, c in enumerate(win.columns)},
+                       res, delta, evaluations, cond, time.perf_counter() - t0)
+
+
+def _host(tree):
+    return jax.tree_util.tree_map(np.asarray, tree)
+
+
+def _noise_levels(pred: np.ndarray, win: Windows) -> np.ndarray:
+    res = (pred - win.measured) * win.mask[..., None]
+    return np.maximum(np.sqrt(np.sum(res**2, axis=(0, 1)) / np.sum(win.mask)), 1e-12)
+
+
+def _cost(pred: np.ndarray, win: Windows, noise: np.ndarray) -> float:
+    return float(np.sum(((pred - win.measured) / noise * win.mask[..., None]) ** 2))
+
+
+def _weighted(pred, ju, jd, win: Windows, noise):
+    """Residuals and Jacobian blocks per window, noise-weighted and masked: (G, K), (G, K, P), (G, K, n)."""
+    w = win.mask[..., None] / noise
+    g = pred.shape[0]
+    r = ((pred - win.measured) * w).reshape(g, -1)
+    return r, (ju * w[..., None]).reshape(g, r.shape[1], -1), (jd * w[..., None]).reshape(g, r.shape[1], -1)
+
+
+def _lm_step(r, a, b, lam: float):
+    """The damped Gauss–Newton step of the bordered system, the window states eliminated (Schur complement)."""
+    h_gg = np.einsum("wkp,wkq->pq", a, a)
+    h_gl = np.einsum("wkp,wkj->wpj", a, b)
+    h_ll = np.einsum("wki,wkj->wij", b, b)
+    g_g, g_l = np.einsum("wkp,wk->p", a, r), np.einsum("wkj,wk->wj", b, r)
+    eye = np.eye(b.shape[-1])
+    inv = np.linalg.inv(h_ll + lam * (h_ll * eye) + 1e-12 * eye)
+    schur = h_gg + lam * np.diag(np.diag(h_gg)) + 1e-12 * np.eye(a.shape[-1]) - np.einsum(
+        "wpj,wjk,wqk->pq", h_gl, inv, h_gl)
+    step_u = np.linalg.solve(schur, -(g_g - np.einsum("wpj,wjk,wk->p", h_gl, inv, g_l)))
+    step_d = -np.einsum("wjk,wk->wj", inv, g_l + np.einsum("wpk,p->wk", h_gl, step_u))
+    return step_u, step_d
+
+
+def _covariances(r, a, b, mask):
+    """(cluster-robust covariance, white-residual covariance, condition number) of θ in the fit's coordinates.
+
+    Each window's Jacobian of θ with its own state profiled out, ``A − B (BᵀB)⁻¹ BᵀA``,
+    and its residual are one cluster of :func:`fjsac_jax.identify.cluster_covariance`.
+    """
+    inv = np.linalg.inv(np.einsum("wki,wkj->wij", b, b) + 1e-12 * np.eye(b.shape[-1]))
+    proj = a - np.einsum("wki,wij,wlj,wlp->wkp", b, inv, b, a)
+    h = np.einsum("wkp,wkq->pq", proj, proj)
+    g = r.shape[0]
+    residuals = float(np.sum(mask)) * r.shape[1] / mask.shape[1]
+    dof = max(residuals - a.shape[-1] - b.shape[-1] * g, 1.0)
+    white = np.linalg.pinv(h) * float(np.sum(r**2)) / dof
+    return cluster_covariance(list(proj), list(r)), white, float(np.linalg.cond(h))
