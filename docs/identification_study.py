@@ -140,7 +140,8 @@ def main() -> None:
             t0 = time.perf_counter()
             chosen = [auto(log, gains, loop, shot) for log, shot in zip(logs, fits, strict=True)]
             seconds = (time.perf_counter() - t0) / len(logs)
-            for r in summarise(truth, chosen, "default (shooting, replay where it explains the log)"):
+            refined = sum(not hasattr(c, "delta") for c in chosen)
+            for r in summarise(truth, chosen, f"default (refined by the replay on {refined} of {len(logs)})"):
                 rows.append({"arm": arm_name, "loop": loop_name, "seconds_extra_per_fit": seconds, **r})
             for w in args.windows:
                 for r in summarise(truth, [shoot(log, w) for log in logs], f"shooting {w:g} s"):
@@ -152,6 +153,11 @@ def main() -> None:
                 for r in summarise(truth, fits, "closed-loop replay"):
                     rows.append({"arm": arm_name, "loop": loop_name, "seconds_per_fit": seconds, **r})
             print(f"{arm_name} {loop_name}: done ({time.perf_counter() - started:.0f} s)", flush=True)
+            write_tables(out, rows, args)
+
+
+def write_tables(out: Path, rows: list[dict], args) -> None:
+    """identification_study.json and .md, rewritten after every case (an interrupted study keeps its cases)."""
     (out / "identification_study.json").write_text(json.dumps({"rows": rows, "seeds": args.seeds,
                                                                "gains": args.gains or "paper, K_v = 15"}, indent=1))
     lines = ["| arm | loop | method | parameter | truth | max error | mean error | spread | median SE | "
@@ -162,8 +168,6 @@ def main() -> None:
                      f"{r['max_abs_error']:.3g} ({100 * r['relative_max_error']:.2f} %) | {r['mean_error']:+.3g} | "
                      f"{spread} | {r['median_se']:.3g} | {r['within_2se'] * r['fits']:.0f}/{r['fits']} |")
     (out / "identification_study.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(lines))
-
 
 if __name__ == "__main__":
     main()

@@ -128,11 +128,18 @@ def _inputs(args: argparse.Namespace):
     trajectory = fj.path_from_option(args.path, loop.log_start + float(run_log.t[-1]), base)
     if args.method == "cmaes" and not args.budget_seconds > 0:
         raise ValueError(f"--budget-seconds must be > 0, got {args.budget_seconds}")
-    if args.method in ("auto", "shooting"):
+    method = args.method
+    if method in ("auto", "shooting"):
         if not (math.isfinite(args.window) and args.window > 0):
             raise ValueError(f"--window must be a time > 0 s, got {args.window}")
-        check_subsystem(_subsystem(names), names, run_log.columns)
-    return names, base, gains, run_log, trajectory, loop, auto
+        try:
+            check_subsystem(_subsystem(names), names, run_log.columns)
+        except ValueError as exc:
+            if method == "shooting":
+                raise
+            log(f"no multiple shooting: {exc}; fitting the closed-loop replay")
+            method = "replay"
+    return names, base, gains, run_log, trajectory, loop, auto, method
 
 
 def _subsystem(names: list[str]) -> str:
@@ -147,22 +154,25 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from fjsac_jax.loopcheck import rate_warnings
 
     t_start = time.perf_counter()
-    names, base, gains, run_log, trajectory, loop, auto = _inputs(args)
+    names, base, gains, run_log, trajectory, loop, auto, method = _inputs(args)
     warnings = rate_warnings(run_log, loop.control_period, 1e-3)
     for w in warnings:
         log(f"warning: {w}")
+    shown = len(warnings)
     shooting = f"multiple shooting ({_subsystem(names)} side, {args.window:g} s windows)"
     how = {"auto": shooting + ", then the closed-loop replay if it explains the log", "shooting": shooting,
            "replay": "Levenberg-Marquardt on the closed-loop replay", "cmaes": "CMA-ES on the closed-loop replay"}
     log(f"{run_log.source}: {len(run_log.t)} samples over {run_log.t[-1]:g} s of {', '.join(run_log.columns)}; "
-        f"fitting {', '.join(names)} by {how[args.method]}")
+        f"fitting {', '.join(names)} by {how[method]}")
     start = start_values(base, names)
     first = _first_estimate(args, base, names, run_log, start)
-    if auto and args.method in ("replay", "cmaes"):  # the replay's delay first, on the starting estimate
+    if auto and method in ("replay", "cmaes"):  # the replay's delay first, on the starting estimate
         loop = loop._replace(delay=_pick_delay(args, base, names, first.values, run_log, gains, trajectory, loop)[1])
-    fit = _fit(args, args.method, names, base, run_log, gains, trajectory, loop, first)
-    check, loop = _loop_check(args, base, names, fit["values"], run_log, gains, trajectory, loop, auto)
-    if args.method == "auto" and _replay_explains(check, loop, fit):
+    fit = _fit(args, method, names, base, run_log, gains, trajectory, loop, first)
+    check, picked = _loop_check(args, base, names, fit["values"], run_log, gains, trajectory, loop, auto)
+    if method in ("auto", "shooting"):  # the replay's fits keep the delay they were fitted with
+        loop = picked
+    if method == "auto" and _replay_explains(check, loop, fit):
         log("the closed-loop replay explains the log down to its sensor noise: refining by the replay")
         shot = fit
         fit = _fit(args, "replay", names, base, run_log, gains, trajectory, loop, first._replace(values=shot["values"],
@@ -170,7 +180,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         fit["shooting_estimate"] = {n: {"value": float(v), "std_error": float(e)} for n, v, e in
                                     zip(names, shot["values"], shot["std_errors"], strict=True)}
         check, loop = _loop_check(args, base, names, fit["values"], run_log, gains, trajectory, loop, False)
-    warnings += _trust(args, fit, check, loop, auto)
+    warnings += _trust(method, fit, check, loop, auto)
     fitted = fj.validate_plant(fj.PlantParams(*(np.asarray(a) for a in plant_with(base, names, fit["values"]))))
     report = _report_dict(args, names, base, fitted, start, fit, run_log, loop, check, warnings, first,
                           time.perf_counter() - t_start)
@@ -179,9 +189,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     fj.save_plant(out / "plant.json", fitted)
     write_json_atomic(out / "identification.json", jsonable(report))
     _markdown(out / "identification.md", report)
-    _figure(out / "fit.png", fit["plot"])
+    _figure(out / "fit.png", fit["plot"], fit["noise"])
     _residual_figure(out / "residuals.png", fit["analysis"])
-    for w in warnings[len(rate_warnings(run_log, loop.control_period, 1e-3)):]:
+    for w in warnings[shown:]:
         log(f"warning: {w}")
     return report
 
@@ -299,17 +309,15 @@ def _loop_check(args, base, names, values, run_log, gains, trajectory, loop, aut
     if auto:
         check, best = _pick_delay(args, base, names, values, run_log, gains, trajectory, loop)
         return check, loop._replace(delay=best)
-    check = replay_check(base, names, values, run_log, gains, args.controller, trajectory, args.beta, loop)
-    if args.method in ("auto", "shooting"):  # the neighbouring delays too: a stated delay the log contradicts
-        neighbours = tuple(d for d in AUTO_DELAYS if abs(d - loop.delay) == 1)
-        more = replay_check(base, names, values, run_log, gains, args.controller, trajectory, args.beta, loop,
-                            neighbours)
-        check["candidates"] = sorted(check["candidates"] + more["candidates"], key=lambda c: c["delay"])
-        check["best"] = min(check["candidates"], key=lambda c: c["score"])["delay"]
-    return check, loop
+    # The neighbouring delays too: a stated delay that the log contradicts is warned about.
+    delays = tuple(d for d in AUTO_DELAYS if abs(d - loop.delay) <= 1) or (loop.delay,)
+    if loop.delay not in delays:
+        delays = (loop.delay,)
+    return replay_check(base, names, values, run_log, gains, args.controller, trajectory, args.beta, loop,
+                        delays), loop
 
 
-def _trust(args, fit, check, loop, auto) -> list[str]:
+def _trust(method, fit, check, loop, auto) -> list[str]:
     """Plain warnings where the fit or the stated loop is not to be trusted."""
     out = list(fit["analysis"]["flags"])
     stated = [c for c in check["candidates"] if c["delay"] == loop.delay][0]
@@ -328,7 +336,10 @@ def _trust(args, fit, check, loop, auto) -> list[str]:
     if fit["windows"] is not None and fit["windows"] < FEW_WINDOWS:
         out.append(f"the standard errors rest on {fit['windows']} windows of {fit['window_s']:g} s: rough; a longer "
                    f"log (at least {FEW_WINDOWS} windows) makes them reliable")
-    if args.method in ("replay", "cmaes") and not _replay_explains(check, loop, fit):
+    if fit.get("subsystem") == "arm" and not _replay_explains(check, loop, fit):
+        out.append("the whole-arm fit (the motor inertias need it) takes the logged torque as the motors' whole "
+                   "input: a disturbance at the motors, which the replay check suggests the loop had, biases it")
+    if method in ("replay", "cmaes") and not _replay_explains(check, loop, fit):
         out.append("the closed-loop replay is consistent only for a log from a loop without noise or disturbances; "
                    "for a real loop's log the default --method shooting is (docs/identification.md)")
     for name in fit["undetermined"]:
@@ -516,7 +527,8 @@ def _markdown(path: Path, report: dict[str, Any]) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
-def _figure(path: Path, plot: dict[str, Any]) -> None:
+def _figure(path: Path, plot: dict[str, Any], noise: dict[str, float]) -> None:
+    """Per column: what the starting and the fitted model leave of the measurement, against the sensor noise."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -529,14 +541,21 @@ def _figure(path: Path, plot: dict[str, Any]) -> None:
     fig, axes = plt.subplots(len(cols), 1, figsize=(11, 2.1 * len(cols) + 0.8), sharex=True, squeeze=False)
     for i, c in enumerate(cols):
         ax = axes[i, 0]
-        ax.plot(plot["t"], plot["measured"][:, i], ".", ms=1.5, color="0.5", label="measured")
-        ax.plot(plot["t"], plot["start"][:, i], "C0-", lw=0.9, label="starting model")
-        ax.plot(plot["t"], plot["fitted"][:, i], "C3-", lw=1.0, label="fitted")
+        start = plot["measured"][:, i] - plot["start"][:, i]
+        fitted = plot["measured"][:, i] - plot["fitted"][:, i]
+        ax.plot(plot["t"], start, "C0-", lw=0.6, alpha=0.7, label="measured − starting model")
+        ax.plot(plot["t"], fitted, "C3-", lw=0.6, label="measured − fitted model")
+        sigma = noise.get(c)
+        if sigma:
+            ax.axhspan(-2 * sigma, 2 * sigma, color="0.85", zorder=0, label="± 2 × the estimated sensor noise")
+        finite = fitted[np.isfinite(fitted)]
+        span = 6 * float(np.std(finite)) if finite.size else 1.0
+        ax.set_ylim(-span, span)
         what, unit, _ = LOG_COLUMNS[c]
         ax.set_ylabel(f"{c} [{unit}]")
-        ax.set_title(what, fontsize=9)
+        ax.set_title(f"{what}: residual", fontsize=9)
         if i == 0:
-            ax.legend(fontsize=8, loc="upper right")
+            ax.legend(fontsize=8, loc="upper right", ncol=3)
     axes[-1, 0].set_xlabel("t [s]")
     fig.tight_layout()
     save_figure(fig, path)

@@ -40,6 +40,8 @@ def test_three_parameters_are_recovered_within_their_standard_errors(logged_run,
     assert identify.main(["--log", str(logged_run), "--out", str(out)]) == 0
     report = json.loads((out / "identification.json").read_text())
     est = report["estimates"]
+    # An ideal loop's log: the noise-free replay explains it, so the fit is refined by it.
+    assert report["method_used"] == "replay" and set(report["shooting_estimate"]) == set(TRUE), report["method_used"]
     for name in ("k1", "k2"):
         assert abs(est[name]["value"] / TRUE[name] - 1) < 0.01, (name, est[name])
     assert abs(est["payload"]["value"] - TRUE["payload"]) < 0.03, est["payload"]

@@ -105,15 +105,17 @@ def test_a_log_cut_from_a_moving_arm_is_identified_as_well(realistic_csv):
     base = fj.default_plant()
     truth = np.array([TRUE[n] for n in NAMES])
     fits = []
-    for log in (part(0.0, 12.0), part(12.0, 24.0)):  # the second starts moving, at full speed on the path
-        assert np.hypot(np.diff(log.columns["x"][:2]), np.diff(log.columns["y"][:2]))[0] > 1e-3 or log.t[0] == 0
+    rest, moving = part(0.0, 12.0), part(12.0, 24.0)
+    speed = np.hypot(*(np.mean(np.diff(moving.columns[c][:11])) / 0.01 for c in ("x", "y")))
+    assert speed > 0.5, speed  # the arm is at full speed on the path at the cut log's first sample
+    for log in (rest, moving):
         first = equation_error_start(base, NAMES, log, start_values(base, NAMES))
         fit = fit_shooting(make_shooting_problem(base, NAMES, make_windows(base, log, 1e-3), 1e-3), first.values)
         assert np.all(np.abs(fit.values - truth) <= 3 * fit.std_errors), (log.source, fit.values, fit.std_errors)
         assert np.all(np.abs(fit.values[:2] / truth[:2] - 1) < 0.02), (log.source, fit.values)
         fits.append(fit)
-    rest, moving = fits
-    assert np.all(moving.std_errors < 3 * rest.std_errors), (rest.std_errors, moving.std_errors)
+    from_rest, from_moving = fits
+    assert np.all(from_moving.std_errors < 3 * from_rest.std_errors), (from_rest.std_errors, from_moving.std_errors)
 
 
 @pytest.mark.xdist_group("identify")
