@@ -239,7 +239,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         result[dtype] = entry
     result["realistic_loop"] = realistic_loop_timing(duration, repeats, None if quick else 256)
     result["accuracy"] = accuracy_table(duration, quick)
-    mem_b = grad_batches[0] if quick else 16  # the memory target is for B = 16
+    mem_b = grad_batches[0] if quick else 16  # memory is reported for B = 16
     log(f"peak memory of value_and_grad, batch {mem_b}, with and without jax.checkpoint (subprocesses)")
     result["grad_memory"] = {
         "batch": mem_b,

@@ -75,26 +75,26 @@ class Windows(NamedTuple):
     steps_per_sample: int  # m, integration steps between two samples
 
 
-def check_subsystem(subsystem: str, names: list[str], columns) -> None:
-    """Whether ``subsystem`` can fit ``names`` from a log with ``columns``.
+def check_subsystem(subsystem: str, names: list[str], columns=None) -> None:
+    """Whether ``subsystem`` can fit ``names``, and (given ``columns``) from a log with those columns.
 
     Raises:
         ValueError: naming what is missing or which parameter the subsystem cannot determine.
     """
     if subsystem not in SUBSYSTEMS:
         raise ValueError(f"unknown subsystem {subsystem!r}; allowed: {', '.join(SUBSYSTEMS)}")
-    cols = set(columns)
-    position = {"q1", "q2"} <= cols or {"x", "y"} <= cols
-    if not ({"qm1", "qm2"} <= cols and position):
-        raise ValueError("multiple shooting needs the motor angles qm1, qm2 and q1, q2 or x, y in the log")
-    if subsystem == "arm" and not {"tau1", "tau2"} <= cols:
-        raise ValueError("multiple shooting of the whole arm needs the logged torques tau1, tau2 (its input)")
+    if columns is not None:
+        cols = set(columns)
+        position = {"q1", "q2"} <= cols or {"x", "y"} <= cols
+        if not ({"qm1", "qm2"} <= cols and position):
+            raise ValueError("multiple shooting needs the motor angles qm1, qm2 and q1, q2 or x, y in the log")
+        if subsystem == "arm" and not {"tau1", "tau2"} <= cols:
+            raise ValueError("multiple shooting of the whole arm needs the logged torques tau1, tau2 (its input)")
     allowed = SUBSYSTEMS[subsystem][2]
-    if allowed is not None:
-        for name in names:
-            if name not in allowed:
-                raise ValueError(f"{name} does not enter the link-side equations; fit it on the whole arm "
-                                 "(it needs the logged torques)")
+    for name in names if allowed is not None else ():
+        if name not in allowed:
+            raise ValueError(f"{name} does not enter the link-side equations; fit it on the whole arm "
+                             "(it needs the logged torques)")
 
 
 def make_windows(base: PlantParams, log: RunLog, dt: float, window_s: float = WINDOW_S,
@@ -208,7 +208,7 @@ def make_shooting_problem(base: PlantParams, names: list[str], windows: Windows,
         ValueError: for a parameter the subsystem does not determine.
     """
     names = list(names)
-    check_subsystem(windows.subsystem, names, windows.columns + ["qm1", "qm2", "tau1", "tau2"])
+    check_subsystem(windows.subsystem, names)
     base = validate_plant(base)
     static = (tuple(names), tuple(windows.columns), windows.subsystem)
     dtype = jnp.zeros(()).dtype
@@ -299,6 +299,15 @@ def fit_shooting(problem: ShootingProblem, start: np.ndarray, *, max_iterations:
     The noise level of each column is re-estimated from the residuals and the fit
     repeated until the levels settle (within 2 %), so the estimate is the weighted
     least-squares one.
+
+    Raises:
+        ValueError: when the start's prediction is not finite.
+
+    Example:
+        >>> arm, names = fj.default_plant(), ["k1", "k2", "payload"]  # doctest: +SKIP
+        >>> windows = make_windows(arm, load_log("run.csv"), 1e-3)  # doctest: +SKIP
+        >>> problem = make_shooting_problem(arm, names, windows, 1e-3)  # doctest: +SKIP
+        >>> fit_shooting(problem, np.array([500.0, 500.0, 0.0])).values  # doctest: +SKIP
     """
     t0 = time.perf_counter()
     names, win = problem.names, problem.windows
@@ -311,6 +320,9 @@ def fit_shooting(problem: ShootingProblem, start: np.ndarray, *, max_iterations:
         pred, ju, jd = _host(problem.jacobian(u, delta))
         evaluations += 1
         cost, lam = _cost(pred, win, noise), 1e-3
+        if not np.isfinite(cost):
+            raise ValueError("the shooting fit's starting plant gives a non-finite prediction of the log: start "
+                             "closer (--plant) or check the log's units")
         for _ in range(max_iterations):
             system = _weighted(pred, ju, jd, win, noise)
             improved = False

@@ -13,7 +13,7 @@ from tuning.uncertainty import box_from_identification
 
 #: The true arm of the synthetic log: both stiffnesses and the payload off the SPEC values.
 TRUE = {"k1": 380.0, "k2": 610.0, "payload": 0.4}
-#: Measurement noise of the log (the issue's: 1 mm, 1e-4 rad, 0.05 N·m).
+#: Measurement noise of the log: 1 mm, 1e-4 rad, 0.05 N·m.
 NOISE = {"x": 1e-3, "y": 1e-3, "qm1": 1e-4, "qm2": 1e-4, "tau1": 0.05, "tau2": 0.05}
 #: Log length [s] and rate [Hz]: past the first corner of the square.
 DURATION, RATE = 18.0, 100

@@ -1,4 +1,4 @@
-"""User paths (issue: tune for the user's own task): CSV input, reach checks, JAX vs NumPy."""
+"""User paths: CSV input, reach checks, JAX vs NumPy."""
 
 import json
 import math

@@ -1,4 +1,4 @@
-"""Every public constructor under jax.jit, jax.vmap and jax.grad (issue: traced constructors).
+"""Every public constructor under jax.jit, jax.vmap and jax.grad (traced constructors).
 
 Each gradient is checked against central finite differences of the same
 function in float64; each vmap against a Python loop. Short horizons: the

@@ -13,7 +13,7 @@ from tuning.objective import make_objective
 from tuning.optimizer import run_tuning
 from tuning.parametrization import make_parametrization
 
-#: Relative agreement of jax.grad with central finite differences (issue 4).
+#: Relative agreement of jax.grad with central finite differences.
 GRAD_RTOL = 1e-4
 
 
@@ -161,7 +161,7 @@ def test_diverging_iterates_are_rejected_never_saved_and_the_update_compiles_onc
     p, cfg, obj = wide_bounds_objective
     with count_compilations() as counts:
         res = run_tuning(obj, iterations=6, lr=3.0, method=method, chains=2, progress=False)
-    # One compiled update serves every step, rejected or not (the issue: it was compiled twice).
+    # One compiled update serves every step, rejected or not (not one program per outcome).
     assert counts[update] == 1, dict(counts)
     if method == "adam":
         rejected = [h for h in res.history if h["rejected"]]

@@ -1,4 +1,4 @@
-"""Several uncertain parameters (issue: tune for the user's own task): sampling, plants, CLI."""
+"""Several uncertain parameters: sampling, plants, CLI."""
 
 import json
 
