@@ -23,9 +23,16 @@ jax.config.update("jax_enable_x64", True)
 
 import fjsac_jax as fj  # noqa: E402
 from fjsac_jax.cli import controller_positions  # noqa: E402
-from fjsac_jax.identify import ReplayLoop, equation_error_start, fit, make_problem, start_values  # noqa: E402
+from fjsac_jax.identify import (  # noqa: E402
+    ReplayLoop,
+    equation_error_start,
+    fit,
+    make_problem,
+    start_values,
+    to_internal,
+)
 from fjsac_jax.logs import RunLog  # noqa: E402
-from fjsac_jax.loopcheck import replay_check, replay_explains  # noqa: E402
+from fjsac_jax.loopcheck import replay_check, replay_explains, replay_rejected  # noqa: E402
 from fjsac_jax.shooting import WINDOW_S, fit_shooting, make_shooting_problem, make_windows  # noqa: E402
 
 NAMES = ["k1", "k2", "payload"]
@@ -93,7 +100,14 @@ def auto(log, gains, loop, shot):
     base = fj.default_plant()
     trajectory = fj.path_from_option("square", float(log.t[-1]), base)
     check = replay_check(base, NAMES, shot.values, log, gains, "DSAC", trajectory, 0.0, _replay_loop(loop))
-    return replay(log, gains, loop, shot.values) if replay_explains(check, loop[1], shot.noise) else shot
+    if not replay_explains(check, loop[1], shot.noise):
+        return shot
+    refined = replay(log, gains, loop, shot.values)
+    problem = make_problem(base, NAMES, log, gains, "DSAC", trajectory, loop=_replay_loop(loop))
+    sim = np.asarray(problem.columns(to_internal(NAMES, refined.values))[0])
+    reason = replay_rejected(NAMES, (shot.values, shot.std_errors), refined.values, problem.replay.measured - sim,
+                             problem.replay.columns)
+    return shot if reason else refined
 
 
 def summarise(truth, fits, label):

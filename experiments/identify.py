@@ -173,13 +173,23 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if method in ("auto", "shooting"):  # the replay's fits keep the delay they were fitted with
         loop = picked
     if method == "auto" and _replay_explains(check, loop, fit):
-        log("the closed-loop replay explains the log down to its sensor noise: refining by the replay")
+        log("the closed-loop replay leaves no more than the sensor noise in the positions: refining by the replay")
         shot = fit
-        fit = _fit(args, "replay", names, base, run_log, gains, trajectory, loop, first._replace(values=shot["values"],
-                                                                                                  used=True))
-        fit["shooting_estimate"] = {n: {"value": float(v), "std_error": float(e)} for n, v, e in
-                                    zip(names, shot["values"], shot["std_errors"], strict=True)}
-        check, loop = _loop_check(args, base, names, fit["values"], run_log, gains, trajectory, loop, False)
+        refined = _fit(args, "replay", names, base, run_log, gains, trajectory, loop,
+                       first._replace(values=shot["values"], used=True))
+        from fjsac_jax.loopcheck import replay_rejected
+
+        plot = refined["plot"]
+        reason = replay_rejected(names, (shot["values"], shot["std_errors"]), refined["values"],
+                                 plot["measured"] - plot["fitted"], plot["columns"])
+        if reason:
+            log(f"keeping multiple shooting: {reason}")
+            fit["replay_rejected"] = reason
+        else:
+            fit = refined
+            fit["shooting_estimate"] = {n: {"value": float(v), "std_error": float(e)} for n, v, e in
+                                        zip(names, shot["values"], shot["std_errors"], strict=True)}
+            check, loop = _loop_check(args, base, names, fit["values"], run_log, gains, trajectory, loop, False)
     warnings += _trust(method, fit, check, loop, auto)
     fitted = fj.validate_plant(fj.PlantParams(*(np.asarray(a) for a in plant_with(base, names, fit["values"]))))
     report = _report_dict(args, names, base, fitted, start, fit, run_log, loop, check, warnings, first,
@@ -407,7 +417,7 @@ def _report_dict(args, names, base, fitted, start, fit, run_log, loop, check, wa
     analysis = {k: v for k, v in fit["analysis"].items()}
     return {"log": run_log.source, "samples": len(run_log.t), "duration_s": float(run_log.t[-1]),
             "columns": list(run_log.columns), "method": args.method, "method_used": fit["method"],
-            "shooting_estimate": fit.get("shooting_estimate"),
+            "shooting_estimate": fit.get("shooting_estimate"), "replay_rejected": fit.get("replay_rejected"),
             "shooting": None if fit["method"] != "shooting" else {
                 "subsystem": fit["subsystem"], "window_s": fit["window_s"], "windows": fit["windows"]},
             "fit": names, "estimates": estimates,
@@ -469,6 +479,8 @@ def _markdown(path: Path, report: dict[str, Any]) -> None:
              f"{method}; {report['seconds']:.1f} s in all.", "",
              f"The loop the log was made on: {report['controller']}, gains {report['gains']}, path {report['path']}, "
              f"β = {report['beta']:g}, {_describe_loop(report['loop'])}.", ""]
+    if report["replay_rejected"]:
+        lines += [f"The closed-loop replay was tried as the fit and not kept: {report['replay_rejected']}.", ""]
     if report["warnings"]:
         lines += ["## Warnings", ""] + [f"* {w}" for w in report["warnings"]] + [""]
     else:

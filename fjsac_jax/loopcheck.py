@@ -96,10 +96,43 @@ def replay_explains(check: dict[str, Any], delay: int, noise: dict[str, float]) 
     """Whether the replay with ``delay`` leaves at most :data:`EXPLAINED` times the sensor ``noise`` in its columns.
 
     ``noise``: the noise level per column a fit estimated (the positions, for the link side).
-    Then the loop ran without noise or disturbances that matter, and the closed-loop replay
-    (consistent for such a log, and using every column) is the more precise fit.
+    A first screen: where it passes, the loop may have run without noise or disturbances that
+    matter, and the closed-loop replay (consistent for such a log, and using every column)
+    would be the more precise fit; its own residuals and estimate then decide.
     """
     stated = [c for c in check["candidates"] if c["delay"] == delay][0]
     cols = [c for c in noise if c in stated["residual_rms"]]
     return not stated["diverged"] and bool(cols) and all(
         stated["residual_rms"][c] <= EXPLAINED * noise[c] for c in cols)
+
+
+def replay_rejected(names: list[str], shooting: tuple[np.ndarray, np.ndarray], replay_values: np.ndarray,
+                    residuals: np.ndarray, columns: list[str]) -> str | None:
+    """Why the replay's fit is not to be kept over the shooting fit, or None.
+
+    The replay is consistent only where the loop ran without noise that matters. Then its
+    residuals in the positions are white, and its estimate agrees with the shooting one
+    (which is consistent either way) within 3 of the shooting's standard errors: a
+    Hausman-type test, the replay's own errors being far smaller.
+
+    Args:
+        names: the fitted parameters.
+        shooting: the shooting fit's values and standard errors.
+        replay_values: the replay's estimate.
+        residuals: (N, C) the replay's residuals at its estimate, for ``columns``.
+        columns: the logged columns.
+    """
+    from .residuals import correlation_analysis
+
+    positions = [i for i, c in enumerate(columns) if c in ("x", "y", "q1", "q2")]
+    if positions:
+        analysis = correlation_analysis(residuals[None][..., positions], np.ones((1, residuals.shape[0])),
+                                        [columns[i] for i in positions], np.zeros((1, residuals.shape[0], 0)), [])
+        if analysis["flags"]:
+            return "the replay's residual has structure (" + analysis["flags"][0] + ")"
+    values, errors = shooting
+    for name, a, b, se in zip(names, values, replay_values, errors, strict=True):
+        if abs(b - a) > 3.0 * se:
+            return (f"the replay's {name} {b:.5g} is {abs(b - a) / se:.1f} standard errors from the shooting "
+                    f"estimate {a:.5g}: the loop had noise the replay cannot reproduce")
+    return None

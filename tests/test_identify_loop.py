@@ -249,3 +249,16 @@ def test_bad_loop_flags_are_refused_in_one_line(tmp_path, capsys, extra, words):
     err = capsys.readouterr().err
     assert code == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1 and not out.exists(), err
     assert (words or "needs the logged torques tau1, tau2") in err
+
+
+def test_the_replay_is_kept_only_where_it_is_white_and_agrees_with_shooting():
+    from fjsac_jax.loopcheck import replay_rejected
+
+    rng = np.random.default_rng(3)
+    white = 1e-3 * rng.standard_normal((3000, 2))
+    drift = np.cumsum(white, axis=0) * 0.05 + white  # what a replay of a noisy loop leaves
+    shooting = (np.array([420.0, 560.0, 0.5]), np.array([0.3, 1.5, 0.002]))
+    close, far = np.array([420.2, 559.0, 0.501]), np.array([420.2, 548.0, 0.501])
+    assert replay_rejected(NAMES, shooting, close, white, ["x", "y"]) is None
+    assert "not white" in replay_rejected(NAMES, shooting, close, drift, ["x", "y"])
+    assert "k2 548 is 8.0 standard errors" in replay_rejected(NAMES, shooting, far, white, ["x", "y"])
