@@ -332,8 +332,8 @@ def fit(problem: Problem, start: np.ndarray, *, windows: tuple[float, ...] = WIN
     white_se = np.sqrt(np.maximum(np.diag(white_u), 0.0)) * np.abs(grad)
     # The larger of the two: a cluster-robust estimate over a few blocks is itself uncertain; white noise's
     # is the floor.
-    se = np.maximum(np.sqrt(np.maximum(np.diag(cov), 0.0)), white_se)
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    se = np.maximum(sd, white_se)
     corr = cov / np.maximum(np.outer(sd, sd), 1e-300)
     cond = float(np.linalg.cond(jtj))
     undetermined = [n for n, v, s in zip(names, values, se, strict=True)

@@ -357,10 +357,10 @@ def fit_shooting(problem: ShootingProblem, start: np.ndarray, *, max_iterations:
     white = np.sqrt(np.maximum(np.diag(white_u), 0.0)) * np.abs(grad)
     # The larger of the two: the cluster-robust one holds for coloured residuals, but with a few
     # tens of windows it is itself uncertain by a third, and then white noise's is the floor.
-    se = np.maximum(np.sqrt(np.maximum(np.diag(cov), 0.0)), white)
+    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    se = np.maximum(sd, white)
     res = (pred - win.measured) * win.mask[..., None]
     count = np.sum(win.mask)
-    sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
     return ShootingFit(values, se, white, cov / np.maximum(np.outer(sd, sd), 1e-300),
                        dict(zip(win.columns, noise.tolist(), strict=True)),
                        {c: float(np.sqrt(np.sum(res[..., i] ** 2) / count)) for i, c in enumerate(win.columns)},
