@@ -186,6 +186,72 @@ def realistic_loop_timing(duration: float, repeats: int, batch: int | None) -> d
     return out
 
 
+_C_TIMER = r"""
+#define _POSIX_C_SOURCE 199309L
+#include <stdio.h>
+#include <time.h>
+#include "fjsac_controller.h"
+
+static double now(void)
+{
+    struct timespec ts;
+    clock_gettime(CLOCK_MONOTONIC, &ts);
+    return ts.tv_sec + 1e-9 * ts.tv_nsec;
+}
+
+int main(int argc, char **argv)
+{
+    int blocks = 200, calls = 2000, b, i;
+    double start[2] = {3.0, 3.0}, q[2] = {0.1, -1.2}, qd[2] = {0.01, 0.02}, qd_m[2] = {0.0, 0.0};
+    double desired[4] = {3.0, 3.0, 0.05, 0.0}, tau[2], sink = 0.0;
+    fjsac_state s;
+    (void)argv;
+    if (argc > 1) blocks = 20;
+    fjsac_init(&s, start);
+    for (b = 0; b < blocks; ++b) {
+        double t0 = now();
+        for (i = 0; i < calls; ++i) {
+            q[0] += 1e-6; desired[0] += 1e-7;
+            fjsac_step(&s, &FJSAC_GAINS, desired, q, qd, qd_m, NULL, tau);
+            sink += tau[0];
+        }
+        printf("%.6e\n", (now() - t0) / calls);
+    }
+    fprintf(stderr, "%g\n", sink);
+    return 0;
+}
+"""
+
+
+def exported_step_timing(quick: bool) -> dict[str, Any]:
+    """One ``fjsac_step`` of the exported C controller (DSAC, 500 Hz): median over blocks of calls [µs].
+
+    Compiled with the system's ``cc -std=c99 -O2``; ``{"skipped": why}`` without a compiler.
+    """
+    import shutil
+    import tempfile
+
+    import fjsac_jax as fj
+    from fjsac_jax.export import controller_spec, export_controller
+
+    cc = shutil.which("cc") or shutil.which("gcc")
+    if cc is None:
+        return {"skipped": "no C compiler (cc or gcc) on PATH"}
+    gains = fj.paper_gains()._replace(k_v=np.array([40.0, 40.0]))
+    spec = controller_spec(gains, "DSAC", fj.default_plant(), 2e-3, torque_limit=30.0, delay=1)
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        export_controller(spec, folder)
+        (folder / "timer.c").write_text(_C_TIMER)
+        subprocess.run([cc, "-std=c99", "-O2", "-I", str(folder), str(folder / "timer.c"),
+                        str(folder / "fjsac_controller.c"), "-o", str(folder / "timer"), "-lm"], check=True)
+        run = subprocess.run([str(folder / "timer")] + (["quick"] if quick else []), capture_output=True,
+                             text=True, check=True)
+    per_call = [float(v) for v in run.stdout.split()]
+    return {"controller": "DSAC", "control_rate_hz": 500.0, "substeps": spec.substeps, "compiler": cc,
+            "median_us": statistics.median(per_call) * 1e6, "blocks": len(per_call), "calls_per_block": 2000}
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Measure everything; returns the bench.json content."""
     import fjsac_jax as fj
@@ -239,6 +305,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         result[dtype] = entry
     result["realistic_loop"] = realistic_loop_timing(duration, repeats, None if quick else 256)
     result["accuracy"] = accuracy_table(duration, quick)
+    log("exported C controller: one step")
+    result["exported_c_step"] = exported_step_timing(quick)
     mem_b = grad_batches[0] if quick else 16  # memory is reported for B = 16
     log(f"peak memory of value_and_grad, batch {mem_b}, with and without jax.checkpoint (subprocesses)")
     result["grad_memory"] = {
@@ -288,6 +356,12 @@ def _print_table(r: dict[str, Any]) -> None:
     print(f"realistic loop (500 Hz, delay 1, noise, disturbance, limits) / ideal loop, same gains: "
           f"{rl['ratio_single']:.2f}x one rollout ({rl['realistic_single_s']:.4f} vs {rl['ideal_single_s']:.4f} s)"
           f"{batch}")
+    c = r.get("exported_c_step", {})
+    if "median_us" in c:
+        print(f"exported C controller (fjsac-export, DSAC, 500 Hz): {c['median_us']:.3f} µs per step "
+              f"(median of {c['blocks']} blocks of {c['calls_per_block']} calls, {c['compiler']} -O2)")
+    elif c:
+        print(f"exported C controller: {c['skipped']}")
     print("accuracy vs float64 at dt = 0.1 ms (DSAC, k = 200):")
     for name, v in r["accuracy"]["settings"].items():
         print(f"  {name:22s} max position error {v['max_position_error_m']:.2e} m, "

@@ -33,6 +33,10 @@ class SimConfig:
         control_period: the controller's sampling period in s, a whole multiple of ``dt``
             (``None``: every step, SPEC §6); see :mod:`fjsac_jax.loop`.
         delay: measurement delay in whole control periods (0: none).
+        hold_command: on a sampled loop, the reference model sees the command ``[x_rd; ẋ_rd]`` only at
+            the control instants, held in between, as a controller on the arm that is given the desired
+            path at its own rate does (the exported controller, ``fjsac-export``); ``False``: at every
+            step ``dt``, as a path generator running at the plant's rate would give it.
     """
 
     dt: float = 1e-3
@@ -48,6 +52,7 @@ class SimConfig:
     unroll: int = 4
     control_period: float | None = None
     delay: int = 0
+    hold_command: bool = False
 
     def __post_init__(self) -> None:
         """Validate every field; raise ``ValueError`` naming the bad one."""
@@ -82,6 +87,8 @@ class SimConfig:
                 raise ValueError(f"control_period ({cp}) must be a positive whole multiple of dt ({self.dt})")
         if isinstance(self.delay, bool) or not isinstance(self.delay, int) or self.delay < 0:
             raise ValueError(f"delay must be a whole number of control periods >= 0, got {self.delay!r}")
+        if not isinstance(self.hold_command, bool):
+            raise ValueError(f"hold_command must be True or False, got {self.hold_command!r}")
         if self.dtype not in (None, "float32", "float64"):
             raise ValueError(f"dtype must be None, 'float32' or 'float64', got {self.dtype!r}")
 

@@ -13,7 +13,7 @@ from jax.ad_checkpoint import checkpoint_name
 
 from ._validate import is_traced
 from .config import SimConfig
-from .controller import adaptation_rows, cartesian_force, joint_torque, stacked_gains, tustin_integral
+from .controller import adaptation_rows, control_law, control_step
 from .dynamics import RK4_STAGE, inverse_kinematics, kinematic_terms, plant_derivative, rk4_step
 from .gains import Gains, validate_gains
 from .loop import LoopSettings, disturbance_draws, ideal_loop, is_ideal, measurement_draws, validate_loop
@@ -70,6 +70,7 @@ class _Static(NamedTuple):
     realistic: bool = False  # the loop of fjsac_jax.loop: noise, disturbance, limits, sampling, delay
     control_every: int = 1  # steps per control period
     delay: int = 0  # measurement delay in control periods
+    hold_command: bool = False  # the reference model's command held over each control period
 
 
 def static_config(config: SimConfig, remat: bool = False, realistic: bool = False) -> _Static:
@@ -98,6 +99,7 @@ def static_config(config: SimConfig, remat: bool = False, realistic: bool = Fals
         realistic or config.control_every > 1 or config.delay > 0,
         config.control_every,
         config.delay,
+        config.hold_command,
     )
 
 
@@ -143,65 +145,69 @@ def _max_abs(v: jax.Array) -> jax.Array:
     return out
 
 
+def plant_output(plant: PlantParams, x: jax.Array) -> tuple[jax.Array, tuple[jax.Array, ...]]:
+    """The true output ``y = [x_r; J(q) q̇]`` (4,) of the loop state ``x`` and ``J(q)`` as ``(J11, J12, J21, J22)``."""
+    q, qd = x[0:2], x[2:4]
+    px, py, j11, j12, j21, j22 = kinematic_terms(plant, q)
+    return jnp.stack([px, py, j11 * qd[0] + j12 * qd[1], j21 * qd[0] + j22 * qd[1]]), (j11, j12, j21, j22)
+
+
+def plant_step(plant, reference, x, y, t, u_m, tau, dt, bound, diverged, diverged_time, extra_ok=True):
+    """One RK4 step of the plant (under the torque ``tau`` at the plant) and the reference model (under ``u_m``).
+
+    Returns ``(x, diverged, diverged_time)``. The step counts as diverged when the new state
+    is non-finite or beyond :data:`STATE_BOUND`, when the true error ``|x_m − y|`` exceeds
+    ``bound``, or when ``extra_ok`` is false; a diverged run keeps its last good state, so a
+    batch or a gradient never sees NaN. The maxima are elementwise chains, not reductions
+    (a reduction is a kernel of its own on the CPU); NaN fails every comparison.
+    """
+    def f(xx):
+        return jnp.concatenate([plant_derivative(plant, xx[:8], tau), reference_derivative(reference, xx[8:], u_m)])
+
+    x_new = rk4_step(f, x, dt)
+    ok = (_max_abs(x_new) < STATE_BOUND) & (_max_abs(x[8:12] - y) <= bound) & extra_ok
+    now = diverged | ~ok
+    return jnp.where(now, x, x_new), now, jnp.where(now & ~diverged, t, diverged_time)
+
+
+def pack_row(x: jax.Array, y: jax.Array, tau: jax.Array, k: jax.Array, record_gains: bool) -> jax.Array:
+    """One recorded row (the fields of :data:`ROW_FIELDS`, then K if recorded): one buffer update a step."""
+    parts = [y, x[8:12], tau, x[0:2], x[4:6]] + ([k.reshape(-1)] if record_gains else [])
+    return jnp.concatenate(parts)
+
+
+def _finite(adapt: jax.Array) -> jax.Array:
+    return _max_abs(adapt[0].reshape(-1)) < jnp.inf
+
+
 def make_step(
     plant: PlantParams,
     gains: Gains,
     reference: ReferenceModel,
-    trajectory: Trajectory,
     dt: jax.Array,
     bound: jax.Array,
     controller: str,
     record_gains: bool = False,
 ):
-    """The closed-loop step ``(state, (t_n, u_m,n)) -> (state, row)`` of SPEC §6 (one RK4 step).
+    """The ideal loop's step ``(state, (t_n, u_m,n)) -> (state, row)`` of SPEC §6 (one RK4 step).
 
-    The time and the command ``u_m = [x_rd; ẋ_rd]`` come in precomputed: they are
-    the same for every member of a batch, so they stay unbatched under vmap.
-
-    Once the run diverges (non-finite or out-of-bound state, or |e| above
-    ``bound``) the state is frozen at its last good value, so a batch or a
-    gradient never sees NaN.
+    The controller (:func:`fjsac_jax.controller.control_step`) sees the exact output every
+    step; the time and the command ``u_m = [x_rd; ẋ_rd]`` come in precomputed (the same for
+    every member of a batch, so they stay unbatched under vmap).
     """
-    rows = adaptation_rows(controller)
-    gamma_p, gamma_i, sigma = stacked_gains(gains, rows)
+    law = control_law(gains, controller, dt)
 
     def step(state: LoopState, inputs):
         t, u_m = inputs
         x, adapt = state.x, state.adapt
-        q, qd, qd_m, x_m = x[0:2], x[2:4], x[6:8], x[8:12]
-        px, py, j11, j12, j21, j22 = kinematic_terms(plant, q)
-        jac = (j11, j12, j21, j22)
-        y = jnp.stack([px, py, j11 * qd[0] + j12 * qd[1], j21 * qd[0] + j22 * qd[1]])
-        e = x_m - y
-        z = jnp.stack([e, x_m, u_m][:rows])
-        g = e * z
-        k_int = tustin_integral(adapt[0], adapt[1], g, gamma_i, sigma, dt)
-        k = gamma_p * g + k_int
-        tau = checkpoint_name(joint_torque(jac, cartesian_force(k, z), gains.k_v, qd, qd_m), TORQUE)
-
-        def f(xx):
-            return jnp.concatenate(
-                [plant_derivative(plant, xx[:8], tau), reference_derivative(reference, xx[8:], u_m)]
-            )
-
-        x_new = rk4_step(f, x, dt)
-        # Written as elementwise max chains, not reductions (a reduction is a kernel of its
-        # own on the CPU). NaN propagates through the max and fails every comparison.
-        ok = (
-            (_max_abs(x_new) < STATE_BOUND)
-            & (_max_abs(k_int.reshape(-1)) < jnp.inf)
-            & (_max_abs(e) <= bound)
-        )
-        diverged = state.diverged | ~ok
-        new_state = LoopState(
-            x=jnp.where(diverged, x, x_new),
-            adapt=jnp.where(diverged, adapt, jnp.stack([k_int, g])),
-            diverged=diverged,
-            diverged_time=jnp.where(diverged & ~state.diverged, t, state.diverged_time),
-        )
-        # One packed row per step (one buffer update instead of seven): y, y_m, τ, q, q_m, K.
-        parts = [y, x_m, tau, q, x[4:6]] + ([k.reshape(-1)] if record_gains else [])
-        return new_state, jnp.concatenate(parts)
+        y, jac = plant_output(plant, x)
+        tau, adapt_new, k = control_step(law, adapt, y, jac, x[2:4], x[6:8], x[8:12], u_m)
+        tau = checkpoint_name(tau, TORQUE)
+        x_new, diverged, diverged_time = plant_step(plant, reference, x, y, t, u_m, tau, dt, bound, state.diverged,
+                                                    state.diverged_time, _finite(adapt_new))
+        new_state = LoopState(x=x_new, adapt=jnp.where(diverged, adapt, adapt_new), diverged=diverged,
+                              diverged_time=diverged_time)
+        return new_state, pack_row(x, y, tau, k, record_gains)
 
     return step
 
@@ -226,76 +232,51 @@ def make_realistic_period(
     record_gains: bool,
     delay: int,
     period: jax.Array,
+    hold_command: bool = False,
 ):
-    """One control period of the realistic loop (:mod:`fjsac_jax.loop`): ``(state, inputs) -> (state, rows)``.
+    """One control period of the sampled loop (:mod:`fjsac_jax.loop`): ``(state, inputs) -> (state, rows)``.
 
     ``inputs = (t, u_m, ν, d)``: the times (m,) and commands (m, 4) of the period's m steps, the
     standard-normal measurement draws ν (6,) of its control instant and the disturbance draws d (m, 2)
     of its steps (:func:`fjsac_jax.loop.measurement_draws`, :func:`fjsac_jax.loop.disturbance_draws`).
     m is the control period in steps, or fewer for a horizon's last, partial period.
 
-    At the period's first step the controller takes a noisy measurement into its
-    buffer, reads the one ``delay`` periods old, updates its integrals by the
-    Tustin rule over ``period`` and computes its torque; the motors clip it at
-    the limit, and it is held over the m plant steps, each with its own
-    disturbance draw added at the plant. The rows (m, F) record the true output
-    and the clipped torque. With every non-ideality off and m = 1 it computes
-    what :func:`make_step` does.
+    A schedule around the ideal loop's pieces: at the period's first step the controller
+    takes a noisy measurement into its buffer, reads the one ``delay`` periods old and runs
+    :func:`fjsac_jax.controller.control_step` with the Tustin step ``period``; the motors
+    clip its torque at the limit, and it is held over the m plant steps
+    (:func:`plant_step`), each with its own disturbance draw added at the plant. The rows
+    (m, F) record the true output and the clipped torque. With ``hold_command`` the reference
+    model integrates the instant's command over the whole period (the controller on the arm
+    is given the path at its own rate); otherwise each step's own.
     """
-    rows = adaptation_rows(controller)
-    gamma_p, gamma_i, sigma = stacked_gains(gains, rows)
+    law = control_law(gains, controller, period)
     dtype = dt.dtype
     scale = jnp.stack([loop.noise_pos, loop.noise_pos, loop.noise_vel, loop.noise_vel,
                        loop.noise_motor_vel, loop.noise_motor_vel]).astype(dtype)
 
-    def output(x):
-        q, qd = x[0:2], x[2:4]
-        px, py, j11, j12, j21, j22 = kinematic_terms(plant, q)
-        return jnp.stack([px, py, j11 * qd[0] + j12 * qd[1], j21 * qd[0] + j22 * qd[1]]), (j11, j12, j21, j22)
-
-    def plant_step(x, y, t, u_m, tau, disturbance, diverged, diverged_time, extra_ok=True):
-        """One RK4 step under a held torque; divergence is judged on the true error."""
+    def held_step(x, y, t, u_m, tau, disturbance, diverged, diverged_time, extra_ok=True):
         tau_plant = checkpoint_name(tau + loop.disturbance * disturbance.astype(dtype), TORQUE)
-
-        def f(xx):
-            return jnp.concatenate(
-                [plant_derivative(plant, xx[:8], tau_plant), reference_derivative(reference, xx[8:], u_m)]
-            )
-
-        x_new = rk4_step(f, x, dt)
-        ok = (_max_abs(x_new) < STATE_BOUND) & (_max_abs(x[8:12] - y) <= bound) & extra_ok
-        now = diverged | ~ok
-        return jnp.where(now, x, x_new), now, jnp.where(now & ~diverged, t, diverged_time)
-
-    def row(x, y, tau, k):
-        parts = [y, x[8:12], tau, x[0:2], x[4:6]] + ([k.reshape(-1)] if record_gains else [])
-        return jnp.concatenate(parts)
+        return plant_step(plant, reference, x, y, t, u_m, tau_plant, dt, bound, diverged, diverged_time, extra_ok)
 
     def step_period(state: LoopState, inputs):
         t, u_m, nu, disturbance = inputs
         x, adapt = state.x, state.adapt
-        qd, qd_m, x_m = x[2:4], x[6:8], x[8:12]
-        y, jac = output(x)
+        y, jac = plant_output(plant, x)
         nu = nu.astype(dtype) * scale
         # What the controller keeps of an instant: the noisy output, J(q) of the exact link angles (kept
         # rather than q, so the delayed Jacobian costs no second sin/cos), q̇ and the noisy q̇_m.
-        measured = jnp.concatenate([y + nu[:4], jnp.stack(jac), qd, qd_m + nu[4:]])
+        measured = jnp.concatenate([y + nu[:4], jnp.stack(jac), x[2:4], x[6:8] + nu[4:]])
         buffer = jnp.concatenate([state.buffer[1:], measured[None]])
         seen = buffer[0]  # the measurement `delay` control periods old
-        y_c, qd_c, qdm_c = seen[0:4], seen[8:10], seen[10:12]
-        jac_c = (seen[4], seen[5], seen[6], seen[7])
-        e = x_m - y_c
-        z = jnp.stack([e, x_m, u_m[0]][:rows])
-        g = e * z
-        k_int = tustin_integral(adapt[0], adapt[1], g, gamma_i, sigma, period)
-        k = gamma_p * g + k_int
-        commanded = joint_torque(jac_c, cartesian_force(k, z), gains.k_v, qd_c, qdm_c)
+        commanded, adapt_new, k = control_step(law, adapt, seen[0:4], tuple(seen[4:8]), seen[8:10], seen[10:12],
+                                               x[8:12], u_m[0])
         tau = jnp.clip(commanded, -loop.torque_limit, loop.torque_limit)
-        first = row(x, y, tau, k)
-        x, diverged, diverged_time = plant_step(x, y, t[0], u_m[0], tau, disturbance[0], state.diverged,
-                                                state.diverged_time, _max_abs(k_int.reshape(-1)) < jnp.inf)
+        first = pack_row(x, y, tau, k, record_gains)
+        x, diverged, diverged_time = held_step(x, y, t[0], u_m[0], tau, disturbance[0], state.diverged,
+                                               state.diverged_time, _finite(adapt_new))
         # The controller's state is committed with the first step (frozen with it on divergence).
-        adapt = jnp.where(diverged, adapt, jnp.stack([k_int, g]))
+        adapt = jnp.where(diverged, adapt, adapt_new)
         new_state = LoopState(
             x=x, adapt=adapt, diverged=diverged, diverged_time=diverged_time,
             buffer=jnp.where(diverged, state.buffer, buffer),
@@ -303,14 +284,14 @@ def make_realistic_period(
         steps = t.shape[0]
         if steps == 1:
             return new_state, first[None]
-        k_held = gamma_p * adapt[1] + adapt[0]  # the gains in force until the next instant
+        k_held = law.gamma_p * adapt[1] + adapt[0]  # the gains in force until the next instant
 
         def hold(carry, inp):
             x_, diverged_, diverged_time_ = carry
             t_, u_m_, d_ = inp
-            y_, _ = output(x_)
-            out = row(x_, y_, tau, k_held)
-            return plant_step(x_, y_, t_, u_m_, tau, d_, diverged_, diverged_time_), out
+            y_, _ = plant_output(plant, x_)
+            out = pack_row(x_, y_, tau, k_held, record_gains)
+            return held_step(x_, y_, t_, u_m[0] if hold_command else u_m_, tau, d_, diverged_, diverged_time_), out
 
         carry = (x, diverged, diverged_time)
         if steps <= UNROLL_PERIOD:
@@ -470,7 +451,7 @@ def run_loop(
         return final, t[::se], u_m[::se], packed
 
     def member(plant_, gains_):
-        return make_step(plant_, gains_, reference, trajectory, dt, bound, static.controller, static.record_gains)
+        return make_step(plant_, gains_, reference, dt, bound, static.controller, static.record_gains)
 
     if batched:
         def member_step(plant_, gains_, state_, inputs_):
@@ -518,7 +499,7 @@ def _realistic_loop(plant, gains, reference, dt, bound, state, static: _Static, 
 
     def member(plant_, gains_, loop_):
         return make_realistic_period(plant_, gains_, reference, loop_, dt, bound, static.controller,
-                                     static.record_gains, static.delay, period)
+                                     static.record_gains, static.delay, period, static.hold_command)
 
     if batched:
         def member_period(plant_, gains_, loop_, state_, inputs_):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from .gains import Gains
@@ -50,3 +52,12 @@ def check_step_size(plant: PlantParams, gains: Gains, dt: float) -> None:
             f"or the joint oscillation of stiffness): need dt * rate <= {MAX_DT_LAMBDA}, "
             f"i.e. dt <= {MAX_DT_LAMBDA / rate:.3g} s"
         )
+
+
+def sampling_limit(delay: int) -> float:
+    """The largest stable ``K_v h / J_m`` of the sampled motor-damping loop with ``delay`` periods.
+
+    ``v_{c+1} = v_c − a v_{c−D}`` is stable for ``0 < a < 2 sin(π / (2 (2D + 1)))``: 2 without delay, 1 with
+    one period.
+    """
+    return 2.0 * math.sin(math.pi / (2.0 * (2 * delay + 1)))

@@ -57,6 +57,8 @@ def test_benchmark_quick_writes_valid_json(tmp_path):
     assert data["numpy"]["speedup_single_float64"] > 0
     loop = data["realistic_loop"]
     assert loop["realistic_single_s"] > 0 and loop["ratio_single"] > 0 and loop["ratio_batch"] is None
+    exported = data["exported_c_step"]
+    assert exported["median_us"] > 0 and exported["blocks"] == 20
 
 
 def test_benchmark_rejects_bad_batch_sizes(capsys):

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import platform
 import sys
 import time
@@ -18,6 +17,7 @@ from fjsac_jax.devices import use_cpu_cores
 from fjsac_jax.loop import add_loop_options
 from fjsac_jax.params import add_plant_option, plant_from_option
 from fjsac_jax.paths import add_path_option
+from fjsac_jax.stability import sampling_limit
 
 from .members import GUARD_FACTORS, default_held_out_paths, held_out_stiffness, train_stiffness
 from .optimizer import DEFAULT_LR, METHODS
@@ -343,15 +343,6 @@ def loop_of(settings: dict[str, Any]):
     if loop is None:
         return None
     return fj.loop_settings(**loop["settings"]) if loop["settings"] else fj.ideal_loop()
-
-
-def sampling_limit(delay: int) -> float:
-    """The largest stable ``K_v h / J_m`` of the sampled motor-damping loop with ``delay`` periods.
-
-    ``v_{c+1} = v_c − a v_{c−D}`` is stable for ``0 < a < 2 sin(π / (2 (2D + 1)))``: 2 without delay, 1 with
-    one period.
-    """
-    return 2.0 * math.sin(math.pi / (2.0 * (2 * delay + 1)))
 
 
 def _kv_floor(text: str) -> str | float | None:
