@@ -22,7 +22,7 @@ import numpy as np
 jax.config.update("jax_enable_x64", True)
 
 import fjsac_jax as fj  # noqa: E402
-from fjsac_jax.cli import controller_positions  # noqa: E402
+from fjsac_jax.commands.simulate import controller_positions  # noqa: E402
 from fjsac_jax.identify import (  # noqa: E402
     ReplayLoop,
     equation_error_start,

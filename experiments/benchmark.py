@@ -21,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from .common import add_cpu_devices_option, log, versions
+from fjsac_jax.commands.common import log, versions
+from fjsac_jax.commands.flags import add_cpu_devices_option
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -17,7 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from .common import PAPER_OVERSHOOTS, jsonable, log, run_cli, versions
+from fjsac_jax.commands.common import jsonable, log, run_cli, versions
+
+from .common import PAPER_OVERSHOOTS
 
 #: The fitted cases: (controller, stiffness) with published overshoots.
 FIT_CASES = [("DSAC", 500.0), ("DSAC", 200.0), ("DMSAC", 200.0)]

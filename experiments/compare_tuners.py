@@ -22,10 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from fjsac_jax.loop import add_loop_options
-from fjsac_jax.params import add_plant_option, plant_from_option
-
-from .common import add_cpu_devices_option, jsonable, log, run_cli, versions
+from fjsac_jax.commands.common import jsonable, log, run_cli, versions
+from fjsac_jax.commands.flags import add_cpu_devices_option, add_loop_options, add_plant_option, plant_from_option
 
 METHODS = ("gradient", "adam", "cmaes", "optuna", "random", "finite_difference")
 #: What each method key runs (the report's legend).

@@ -9,11 +9,17 @@ from typing import Any
 
 import numpy as np
 
-from fjsac_jax.loop import add_loop_options, describe_loop, loop_from_args
-from fjsac_jax.params import add_plant_option, plant_from_option
-from fjsac_jax.paths import add_path_option
+from fjsac_jax.commands.common import jsonable, log, run_cli, versions
+from fjsac_jax.commands.flags import (
+    add_loop_options,
+    add_path_option,
+    add_plant_option,
+    loop_from_args,
+    plant_from_option,
+)
+from fjsac_jax.loop import describe_loop
 
-from .common import PAPER_CASES, PAPER_OVERSHOOTS, jsonable, log, run_cli, versions
+from .common import PAPER_CASES, PAPER_OVERSHOOTS
 
 
 def build_parser() -> argparse.ArgumentParser:

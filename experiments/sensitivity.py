@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from .common import jsonable, log, run_cli, versions
+from fjsac_jax.commands.common import jsonable, log, run_cli, versions
 
 
 def build_parser() -> argparse.ArgumentParser:

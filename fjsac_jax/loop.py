@@ -188,57 +188,6 @@ def ideal_loop() -> LoopSettings:
     return loop_settings()
 
 
-def add_loop_options(parser, seed: bool = True) -> None:
-    """The realistic-loop flags of every CLI (``--noise``, ``--disturbance``, ``--torque-limit``, ...).
-
-    ``seed=False`` for a tool that has its own ``--seed`` (it then seeds the loop's draws too).
-    """
-    g = parser.add_argument_group("the realistic loop (default: the ideal loop of SPEC §6; docs/loop.md)")
-    g.add_argument("--noise", metavar="pos=S,vel=S,motor_vel=S",
-                   help="white Gaussian measurement noise: σ on the end-effector position [m] and velocity [m/s] "
-                   "and on the motor velocities [rad/s] (any of the three; the others 0)")
-    g.add_argument("--disturbance", metavar="S:TAU",
-                   help="random joint torques of σ S [N·m], each draw held TAU seconds (e.g. 0.5:0.05)")
-    g.add_argument("--torque-limit", metavar="L or L1,L2", help="the motors clip |τ_i| at L_i [N·m]")
-    g.add_argument("--control-rate", type=float, metavar="HZ",
-                   help="the controller runs at HZ with a zero-order hold (1/HZ a whole number of dt; default every "
-                   "step)")
-    g.add_argument("--delay", type=int, default=0, metavar="N", help="measurement delay in control periods")
-    if seed:
-        g.add_argument("--seed", type=int, default=0,
-                       help="seed of the random draws (loop noise and disturbance, a --log's noise; default 0)")
-
-
-def parse_sigmas(text: str, flag: str, names: tuple[str, ...]) -> dict[str, float]:
-    """``"a=S,b=S"`` → ``{"a": S, "b": S}`` for a flag of standard deviations (each name at most ``names``).
-
-    Raises:
-        ValueError: naming the flag and the item, for an unknown name or a σ that is not a number >= 0.
-    """
-    out = {}
-    for item in text.split(","):
-        name, sep, value = item.partition("=")
-        name = name.strip()
-        try:
-            sigma = float(value)
-        except ValueError:
-            sigma = float("nan")
-        if not sep or name not in names or not (math.isfinite(sigma) and sigma >= 0):
-            raise ValueError(f"{flag} item {item!r}: expected {', '.join(f'{n}=S' for n in names)} with S >= 0")
-        out[name] = sigma
-    return out
-
-
-def _positive_numbers(text: str, flag: str, count: tuple[int, ...]) -> list[float]:
-    try:
-        values = [float(v) for v in text.split(",")]
-    except ValueError:
-        values = []
-    if len(values) not in count or not all(math.isfinite(v) and v > 0 for v in values):
-        raise ValueError(f"{flag} {text!r}: expected {' or '.join(map(str, count))} numbers > 0")
-    return values
-
-
 def member_keys(seed: int, count: int, stream: int = 0) -> np.ndarray:
     """``count`` keys (count, 2) of one seed: member i gets ``fold_in(fold_in(PRNGKey(seed), stream), i)``.
 
@@ -262,41 +211,3 @@ def describe_loop(loop: LoopSettings | None, control_period: float | None, delay
     return ", ".join(parts)
 
 
-def loop_from_args(args, dt: float) -> tuple[LoopSettings | None, dict, jax.Array]:
-    """The flags of :func:`add_loop_options` as ``(loop or None, SimConfig fields, key)``.
-
-    Raises:
-        ValueError: naming the flag, for a malformed or out-of-range value.
-    """
-    kwargs: dict = {}
-    if args.noise:
-        for name, sigma in parse_sigmas(args.noise, "--noise", ("pos", "vel", "motor_vel")).items():
-            kwargs[f"noise_{name}"] = sigma
-    if args.disturbance:
-        sigma, sep, hold = args.disturbance.partition(":")
-        try:
-            s, tc = float(sigma), float(hold)
-        except ValueError:
-            s = tc = float("nan")
-        if not sep or not (math.isfinite(s) and s >= 0 and math.isfinite(tc) and tc > 0):
-            raise ValueError(f"--disturbance {args.disturbance!r}: expected S:TAU with σ S >= 0 N·m and TAU > 0 s")
-        kwargs.update(disturbance=s, disturbance_time=tc)
-    if args.torque_limit:
-        kwargs["torque_limit"] = _positive_numbers(args.torque_limit, "--torque-limit", (1, 2))
-        if len(kwargs["torque_limit"]) == 1:
-            kwargs["torque_limit"] = kwargs["torque_limit"][0]
-    config: dict = {}
-    if args.control_rate is not None:
-        if not (math.isfinite(args.control_rate) and args.control_rate > 0):
-            raise ValueError(f"--control-rate must be a rate > 0 Hz, got {args.control_rate}")
-        config["control_period"] = 1.0 / args.control_rate
-        ratio = config["control_period"] / dt
-        if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6 * ratio:
-            raise ValueError(f"--control-rate {args.control_rate:g} Hz: 1/HZ must be a whole multiple of dt = {dt:g} s "
-                             f"(allowed: {1 / dt:g} Hz divided by a whole number)")
-        config["control_period"] = round(ratio) * dt
-    if args.delay < 0:
-        raise ValueError(f"--delay must be a whole number of control periods >= 0, got {args.delay}")
-    config["delay"] = args.delay
-    loop = loop_settings(**kwargs) if kwargs else None
-    return loop, config, jax.random.PRNGKey(args.seed)

@@ -232,15 +232,3 @@ def load_plant(path: str | os.PathLike[str]) -> PlantParams:
     return plant_from_dict(data, f"plant file {path}")
 
 
-def add_plant_option(parser) -> None:
-    """``--plant FILE.json`` for a command-line tool."""
-    parser.add_argument("--plant", default=None, metavar="FILE.json",
-                        help="your arm: a JSON object with any of link_lengths, link_masses, motor_inertias, "
-                        "stiffness (a number or a list of 2) and payload_mass; missing fields keep the SPEC §1 "
-                        "values (6.3 m rods of 1 kg, 0.1 kg·m² motors, 500 N·m/rad, no payload); the stiffness "
-                        "ranges and --uncertain vary this arm")
-
-
-def plant_from_option(path: str | None) -> PlantParams:
-    """The ``--plant`` file's arm, or the SPEC §1 arm without one."""
-    return load_plant(path) if path else default_plant()

@@ -167,19 +167,3 @@ def path_from_option(text: str, duration: float, plant: PlantParams | None = Non
     return load_path_csv(text, plant)
 
 
-_PATH_HELP = ("the paper's square (counter-clockwise), a circle of radius 6 m at the square's speed, or a CSV file "
-              "with a header t,x,y (waypoints joined by straight segments, times from 0 strictly increasing, inside "
-              f"the arm's reach); append {REVERSED} to run any of them backwards (square{REVERSED} is the square "
-              "clockwise)")
-
-
-def add_path_option(parser, *, multiple: bool = False, default: str | list[str] = "square") -> None:
-    """``--path square|circle|FILE.csv[:reversed]`` for a command-line tool (repeatable with ``multiple``)."""
-    metavar = f"square|circle|FILE.csv[{REVERSED}]"
-    if multiple:
-        parser.add_argument("--path", action="append", default=None, metavar=metavar,
-                            help=f"desired path to tune on, repeatable (several paths are tuned for at once; "
-                            f"default: {' '.join(default) if isinstance(default, list) else default}): {_PATH_HELP}")
-    else:
-        parser.add_argument("--path", default=default, metavar=metavar, help=f"desired path: {_PATH_HELP} "
-                            "(default square)")

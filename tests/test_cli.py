@@ -2,7 +2,7 @@ import json
 
 import numpy as np
 
-from fjsac_jax import cli
+from fjsac_jax.commands import simulate as cli
 from fjsac_jax.logs import load_log
 
 

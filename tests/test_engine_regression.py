@@ -77,7 +77,8 @@ def test_recording_names_its_commit(recorded):
 def test_every_recorded_array_is_reproduced(recorded, current):
     names = set(recorded) - {"commit"}
     assert names == set(current)
-    worst = {name: float(np.max(np.abs(current[name].astype(float) - recorded[name].astype(float)), initial=0.0)) for name in names}
+    worst = {name: float(np.max(np.abs(current[name].astype(float) - recorded[name].astype(float)), initial=0.0))
+             for name in names}
     for name in names:
         assert current[name].shape == recorded[name].shape, name
         assert np.all(np.isfinite(current[name])), name

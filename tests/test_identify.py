@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import fjsac_jax as fj
-from experiments import identify
+from fjsac_jax.commands import identify
 from fjsac_jax.logs import load_log, save_log
 from fjsac_jax.numpy_reference import reference_simulate
 from tuning.uncertainty import box_from_identification

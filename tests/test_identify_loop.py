@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import fjsac_jax as fj
-from experiments import identify
+from fjsac_jax.commands import identify
 from fjsac_jax.logs import RunLog, load_log, save_log
 from fjsac_jax.numpy_reference import reference_simulate
 
@@ -159,7 +159,7 @@ def test_delay_auto_finds_two_periods_at_250_hz():
 
 def test_the_logged_positions_are_what_the_controller_measured(tmp_path, gains_file):
     """fjsac-simulate --log on a noisy loop: x, y are the controller's samples (reference + the same draws)."""
-    from fjsac_jax import cli
+    from fjsac_jax.commands import simulate as cli
 
     path = tmp_path / "run.csv"
     args = ["--plant", str(tmp_path / "arm.json"), "--gains", str(gains_file), "--duration", "1.0",

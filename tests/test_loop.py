@@ -167,7 +167,7 @@ def test_repeated_paths_keep_every_corner_and_the_lap_joins():
 def test_simulate_laps_reports_the_adaptive_gains_norm_per_lap(tmp_path, capsys):
     import json
 
-    from fjsac_jax import cli
+    from fjsac_jax.commands import simulate as cli
 
     path = tmp_path / "triangle.csv"  # a closed 3 s triangle near the square's first corner
     path.write_text("t,x,y\n0,6.3,-6.3\n1,6.3,-5.3\n2,5.3,-5.8\n3,6.3,-6.3\n")
@@ -229,7 +229,7 @@ def test_sweep_at_500_hz_finds_the_paper_dsac_gains_unstable_and_dmsac_stable(tm
     """K_v h / J_m: DSAC 120 · 0.002 / 0.1 = 2.4 > 2 (unstable), DMSAC 35 · 0.002 / 0.1 = 0.7 (stable)."""
     import json
 
-    from experiments import sweep
+    from fjsac_jax.commands import sweep
 
     out = tmp_path / "sweep"
     assert sweep.main(["--duration", "1", "--num", "2", "--k-min", "300", "--k-max", "700", "--control-rate", "500",

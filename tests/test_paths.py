@@ -102,7 +102,7 @@ def test_jax_matches_numpy_reference_on_the_circle():
 
 
 def test_simulate_cli_runs_a_csv_path_and_spells_out_skipped_metrics(polyline_file, capsys):
-    from fjsac_jax import cli
+    from fjsac_jax.commands import simulate as cli
 
     assert cli.main(["--path", str(polyline_file), "--stiffness", "350", "--duration", "22", "--json"]) == 0
     metrics = json.loads(capsys.readouterr().out)
@@ -114,7 +114,7 @@ def test_simulate_cli_runs_a_csv_path_and_spells_out_skipped_metrics(polyline_fi
 def test_sweep_cli_on_the_circle_writes_no_overshoot_columns(tmp_path):
     import csv
 
-    from experiments import sweep as sweep_cli
+    from fjsac_jax.commands import sweep as sweep_cli
 
     out = tmp_path / "s"
     assert sweep_cli.main(["--path", "circle", "--num", "2", "--duration", "3", "--out", str(out)]) == 0

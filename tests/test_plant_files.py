@@ -63,7 +63,7 @@ def test_the_simulator_matches_the_numpy_reference_on_a_non_default_arm():
 
 
 def test_simulate_cli_takes_a_plant_file_and_refuses_a_bad_one_in_one_line(tmp_path, capsys):
-    from fjsac_jax import cli
+    from fjsac_jax.commands import simulate as cli
 
     path = tmp_path / "arm.json"
     path.write_text(json.dumps(ARM))

@@ -10,7 +10,7 @@ import time
 import numpy as np
 
 import fjsac_jax as fj
-from experiments import sweep as sweep_cli
+from fjsac_jax.commands import sweep as sweep_cli
 
 #: Arguments of the small Monte-Carlo sweep that is interrupted (many short chunks, one gain set: with a
 #: warm compilation cache the 40 chunks after the first take a few seconds, time for the interrupt to land).
@@ -22,7 +22,7 @@ SWEEP_ARGS = ["--samples", "40", "--seed", "7", "--chunk-size", "1", "--duration
 #: The sweep CLI with Ctrl-C turned on even where this run inherited an ignored SIGINT (a suite started in
 #: the background by a non-interactive shell): Python leaves an ignored SIGINT ignored.
 _SWEEP_MAIN = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
-               "sys.argv[0] = 'experiments.sweep'; runpy.run_module('experiments.sweep', run_name='__main__')")
+               "sys.argv[0] = 'fjsac_jax.commands.sweep'; runpy.run_module('fjsac_jax.commands.sweep', run_name='__main__')")
 
 
 def _sweep_command(out, gains_file, *extra):

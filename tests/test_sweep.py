@@ -7,7 +7,7 @@ import jax
 import numpy as np
 
 import fjsac_jax as fj
-from experiments import sweep as sweep_cli
+from fjsac_jax.commands import sweep as sweep_cli
 
 SWEEP_TOL = 1e-9
 CFG = fj.SimConfig(duration=20.0)

@@ -7,20 +7,11 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
-import os  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-
-def save_figure(fig, path) -> None:
-    """Save atomically: a temporary file in the same folder, then a rename."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(tmp, dpi=110)
-    os.replace(tmp, path)
-    plt.close(fig)
+from fjsac_jax.commands.common import save_figure  # noqa: E402
 
 
 def _worst_overshoot(m: dict[str, Any]) -> np.ndarray:

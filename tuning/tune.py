@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import platform
 import sys
@@ -12,11 +13,16 @@ from typing import Any
 
 import numpy as np
 
+from fjsac_jax.commands.flags import (
+    add_loop_options,
+    add_path_option,
+    add_plant_option,
+    parse_k_list,
+    parse_k_range,
+    plant_from_option,
+)
 from fjsac_jax.compilation import use_compilation_cache
 from fjsac_jax.devices import use_cpu_cores
-from fjsac_jax.loop import add_loop_options
-from fjsac_jax.params import add_plant_option, plant_from_option
-from fjsac_jax.paths import add_path_option
 from fjsac_jax.stability import sampling_limit
 
 from .members import GUARD_FACTORS, default_held_out_paths, held_out_stiffness, train_stiffness
@@ -37,54 +43,16 @@ DEFAULT_PATHS = ["square"]
 #: (as the paper's are) and the two joints' K_v. Untied, the tuner fits the tuned path's geometry
 #: (entries 80× apart) and the gains diverge on other paths (``docs/tuner_research.md``).
 DEFAULT_TIE = ["axes", "joints"]
-#: Default method per controller: the one that wins ``fjsac-compare`` for it (median final loss, 3 seeds,
-#: 180 s each): for DSAC (19 tied gains) the Adam population by 4 %, for DMSAC (7) CMA-ES by 0.02 %.
-DEFAULT_METHOD = {"DSAC": "population", "DMSAC": "cmaes"}
+#: Default method per controller: the population of Adam chains on the simulator's gradient, which runs on
+#: the core dependencies. In ``fjsac-compare`` (median final loss, 3 seeds, 180 s each) it won for DSAC
+#: (19 tied gains) by 4 % over CMA-ES and tied it for DMSAC (7 gains, 0.02 % behind).
+DEFAULT_METHOD = {"DSAC": "population", "DMSAC": "population"}
 #: Default optimiser steps per method (CMA-ES: generations).
 DEFAULT_ITERATIONS = {"population": 60, "adam": 120, "cmaes": 150}
 #: With ``--uncertain``, the overshoot weight unless ``--loss`` sets it: over a box that
 #: includes the payload the worst overshoot (at the heaviest corners) is the binding goal
 #: (see ``docs/tuner_research.md``).
 UNCERTAIN_OVERSHOOT_WEIGHT = 2.0
-
-
-def parse_k_list(text: str) -> list[float]:
-    """``"A:B:N"`` (N values geometrically spaced in [A, B]) or ``"k1,k2,..."``.
-
-    Raises:
-        ValueError: on malformed text or non-positive values.
-    """
-    text = text.strip()
-    try:
-        if ":" in text:
-            a, b, n = text.split(":")
-            a, b, n = float(a), float(b), int(n)
-            if n < 1 or not 0 < a <= b:
-                raise ValueError
-            values = np.geomspace(a, b, n).tolist() if n > 1 else [a]
-        else:
-            values = [float(v) for v in text.replace(",", " ").split()]
-    except ValueError:
-        raise ValueError(f"stiffness list {text!r}: use 'A:B:N' (N log-spaced values) or 'k1,k2,...'") from None
-    if not values or min(values) <= 0 or not all(np.isfinite(values)):
-        raise ValueError(f"stiffness values must be finite and > 0, got {text!r}")
-    return values
-
-
-def parse_k_range(text: str) -> tuple[float, float]:
-    """``"LO:HI"`` with 0 < LO < HI.
-
-    Raises:
-        ValueError: on malformed text or a bad range.
-    """
-    lo_text, sep, hi_text = text.partition(":")
-    try:
-        lo, hi = float(lo_text), float(hi_text)
-    except ValueError:
-        lo = hi = float("nan")
-    if not sep or not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
-        raise ValueError(f"--k-range takes LO:HI with 0 < LO < HI [N·m/rad], got {text!r}")
-    return lo, hi
 
 
 def parse_weights(items: list[str], defaults: dict[str, float] | None = None):
@@ -218,6 +186,9 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
 
     quick = args.quick
     method = args.method or DEFAULT_METHOD[args.controller]
+    if method == "cmaes" and importlib.util.find_spec("cma") is None:
+        raise ValueError("--method cmaes needs pycma, which is not installed: pip install -e '.[compare]', "
+                         "or use --method population (the default) or adam")
     k_range = parse_k_range(args.k_range) if args.k_range else ((200.0, 500.0) if quick else DEFAULT_K_RANGE)
     if args.train_points < 1:
         raise ValueError(f"--train-points must be >= 1, got {args.train_points}")
@@ -313,7 +284,7 @@ TRAIN_KEY_STREAM, GUARD_KEY_STREAM, HELD_OUT_KEY_STREAM = 100, 200, 300
 
 def _loop_settings(args: argparse.Namespace) -> dict[str, Any] | None:
     """The realistic loop of the flags, as JSON-ready settings (None: the ideal loop)."""
-    from fjsac_jax.loop import loop_from_args
+    from fjsac_jax.commands.flags import loop_from_args
 
     loop, config, _ = loop_from_args(args, 1e-3)
     if loop is None and "control_period" not in config and not config["delay"]:

@@ -10,8 +10,9 @@ from pathlib import Path
 
 from ..export import FILES, controller_spec, export_controller, provenance, spec_defaults_from_run
 from ..gains import CONTROLLERS, load_gains
-from ..params import add_plant_option, plant_from_dict, plant_from_option
+from ..params import plant_from_dict
 from ..stability import sampling_limit
+from .flags import add_plant_option, plant_from_option
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -9,11 +9,16 @@ from typing import Any
 
 import numpy as np
 
-from fjsac_jax.loop import add_loop_options, describe_loop, loop_from_args, member_keys
-from fjsac_jax.params import add_plant_option, plant_from_option
-from fjsac_jax.paths import add_path_option
-
-from .common import add_cpu_devices_option, jsonable, log, run_cli, versions
+from ..loop import describe_loop, member_keys
+from .common import jsonable, log, run_cli, versions
+from .flags import (
+    add_cpu_devices_option,
+    add_loop_options,
+    add_path_option,
+    add_plant_option,
+    loop_from_args,
+    plant_from_option,
+)
 
 GRIDS = ("k-payload", "k-inertia", "k1-k2")
 
@@ -244,8 +249,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     removed once the final files are written.
     """
     import fjsac_jax as fj
-    from fjsac_jax.gains import write_json_atomic
-    from fjsac_jax.progress import Progress
+
+    from ..gains import write_json_atomic
+    from ..progress import Progress
 
     out = Path(args.out)
     gain_sets = {}
@@ -355,7 +361,7 @@ class PartialStore:
         if folder.exists():
             shutil.rmtree(folder)
         folder.mkdir(parents=True)
-        from fjsac_jax.gains import write_json_atomic
+        from ..gains import write_json_atomic
 
         write_json_atomic(manifest, {"fingerprint": fingerprint})
 

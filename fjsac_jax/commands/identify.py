@@ -22,10 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from fjsac_jax.params import add_plant_option, plant_from_option
-from fjsac_jax.paths import add_path_option
-
 from .common import jsonable, log, run_cli, versions
+from .flags import add_path_option, add_plant_option, plant_from_option
 
 #: Parameters fitted unless ``--fit`` names others.
 DEFAULT_FIT = ["k1", "k2", "payload"]
@@ -39,8 +37,8 @@ FEW_WINDOWS = 10
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``fjsac-identify``."""
-    from fjsac_jax.identify import FIT_PARAMETERS
-    from fjsac_jax.shooting import WINDOW_S
+    from ..identify import FIT_PARAMETERS
+    from ..shooting import WINDOW_S
 
     p = argparse.ArgumentParser(
         prog="fjsac-identify",
@@ -90,8 +88,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _replay_loop(args: argparse.Namespace, dt: float = 1e-3):
     """The loop flags as a :class:`ReplayLoop` (the delay 0 for 'auto'), and whether the delay is 'auto'."""
-    from fjsac_jax.identify import ReplayLoop
-    from fjsac_jax.loop import loop_from_args
+    from ..identify import ReplayLoop
+    from .flags import loop_from_args
 
     auto = args.delay == "auto"
     try:
@@ -111,9 +109,10 @@ def _replay_loop(args: argparse.Namespace, dt: float = 1e-3):
 def _inputs(args: argparse.Namespace):
     """Everything the fit needs, read and checked before anything is written."""
     import fjsac_jax as fj
-    from fjsac_jax.identify import check_fit_names
-    from fjsac_jax.logs import load_log
-    from fjsac_jax.shooting import check_subsystem
+
+    from ..identify import check_fit_names
+    from ..logs import load_log
+    from ..shooting import check_subsystem
 
     names = check_fit_names(args.fit)
     base = plant_from_option(args.plant)
@@ -149,9 +148,10 @@ def _subsystem(names: list[str]) -> str:
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Fit, check the loop, analyse the residuals, then write plant.json, identification.json / .md and figures."""
     import fjsac_jax as fj
-    from fjsac_jax.gains import write_json_atomic
-    from fjsac_jax.identify import plant_with, start_values
-    from fjsac_jax.loopcheck import rate_warnings
+
+    from ..gains import write_json_atomic
+    from ..identify import plant_with, start_values
+    from ..loopcheck import rate_warnings
 
     t_start = time.perf_counter()
     names, base, gains, run_log, trajectory, loop, auto, method = _inputs(args)
@@ -177,7 +177,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         shot = fit
         refined = _fit(args, "replay", names, base, run_log, gains, trajectory, loop,
                        first._replace(values=shot["values"], used=True))
-        from fjsac_jax.loopcheck import replay_rejected
+        from ..loopcheck import replay_rejected
 
         plot = refined["plot"]
         reason = replay_rejected(names, (shot["values"], shot["std_errors"]), refined["values"],
@@ -207,7 +207,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _first_estimate(args, base, names, run_log, start):
-    from fjsac_jax.identify import EquationErrorStart, equation_error_start
+    from ..identify import EquationErrorStart, equation_error_start
 
     if args.start == "plant":
         return EquationErrorStart(start, False, "--start plant", 0.0)
@@ -224,7 +224,7 @@ def _fit(args, method, names, base, run_log, gains, trajectory, loop, first) -> 
     """A method's fit as one dict: values, standard errors, residuals and what the figures need."""
     if method in ("auto", "shooting"):
         return _fit_shooting(args, names, base, run_log, first)
-    from fjsac_jax.identify import WINDOWS, fit, make_problem, to_internal
+    from ..identify import WINDOWS, fit, make_problem, to_internal
 
     problem = make_problem(base, names, run_log, gains, args.controller, trajectory, args.beta, loop=loop)
     if method == "replay":
@@ -249,8 +249,8 @@ def _fit(args, method, names, base, run_log, gains, trajectory, loop, first) -> 
 
 
 def _fit_shooting(args, names, base, run_log, first) -> dict[str, Any]:
-    from fjsac_jax.identify import UNDETERMINED, to_internal
-    from fjsac_jax.shooting import fit_shooting, make_shooting_problem, make_windows
+    from ..identify import UNDETERMINED, to_internal
+    from ..shooting import fit_shooting, make_shooting_problem, make_windows
 
     sub = _subsystem(names)
     hold = sub == "arm" and args.control_rate is not None and float(np.median(np.diff(run_log.t))) <= \
@@ -285,7 +285,7 @@ def _fit_shooting(args, names, base, run_log, first) -> dict[str, Any]:
 
 def _analysis(residuals, mask, columns, run_log, size: int, count: int) -> dict[str, Any]:
     """The residual analysis against the logged torques (the arm's input), windowed like the fit."""
-    from fjsac_jax.residuals import correlation_analysis, window_series
+    from ..residuals import correlation_analysis, window_series
 
     if "tau1" in run_log.columns and "tau2" in run_log.columns:
         tau = np.stack([run_log.columns["tau1"], run_log.columns["tau2"]], axis=1)
@@ -296,13 +296,13 @@ def _analysis(residuals, mask, columns, run_log, size: int, count: int) -> dict[
 
 
 def _replay_explains(check, loop, fit) -> bool:
-    from fjsac_jax.loopcheck import replay_explains
+    from ..loopcheck import replay_explains
 
     return replay_explains(check, loop.delay, fit["noise"])
 
 
 def _pick_delay(args, base, names, values, run_log, gains, trajectory, loop):
-    from fjsac_jax.loopcheck import AUTO_DELAYS, replay_check
+    from ..loopcheck import AUTO_DELAYS, replay_check
 
     check = replay_check(base, names, values, run_log, gains, args.controller, trajectory, args.beta, loop,
                          AUTO_DELAYS)
@@ -314,7 +314,7 @@ def _pick_delay(args, base, names, values, run_log, gains, trajectory, loop):
 
 def _loop_check(args, base, names, values, run_log, gains, trajectory, loop, auto):
     """The closed-loop replay on the fitted arm: each candidate delay with ``auto``, else the stated one."""
-    from fjsac_jax.loopcheck import AUTO_DELAYS, replay_check
+    from ..loopcheck import AUTO_DELAYS, replay_check
 
     if auto:
         check, best = _pick_delay(args, base, names, values, run_log, gains, trajectory, loop)
@@ -363,7 +363,7 @@ def _fit_cmaes(problem, start: np.ndarray, budget: float, seed: int):
         import cma
     except ImportError:
         raise ValueError("--method cmaes needs pycma: pip install 'fjsac-jax[compare]' (or pip install cma)") from None
-    from fjsac_jax.identify import from_internal, to_internal
+    from ..identify import from_internal, to_internal
 
     t0 = time.perf_counter()
     names, replay = problem.names, problem.replay
@@ -391,7 +391,7 @@ def _fit_cmaes(problem, start: np.ndarray, budget: float, seed: int):
         history.append({"seconds": time.perf_counter() - t0, "generation": generation,
                         "values": np.asarray(from_internal(names, best_u)).tolist()})
     # Standard errors at CMA-ES's point from the same Jacobian (one forward-mode pass).
-    from fjsac_jax.identify import fit
+    from ..identify import fit
 
     result = fit(problem, np.asarray(from_internal(names, best_u)), windows=(), max_iterations=0)
     return result._replace(seconds=time.perf_counter() - t0, iterations=generation), history
@@ -400,7 +400,8 @@ def _fit_cmaes(problem, start: np.ndarray, budget: float, seed: int):
 def _report_dict(args, names, base, fitted, start, fit, run_log, loop, check, warnings, first,
                  seconds: float) -> dict[str, Any]:
     import fjsac_jax as fj
-    from fjsac_jax.identify import FIT_PARAMETERS
+
+    from ..identify import FIT_PARAMETERS
 
     estimates = {}
     for i, name in enumerate(names):
@@ -460,8 +461,8 @@ def _describe_loop(loop: dict[str, Any]) -> str:
 
 
 def _markdown(path: Path, report: dict[str, Any]) -> None:
-    from fjsac_jax.identify import FIT_PARAMETERS
-    from fjsac_jax.logs import LOG_COLUMNS
+    from ..identify import FIT_PARAMETERS
+    from ..logs import LOG_COLUMNS
 
     sh = report["shooting"]
     if sh:
@@ -546,8 +547,8 @@ def _figure(path: Path, plot: dict[str, Any], noise: dict[str, float]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from fjsac_jax.logs import LOG_COLUMNS
-    from tuning.plots import save_figure
+    from ..logs import LOG_COLUMNS
+    from .common import save_figure
 
     cols = plot["columns"]
     fig, axes = plt.subplots(len(cols), 1, figsize=(11, 2.1 * len(cols) + 0.8), sharex=True, squeeze=False)
@@ -580,7 +581,7 @@ def _residual_figure(path: Path, analysis: dict[str, Any]) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from tuning.plots import save_figure
+    from .common import save_figure
 
     cols = list(analysis["columns"])
     lags, cross_lags = np.asarray(analysis["lags"]), np.asarray(analysis["cross_lags"])

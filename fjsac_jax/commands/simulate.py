@@ -9,16 +9,17 @@ import sys
 
 import numpy as np
 
-from . import metrics as _metrics
-from .compilation import use_compilation_cache
-from .config import SimConfig
-from .gains import CONTROLLERS, load_gains, paper_gains
-from .logs import LOG_COLUMNS, save_log
-from .loop import add_loop_options, loop_draws, loop_from_args, parse_sigmas
-from .params import add_plant_option, plant_from_option, validate_plant
-from .paths import add_path_option, lap_path, path_from_option
-from .simulate import simulate
-from .trajectory import repeat_trajectory
+from .. import metrics as _metrics
+from ..compilation import use_compilation_cache
+from ..config import SimConfig
+from ..gains import CONTROLLERS, load_gains, paper_gains
+from ..logs import LOG_COLUMNS, save_log
+from ..loop import loop_draws
+from ..params import validate_plant
+from ..paths import lap_path, path_from_option
+from ..simulate import simulate
+from ..trajectory import repeat_trajectory
+from .flags import add_loop_options, add_path_option, add_plant_option, loop_from_args, parse_sigmas, plant_from_option
 
 
 def build_parser() -> argparse.ArgumentParser:
