@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 
 from fjsac_jax.commands.common import jsonable, log, run_cli, versions
-from fjsac_jax.commands.flags import add_cpu_devices_option, add_loop_options, add_plant_option, plant_from_option
+from fjsac_jax.commands.flags import add_cpu_devices_option, add_loop_options, add_plant_option
 
 METHODS = ("gradient", "adam", "cmaes", "optuna", "random", "finite_difference")
 #: What each method key runs (the report's legend).
@@ -230,10 +230,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from fjsac_jax.gains import gains_to_dict, write_json_atomic
     from tuning.evaluate import compare_held_out, held_out_metrics
     from tuning.losses import LossWeights
-    from tuning.members import build_members
     from tuning.objective import make_objective
-    from tuning.tune import _settings, _stable_start, build_parametrization
-    from tuning.tune import build_parser as tune_parser
+    from tuning.run import setup
+    from tuning.spec import tune_spec
 
     quick = args.quick
     budget_s = 1.5 if quick else args.budget_seconds
@@ -249,24 +248,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         methods.append(m)
     controller = args.controller
     # fjsac-tune's default loss for this controller: its members, weights, parametrisation and bounds.
-    tune_args = ["--controller", controller, "--duration", str(args.duration)] + (["--quick"] if quick else [])
-    tune_args += ["--plant", args.plant] if args.plant else []
-    for flag, value in (("--noise", args.noise), ("--disturbance", args.disturbance),
-                        ("--torque-limit", args.torque_limit), ("--control-rate", args.control_rate)):
-        tune_args += [flag, str(value)] if value is not None else []
-    tune_args += ["--delay", str(args.delay), "--seed", str(args.seed)]
-    settings = _settings(tune_parser().parse_args(tune_args))
-    base = plant_from_option(settings["plant"])
-    loop = settings.get("loop") or {}
-    cfg = fj.SimConfig(duration=settings["duration"], controller=controller, save_every=settings["save_every"],
-                       control_period=loop.get("control_period"), delay=loop.get("delay", 0))
+    spec = tune_spec(controller=controller, duration=args.duration, quick=quick, plant=args.plant, noise=args.noise,
+                     disturbance=args.disturbance, torque_limit=args.torque_limit, control_rate=args.control_rate,
+                     delay=args.delay, seed=args.seed)
     # fjsac-tune's start: the paper's gains, K_v under a sampled loop's limit.
-    start = _stable_start(fj.paper_gains(controller), settings, base, cfg)
-    param = build_parametrization(settings, start, base, cfg.dt)
-    members = build_members(settings, base)
-    objective = make_objective(param, members.train, cfg, guards=members.guards, alpha=settings["cvar_alpha"])
+    cfg, _, _, start, param, members = setup(spec)
+    objective = make_objective(param, members.train, cfg, guards=members.guards, alpha=spec.cvar_alpha)
     n_members = len(members.table)
-    weights = LossWeights(*(jax.numpy.asarray(w, float) for w in LossWeights(**settings["weights"])))
+    weights = LossWeights(*(jax.numpy.asarray(w, float) for w in LossWeights(**spec.weights)))
     theta0 = np.asarray(param.init())
     lower, upper = param.theta_bounds()
     evaluate = _batched_loss(objective, weights)
@@ -322,10 +311,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                       "stable_from": p["tuned"]["edge"]["stable_from"]} for p in checked["paths"]})
         entry["heldout"] = {"per_seed": evals, "median": _median_heldout(evals)}
     verdict = _verdict(results)
-    out = {"budget_seconds": budget_s, "seeds": seeds, "loss": {"paths": settings["paths"],
-           "train_k": settings["train_k"], "guard_k": settings["guard_k"], "tie": settings["tie"],
-           "weights": settings["weights"], "members": n_members}, "eval_paths": held.paths,
-           "eval_k": settings["eval_k"], "duration": settings["duration"], "costs": costs,
+    out = {"budget_seconds": budget_s, "seeds": seeds, "loss": {"paths": spec.paths,
+           "train_k": spec.train_k, "guard_k": spec.guard_k, "tie": spec.tie,
+           "weights": spec.weights, "members": n_members}, "eval_paths": held.paths,
+           "eval_k": spec.eval_k, "duration": spec.duration, "costs": costs,
            "gradient_cost_rollouts": costs["gradient"], "gradient_over_forward": costs["gradient_over_forward"],
            "methods": results, "paper_heldout": paper_summary, "verdict": verdict, "cold_caches": cold,
            "warm_cache": bool(args.warm), "versions": versions()}

@@ -11,6 +11,9 @@ import fjsac_jax as fj
 from fjsac_jax.loop import LoopSettings
 from fjsac_jax.numpy_reference import reference_simulate
 from fjsac_jax.simulate import _rollout_jit, prepare, static_config
+from fjsac_jax.stability import sampling_limit
+from tuning.run import stable_start
+from tuning.spec import spec_from_args
 
 from .conftest import EXACT_TOL, REFERENCE_TOL
 
@@ -244,31 +247,31 @@ def test_sweep_at_500_hz_finds_the_paper_dsac_gains_unstable_and_dmsac_stable(tm
 def test_tuning_members_on_a_noisy_loop_use_fixed_train_keys_and_fresh_held_out_keys():
     import argparse
 
-    from tuning import tune
+    from tuning import cli as tune
     from tuning.members import build_members
 
     args = tune.build_parser().parse_args(["--quick", "--control-rate", "500", "--delay", "1", "--noise",
                                            "pos=1e-3", "--torque-limit", "30"])
-    settings = tune._settings(args)
-    loop = settings["loop"]
+    settings = spec_from_args(args)
+    loop = settings.loop
     assert loop["noise_samples"] == 2 and loop["control_period"] == pytest.approx(2e-3)
     # One period of delay halves the sampled damping loop's limit: K_v h / J_m < 1, so K_v < 0.1 / 0.002 = 50.
-    assert tune.sampling_limit(0) == pytest.approx(2.0) and tune.sampling_limit(1) == pytest.approx(1.0)
+    assert sampling_limit(0) == pytest.approx(2.0) and sampling_limit(1) == pytest.approx(1.0)
     assert loop["k_v_sampling_limit"] == pytest.approx(50.0)
-    start = tune._stable_start(fj.paper_gains(), settings, fj.default_plant(), fj.SimConfig(control_period=2e-3,
+    start = stable_start(fj.paper_gains(), settings, fj.default_plant(), fj.SimConfig(control_period=2e-3,
                                                                                             delay=1))
     np.testing.assert_allclose(start.k_v, [25.0, 25.0])
     members = build_members(settings)
     train_keys = {tuple(k) for k in np.asarray(members.train.key)}
     held_keys = {tuple(k) for k in np.asarray(members.held_out.members.key)}
-    n_train = len(settings["train_k"])
+    n_train = len(settings.train_k)
     assert len(train_keys) == 2 * n_train  # each train member on two fixed keys of its own
     assert not train_keys & held_keys  # the held-out draws are fresh
     assert float(np.asarray(members.train.loop.noise_pos)[0]) == 1e-3
     # The same settings give the same keys (a deterministic loss), another seed others.
-    again = build_members(tune._settings(args))
+    again = build_members(spec_from_args(args))
     np.testing.assert_array_equal(np.asarray(again.train.key), np.asarray(members.train.key))
-    other = build_members(tune._settings(argparse.Namespace(**{**vars(args), "seed": 1})))
+    other = build_members(spec_from_args(argparse.Namespace(**{**vars(args), "seed": 1})))
     assert not {tuple(k) for k in np.asarray(other.train.key)} & train_keys
 
 

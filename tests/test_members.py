@@ -5,10 +5,12 @@ import numpy as np
 import pytest
 
 import fjsac_jax as fj
-from tuning import tune
+from tuning import cli as tune
 from tuning.evaluate import check_requirements, parse_requirements, stable_edge
 from tuning.members import default_held_out_paths, held_out_stiffness, train_stiffness
 from tuning.parametrization import make_parametrization
+from tuning.run import build_parametrization
+from tuning.spec import spec_from_args
 from tuning.uncertainty import latin_hypercube
 
 
@@ -22,13 +24,13 @@ def test_train_values_span_the_range_and_held_out_values_lie_between_them():
 
 
 def test_default_run_trains_on_the_ends_of_the_stated_range():
-    settings = tune._settings(tune.build_parser().parse_args(["--k-range", "100:400"]))
-    assert settings["train_k"][0] == 100.0 and settings["train_k"][-1] == pytest.approx(400.0)
-    assert min(settings["eval_k"]) > 100.0 and max(settings["eval_k"]) < 400.0
-    assert settings["guard_k"] == pytest.approx([60.0, 560.0])
+    settings = spec_from_args(tune.build_parser().parse_args(["--k-range", "100:400"]))
+    assert settings.train_k[0] == 100.0 and settings.train_k[-1] == pytest.approx(400.0)
+    assert min(settings.eval_k) > 100.0 and max(settings.eval_k) < 400.0
+    assert settings.guard_k == pytest.approx([60.0, 560.0])
     for bad in ("400:100", "x:3", "100", "0:5"):
         with pytest.raises(ValueError, match="--k-range"):
-            tune._settings(tune.build_parser().parse_args(["--k-range", bad]))
+            spec_from_args(tune.build_parser().parse_args(["--k-range", bad]))
 
 
 def test_held_out_paths_are_the_tuned_ones_reversed_then_the_square_and_the_circle_both_ways():
@@ -108,8 +110,8 @@ def test_default_tuning_keeps_the_joint_damping_floor_of_each_controller():
     base = fj.default_plant()
 
     def kv_lower(args, controller="DSAC"):
-        settings = tune._settings(parse(["--controller", controller, *args]))
-        param = tune.build_parametrization(settings, fj.paper_gains(controller), base, 1e-3)
+        settings = spec_from_args(parse(["--controller", controller, *args]))
+        param = build_parametrization(settings, fj.paper_gains(controller), base, 1e-3)
         lo, _ = param.theta_bounds()
         return float(np.exp(lo[param.names.index("k_v[0,1]")]))
 
@@ -118,4 +120,25 @@ def test_default_tuning_keeps_the_joint_damping_floor_of_each_controller():
     assert kv_lower(["--kv-floor", "none"]) == pytest.approx(120.0 / 20)  # only the span
     assert kv_lower(["--kv-floor", "40"]) == pytest.approx(40.0)
     with pytest.raises(ValueError, match="--kv-floor"):
-        tune._settings(parse(["--kv-floor", "-3"]))
+        spec_from_args(parse(["--kv-floor", "-3"]))
+
+
+def test_a_tune_spec_survives_its_json_round_trip_and_matches_the_flags():
+    import json
+
+    from tuning import TuneSpec, tune_spec
+
+    cases = [{}, {"controller": "DMSAC", "require": ["overshoot=0.1x,torque=30"]},
+             {"uncertain": ["k1=150:900", "payload=0:2"]},
+             {"control_rate": 500.0, "delay": 1, "noise": "pos=1e-3", "torque_limit": "30", "quick": True}]
+    for options in cases:
+        spec = tune_spec(**options)
+        assert TuneSpec.from_json(json.loads(json.dumps(spec.to_json()))) == spec
+    flags = ["--controller", "DMSAC", "--path", "square", "--path", "circle", "--k-range", "200:800"]
+    assert spec_from_args(tune.build_parser().parse_args(flags)) == tune_spec(
+        controller="DMSAC", path=["square", "circle"], k_range="200:800")
+    assert tune_spec(controller="DMSAC").method == "population"  # the default runs on the core dependencies
+    with pytest.raises(ValueError, match="unknown tuning options"):
+        tune_spec(stifness="1:2")
+    with pytest.raises(ValueError, match="unknown settings"):
+        TuneSpec.from_json({**tune_spec().to_json(), "colour": "red"})

@@ -22,7 +22,8 @@ SWEEP_ARGS = ["--samples", "40", "--seed", "7", "--chunk-size", "1", "--duration
 #: The sweep CLI with Ctrl-C turned on even where this run inherited an ignored SIGINT (a suite started in
 #: the background by a non-interactive shell): Python leaves an ignored SIGINT ignored.
 _SWEEP_MAIN = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
-               "sys.argv[0] = 'fjsac_jax.commands.sweep'; runpy.run_module('fjsac_jax.commands.sweep', run_name='__main__')")
+               "sys.argv[0] = 'fjsac_jax.commands.sweep'; "
+               "runpy.run_module('fjsac_jax.commands.sweep', run_name='__main__')")
 
 
 def _sweep_command(out, gains_file, *extra):
@@ -100,12 +101,13 @@ def test_resume_refuses_a_corrupted_chunk_by_name(tmp_path, capsys):
 
 
 def test_corrupted_tuning_files_are_refused_and_left_untouched(tmp_path, capsys):
-    from tuning import tune
+    from tuning import cli as tune
 
     out = tmp_path / "tune"
     out.mkdir()
-    settings = {"controller": "DSAC", "train_k": [300.0], "eval_k": [300.0], "iterations": 2, "weights": {},
-                "paths": ["square"], "eval_paths": [], "method": "population"}
+    from tuning import tune_spec
+
+    settings = tune_spec(train_k="300", eval_k="300", iterations=2, eval_path=["none"]).to_json()
     files = {
         "run.json": json.dumps({"settings": settings}),
         "history.json": json.dumps({"history": []}),

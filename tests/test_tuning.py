@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 import fjsac_jax as fj
-from tuning import tune
+from fjsac_jax.commands.flags import parse_k_list
+from tuning import cli as tune
 from tuning.aggregate import aggregate
 from tuning.losses import LossWeights, soft_corner_overshoots
 from tuning.objective import make_objective
@@ -178,11 +179,12 @@ def test_diverging_iterates_are_rejected_never_saved_and_the_update_compiles_onc
     assert not bool(r.diverged)
 
 
-def test_cli_bad_input():
-    assert tune.main(["--train-k", "200,-5", "--out", "/tmp/x"]) == 2
-    assert tune.main(["--loss", "speed=3", "--out", "/tmp/x"]) == 2
+def test_cli_bad_input(tmp_path):
+    assert tune.main(["--train-k", "200,-5", "--out", str(tmp_path / "x")]) == 2
+    assert tune.main(["--loss", "speed=3", "--out", str(tmp_path / "x")]) == 2
+    assert not (tmp_path / "x").exists()
     with pytest.raises(ValueError, match="A:B:N"):
-        tune.parse_k_list("1:2")
+        parse_k_list("1:2")
 
 
 @pytest.fixture(scope="module")

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 import fjsac_jax as fj
-from tuning import tune
+from tuning import cli as tune
+from tuning.spec import spec_from_args
 from tuning.uncertainty import box_corners, latin_hypercube, parse_uncertain, plants_at, samples
 
 
@@ -56,17 +57,17 @@ def test_bad_uncertain_ranges_are_refused(items, words):
         parse_uncertain(items)
 
 
-def test_cli_refuses_uncertain_with_train_k(capsys):
-    assert tune.main(["--uncertain", "k1=150:900", "--train-k", "200,500", "--out", "/tmp/unused"]) == 2
+def test_cli_refuses_uncertain_with_train_k(capsys, tmp_path):
+    assert tune.main(["--uncertain", "k1=150:900", "--train-k", "200,500", "--out", str(tmp_path / "unused")]) == 2
     assert "--uncertain sets the train" in capsys.readouterr().err
 
 
 def test_uncertain_tuning_weighs_the_overshoot_twice_unless_the_user_sets_it():
     parse = tune.build_parser().parse_args
-    assert tune._settings(parse(["--uncertain", "payload=0:2"]))["weights"]["overshoot"] == 2.0
-    mine = tune._settings(parse(["--uncertain", "payload=0:2", "--loss", "overshoot=0.5"]))["weights"]
+    assert spec_from_args(parse(["--uncertain", "payload=0:2"])).weights["overshoot"] == 2.0
+    mine = spec_from_args(parse(["--uncertain", "payload=0:2", "--loss", "overshoot=0.5"])).weights
     assert mine["overshoot"] == 0.5 and mine["tracking"] == 1.0
-    assert tune._settings(parse([]))["weights"]["overshoot"] == 1.0  # stiffness-only tuning is unchanged
+    assert spec_from_args(parse([])).weights["overshoot"] == 1.0  # stiffness-only tuning is unchanged
 
 
 def test_quick_uncertain_run_on_the_circle_records_samples_and_writes_markdown(tmp_path):

@@ -1,4 +1,7 @@
-"""Gradient-based tuning of the DSAC / DMSAC adaptation gains (Optax)."""
+"""Gradient-based tuning of the DSAC / DMSAC adaptation gains (Optax).
+
+``tuning.tune(tuning.tune_spec(...), out)`` is what ``fjsac-tune`` runs; :class:`TuneSpec` is one run, complete.
+"""
 
 from .aggregate import aggregate as aggregate
 from .losses import LossTerms as LossTerms
@@ -14,3 +17,7 @@ from .optimizer import run_tuning as run_tuning
 from .parametrization import GainParametrization as GainParametrization
 from .parametrization import joint_damping_floor as joint_damping_floor
 from .parametrization import make_parametrization as make_parametrization
+from .run import TuneOutcome as TuneOutcome
+from .run import tune as tune
+from .spec import TuneSpec as TuneSpec
+from .spec import tune_spec as tune_spec

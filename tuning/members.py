@@ -1,4 +1,4 @@
-"""The members of a tuning run, built once from its settings: train, guard and held-out scenarios.
+"""The members of a tuning run, built once from its spec: train, guard and held-out scenarios.
 
 Every situation the gains must survive is a member: a plant on a path. The
 train members enter the loss's robust aggregate, the guard members only its
@@ -10,7 +10,7 @@ so they all tune and judge the same thing.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -19,7 +19,10 @@ from fjsac_jax.paths import REVERSED, path_from_option
 from fjsac_jax.scenario import Scenario, concat_scenarios, scenario_grid, scenario_size
 from fjsac_jax.trajectory import Trajectory
 
-from .evaluate import EDGE_SWEEP, HeldOutSet, held_out_set
+from .evaluate import HeldOutSet, held_out_set
+
+if TYPE_CHECKING:
+    from .spec import TuneSpec
 
 #: Guard members sit this far outside the train stiffness range (factors on its ends).
 GUARD_FACTORS = (0.6, 1.4)
@@ -86,38 +89,38 @@ def _rows(role: str, labels: list[str], plants: PlantParams) -> list[dict[str, A
     return rows
 
 
-def build_members(settings: dict[str, Any], base: PlantParams | None = None) -> Members:
-    """Train, guard and held-out members of ``settings`` (see ``fjsac-tune --help``).
+def build_members(spec: TuneSpec, base: PlantParams | None = None) -> Members:
+    """Train, guard and held-out members of ``spec`` (see ``fjsac-tune --help``).
 
     Raises:
         ValueError: for a path that cannot be read or leaves the arm's reach.
     """
     base = base if base is not None else default_plant()
-    duration = settings["duration"]
-    tuned = list(settings["paths"])
-    labels = tuned + [p for p in settings["eval_paths"] if p not in tuned]
+    duration = spec.duration
+    tuned = list(spec.paths)
+    labels = tuned + [p for p in spec.eval_paths if p not in tuned]
     paths = {label: path_from_option(label, duration, base) for label in labels}
     train_paths = [paths[p] for p in tuned]
-    if settings.get("uncertain"):
+    if spec.uncertain:
         from .uncertainty import plants_at
 
-        box = {k: tuple(v) for k, v in settings["uncertain"].items()}
-        drawn = settings["samples"]
+        box = {k: tuple(v) for k, v in spec.uncertain.items()}
+        drawn = spec.samples
         train_plants = plants_at(base, box, drawn["train"])
         guard_plants = plants_at(base, box, drawn["guard"])
         eval_plants = plants_at(base, box, drawn["eval"])
-        what = (f"uncertain {settings['uncertain']}: {len(drawn['train'])} train plants (Latin hypercube touching "
+        what = (f"uncertain {spec.uncertain}: {len(drawn['train'])} train plants (Latin hypercube touching "
                 f"every face of the box), {len(drawn['guard'])} box-corner guards")
     else:
-        train_plants = plant_batch(base, stiffness=settings["train_k"])
-        guard_plants = plant_batch(base, stiffness=settings["guard_k"]) if settings["guard_k"] else None
-        eval_plants = plant_batch(base, stiffness=settings["eval_k"])
-        what = f"train k = {_fmt(settings['train_k'])}, guard k = {_fmt(settings['guard_k'])}"
+        train_plants = plant_batch(base, stiffness=spec.train_k)
+        guard_plants = plant_batch(base, stiffness=spec.guard_k) if spec.guard_k else None
+        eval_plants = plant_batch(base, stiffness=spec.eval_k)
+        what = f"train k = {_fmt(spec.train_k)}, guard k = {_fmt(spec.guard_k)}"
     train = scenario_grid(train_plants, train_paths)
     guards = scenario_grid(guard_plants, train_paths) if guard_plants is not None else None
-    edge = settings.get("edge_sweep", EDGE_SWEEP)
+    edge = spec.edge_sweep
     held = held_out_set(paths, tuned, eval_plants, base, tuple(edge))
-    loop = settings.get("loop")
+    loop = spec.loop
     if loop is not None:
         train, guards, held = _on_loop(loop, train, guards, held)
         what += f", {loop['noise_samples']} noise key(s) per train member"

@@ -1,0 +1,361 @@
+"""Run a :class:`~tuning.spec.TuneSpec`: build its members and loss, optimise, check held out, write the files."""
+
+from __future__ import annotations
+
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import jax
+import numpy as np
+
+from fjsac_jax.commands.flags import plant_from_option
+from fjsac_jax.loop import describe_loop
+
+from .losses import LossWeights
+from .spec import TuneSpec, loop_of
+
+
+def build_parametrization(spec: TuneSpec, init, base, dt: float):
+    """The tuned gain entries of ``spec``: free, frozen and tied entries, span and K_v floor."""
+    from .parametrization import make_parametrization
+
+    return make_parametrization(init, spec.controller, tune=spec.tune, freeze=spec.freeze,
+                                span=spec.span, tie=spec.tie, floors=_floors(spec, base),
+                                motor_inertias=base.motor_inertias, dt=dt)
+
+
+def _floors(spec: TuneSpec, base) -> dict[str, float]:
+    """The K_v floor of the run per joint (empty with ``--kv-floor none``)."""
+    from .parametrization import joint_damping_floor
+
+    floor = spec.kv_floor
+    if floor is None:
+        return {}
+    if floor == "auto":
+        inertia = np.asarray(base.motor_inertias, float)
+        box = spec.uncertain or {}
+        for name, (lo, _) in box.items():  # the lightest motor of an uncertain box sets it
+            if name in ("motor_inertia", "motor_inertia1"):
+                inertia[0] *= lo
+            if name in ("motor_inertia", "motor_inertia2"):
+                inertia[1] *= lo
+        values = joint_damping_floor(inertia, spec.controller)
+    else:
+        values = np.full(2, float(floor))
+    return {f"k_v[{i}]": float(v) for i, v in enumerate(values)}
+
+
+def _versions() -> dict[str, str]:
+    import jax
+    import optax
+
+    import fjsac_jax
+
+    out = {"fjsac_jax": fjsac_jax.__version__, "jax": jax.__version__, "optax": optax.__version__,
+           "numpy": np.__version__, "python": platform.python_version(), "platform": platform.platform(),
+           "devices": [str(d) for d in jax.devices()]}
+    try:
+        import cma
+
+        out["cma"] = cma.__version__
+    except ImportError:
+        pass
+    return out
+
+
+def loss_definition(spec: TuneSpec, members, param, objective) -> dict[str, Any]:
+    """What the loss is, in full: members, normalisation, aggregation, weights, limits, parametrisation."""
+    lower, upper = param.theta_bounds()
+    return {
+        "members": members.table,
+        "train_members": int(objective.num_train),
+        "aggregate": spec.aggregate, "cvar_alpha": spec.cvar_alpha,
+        "softmax_temperature": spec.softmax_temperature,
+        "weights": spec.weights,
+        "normalisation": "each performance term divided by the starting gains' value on the same member",
+        "performance": "aggregate over the train members of the weighted normalised terms "
+                       "(overshoot, tracking, path, oscillation, effort)",
+        "constraints": "on every member (train and guard): peak_torque weight x relu(peak torque / the starting "
+                       "gains' peak on that member - torque_limit)^2, plus the divergence weight per diverged member",
+        "start_peak_torque": np.asarray(objective.reference.peak_torque).tolist(),
+        "parametrisation": {"free": param.names, "tie": spec.tie, "span": spec.span,
+                            "kv_floor": spec.kv_floor, "log_bounds": [lower.tolist(), upper.tolist()]},
+        "simulation": {"duration": spec.duration, "save_every": spec.save_every,
+                       "beta": spec.beta, "dt": 1e-3},
+        "loop": spec.loop or "ideal (SPEC §6)",
+    }
+
+
+class TuneSetup(NamedTuple):
+    """What a spec builds before the first step: the loss's config, the arm, the start, the gains' box, members."""
+
+    config: Any  # fjsac_jax.SimConfig of the loss
+    base: Any  # the arm (PlantParams)
+    paper: Any  # the start's gains before the K_v limit (the paper's or --init-gains)
+    init: Any  # the start
+    param: Any  # GainParametrization
+    members: Any  # Members: train, guards, held out
+
+
+def setup(spec: TuneSpec) -> TuneSetup:
+    """The config, arm, start, parametrisation and members of ``spec`` (shared by :func:`tune` and fjsac-compare)."""
+    from .members import build_members
+
+    config = spec.sim_config()
+    base = plant_from_option(spec.plant)
+    paper = _start_gains(spec)
+    init = stable_start(paper, spec, base, config)
+    param = build_parametrization(spec, init, base, config.dt)
+    return TuneSetup(config, base, paper, init, param, build_members(spec, base))
+
+
+class TuneOutcome(NamedTuple):
+    """A finished tuning run: its spec, the tuned gains, the held-out evaluation and the optimiser's record."""
+
+    spec: TuneSpec
+    gains: Any  # fjsac_jax.Gains
+    evaluation: dict[str, Any]  # evaluation.json
+    result: Any  # tuning.TuneResult (history, best loss)
+    out: Path
+
+
+def tune(spec: TuneSpec, out: str | Path, resume: bool = False, started: float | None = None) -> TuneOutcome:
+    """Run ``spec``: tune, check the gains held out, write every output file into ``out``.
+
+    Writes ``run.json`` first (``spec.to_json()`` and the whole loss), then ``gains.json``,
+    ``history.json`` and a checkpoint as it goes, and at the end ``evaluation.json``,
+    ``evaluation.md`` and ``tuning.png`` (and the Pareto runs). ``resume`` continues from the
+    checkpoint in ``out``; ``started`` is the ``time.perf_counter()`` the first step's latency
+    is reported from (default: now).
+
+    Raises:
+        KeyboardInterrupt: after saving the best gains so far (continue with ``resume=True``).
+    """
+    import fjsac_jax as fj
+    from fjsac_jax.gains import write_json_atomic
+
+    from .objective import make_objective
+
+    out = Path(out)
+    started = time.perf_counter() if started is None else started
+    s = setup(spec)
+    print(f"fjsac-tune: {spec.controller}, {s.param.size} free gains, {s.members.description}, method "
+          f"{spec.method}, {spec.iterations} {'generations' if spec.method == 'cmaes' else 'iterations'} -> {out}",
+          file=sys.stderr)
+    t0 = time.perf_counter()
+    objective = make_objective(s.param, s.members.train, s.config, aggregate_method=spec.aggregate,
+                               temperature=spec.softmax_temperature, alpha=spec.cvar_alpha, guards=s.members.guards)
+    out.mkdir(parents=True, exist_ok=True)
+    arm = {"file": spec.plant, "values": fj.plant_to_dict(s.base)}
+    write_json_atomic(out / "run.json", {"settings": spec.to_json(), "plant": arm,
+                                         "loss": loss_definition(spec, s.members, s.param, objective),
+                                         "versions": _versions(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+    result, first_step = _optimise(spec, s, objective, out, resume, started)
+    tune_seconds = time.perf_counter() - t0
+    tuned = s.param.to_gains(jax.numpy.asarray(result.best_theta))
+    evaluation = _check(spec, s, tuned, result, tune_seconds, out)
+    evaluation["first_step_seconds"] = first_step[0] if first_step else None
+    evaluation["plant"] = arm
+    evaluation["compilation_cache"] = _cache_dir()
+    write_json_atomic(out / "evaluation.json", evaluation)
+    from .evaluate import write_evaluation_markdown
+
+    write_evaluation_markdown(out / "evaluation.md", evaluation, s.init, tuned)
+    eval_config = s.config.replace(save_every=1)
+    _plot(out, spec, s.members, evaluation, result, s.init, tuned, eval_config)
+    if spec.pareto:
+        _pareto(out, spec, objective, s.param, LossWeights(**spec.weights), s.members, s.init, eval_config)
+    return TuneOutcome(spec, tuned, evaluation, result, out)
+
+
+def _optimise(spec: TuneSpec, s: TuneSetup, objective, out: Path, resume: bool, started: float):
+    """The optimiser's run, saving gains, history and checkpoints as it goes; ``(result, [first step s])``."""
+    import fjsac_jax as fj
+    from fjsac_jax.gains import write_json_atomic
+
+    from .optimizer import TuneResult, run_tuning
+
+    def write_progress(result: TuneResult) -> None:
+        write_json_atomic(out / "history.json", {"history": result.history, "best_loss": result.best_loss,
+                                                 "free_entries": s.param.names})
+        fj.save_gains(out / "gains.json", s.param.to_gains(jax.numpy.asarray(result.best_theta)), spec.controller)
+
+    first_step: list[float] = []
+
+    def on_iteration(row: dict[str, Any]) -> None:
+        if not first_step:
+            first_step.append(time.perf_counter() - started)
+            print(f"first step done {first_step[0]:.1f} s after the command started", file=sys.stderr)
+
+    result = run_tuning(objective, iterations=spec.iterations, lr=spec.lr, weights=LossWeights(**spec.weights),
+                        method=spec.method, chains=spec.chains, seed=spec.seed,
+                        checkpoint_dir=out, checkpoint_every=spec.checkpoint_every, resume=resume,
+                        on_checkpoint=write_progress, time_budget=spec.time_budget,
+                        on_iteration=on_iteration)
+    if result.interrupted:
+        raise KeyboardInterrupt
+    return result, first_step
+
+
+def _check(spec: TuneSpec, s: TuneSetup, tuned, result, tune_seconds: float, out: Path) -> dict[str, Any]:
+    """Paper (or start) vs tuned gains on the held-out members: the evaluation dict."""
+    from .evaluate import evaluate_held_out
+
+    print("checking paper vs tuned gains on held-out stiffness values and paths ...", file=sys.stderr)
+    eval_config = s.config.replace(save_every=1)
+    realistic = spec.loop is not None
+    held = evaluate_held_out(s.paper, tuned, s.members.held_out, eval_config, spec.require,
+                             reference_config=eval_config.replace(control_period=None, delay=0) if realistic
+                             else None)
+    return _evaluation(spec, held, tune_seconds, result)
+
+
+def _cache_dir() -> str | None:
+    import jax
+
+    return jax.config.jax_compilation_cache_dir if jax.config.jax_enable_compilation_cache else None
+
+
+def _start_gains(spec: TuneSpec):
+    import fjsac_jax as fj
+
+    controller = spec.controller
+    if not spec.init_gains:
+        return fj.paper_gains(controller)
+    init, file_controller = fj.load_gains(spec.init_gains)
+    if file_controller != controller:
+        raise ValueError(f"{spec.init_gains} holds {file_controller} gains, not {controller}")
+    return init
+
+
+def stable_start(paper, spec: TuneSpec, base, config):
+    """The start of the tune: the paper's (or --init-gains) gains, K_v brought under a sampled loop's limit.
+
+    A control period h with a delay of D periods keeps the motor-damping loop stable only while
+    ``K_v h / J_m`` stays under :func:`sampling_limit`; the paper's K_v = 120 breaks it at 500 Hz. The start
+    takes half that limit on the lighter motor (and records it), and the tune moves on from there.
+    """
+    loop = spec.loop
+    if loop is None or config.control_every == 1 and not config.delay:
+        return paper
+    k_v = np.minimum(np.broadcast_to(np.asarray(paper.k_v, float), (2,)), 0.5 * loop["k_v_sampling_limit"])
+    return paper._replace(k_v=k_v)
+
+
+def _evaluation(spec: TuneSpec, held: dict[str, Any], tune_seconds: float, result) -> dict[str, Any]:
+    """``evaluation.json``: the held-out check of every path, plus the tuned paths' worst case at the top level."""
+    tuned_paths = [p for p in held["paths"] if p["tuned_on"]]
+    first = tuned_paths[0]
+    return {
+        "controller": spec.controller, "method": spec.method, "path": spec.paths[0],
+        "paths": spec.paths, "eval_paths": spec.eval_paths, "stiffness": first["stiffness"],
+        "k_range": spec.k_range, "train_k": spec.train_k, "uncertain": spec.uncertain,
+        "samples": spec.samples, "seed": spec.seed,
+        "start_gains": spec.init_gains or "paper",
+        "paper": first["paper"], "tuned": first["tuned"], "ratios": first["ratios"],
+        "held_out": held, "tune_seconds": tune_seconds, "iterations_done": len(result.history),
+        "loop": _loop_summary(spec),
+    }
+
+
+def _loop_summary(spec: TuneSpec) -> dict[str, Any] | None:
+    """The loop of a run, for the reports: its settings, and what the paper column means on it."""
+    loop = spec.loop
+    if loop is None:
+        return None
+
+    text = describe_loop(loop_of(spec), loop["control_period"], loop["delay"], 1e-3)
+    return {**loop, "description": text,
+            "reference": "paper gains on the ideal loop (SPEC §6); tuned gains on this loop with fresh noise keys "
+                         f"(stream {loop['key_streams']['held_out']} of seed {loop['seed']})"}
+
+
+def _plot(out: Path, spec: TuneSpec, members, evaluation, result, init, tuned, eval_config) -> None:
+    """``tuning.png``: the run at a glance, with the tuned path at its worst corner."""
+    import jax
+
+    import fjsac_jax as fj
+
+    from .plots import plot_tuning
+
+    first = evaluation["held_out"]["paths"][0]
+    worst = int(np.argmax(np.nan_to_num(first["paper"]["metrics"]["model_error_rms"], posinf=0.0)))
+    plants = members.held_out.members.plant
+    show_plant = jax.tree_util.tree_map(lambda a: np.asarray(a)[members.held_out.slices[0][0]][worst], plants)
+    path = members.paths[first["path"]]
+    show_config = eval_config.replace(save_every=10)
+    shown = fj.simulate(show_plant, tuned, show_config, trajectory=path)
+    shown_paper = fj.simulate(show_plant, init, show_config, trajectory=path)
+    k = np.asarray(show_plant.stiffness)
+    where = f"k = {k[0]:.0f} N·m/rad" if k[0] == k[1] else f"k = {k[0]:.0f}, {k[1]:.0f} N·m/rad"
+    if spec.uncertain:
+        where += f", payload {float(show_plant.payload_mass):.2f} kg"
+    evaluation["trajectory_title"] = f"{first['path']} at {where} (the paper gains' worst held-out plant)"
+    plot_tuning(out / "tuning.png", result.history, evaluation, shown, paper_rollout=shown_paper)
+
+
+def _pareto(out: Path, spec: TuneSpec, objective, param, weights, members, init, eval_config) -> None:
+    """``--pareto N``: N tunings over the peak-torque weight, each checked on the held-out members."""
+    import jax
+
+    import fjsac_jax as fj
+    from fjsac_jax.gains import write_json_atomic
+
+    from .evaluate import compare_held_out, held_out_metrics
+    from .optimizer import run_tuning
+    from .plots import plot_pareto
+
+    held = members.held_out
+    paper_per = held_out_metrics(init, held, eval_config)  # the same compiled sweep as the main check
+    paper_eval = None
+    points = []
+    n = spec.pareto
+    torque_weights = np.geomspace(1.0, 500.0, n) if n > 1 else [weights.peak_torque]
+    for i, w in enumerate(torque_weights):
+        print(f"pareto run {i + 1}/{len(torque_weights)}: peak_torque weight {w:g}", file=sys.stderr)
+        sub = out / "pareto" / f"run_{i:02d}"
+        r = run_tuning(objective, iterations=spec.iterations, lr=spec.lr, method=spec.method,
+                       chains=spec.chains, seed=spec.seed,
+                       weights=weights._replace(peak_torque=float(w)), checkpoint_dir=None)
+        g = param.to_gains(jax.numpy.asarray(r.best_theta))
+        sub.mkdir(parents=True, exist_ok=True)
+        fj.save_gains(sub / "gains.json", g, spec.controller)
+        first = compare_held_out(paper_per, held_out_metrics(g, held, eval_config), held)["paths"][0]
+        paper_eval = first["paper"]
+        points.append({"torque_weight": float(w), "path": first["path"], "summary": first["tuned"]["summary"],
+                       "gains": str(sub / "gains.json")})
+    write_json_atomic(out / "pareto.json", {"points": points, "paper": paper_eval["summary"]})
+    plot_pareto(out / "pareto.png", points, paper_eval)
+
+
+def read_spec(path: Path) -> TuneSpec:
+    """The spec saved in a run's ``run.json``; a corrupted file is refused by name."""
+    advice = f"delete {path.parent} (or choose another --out) to start again"
+    try:
+        return TuneSpec.from_json(json.loads(path.read_text())["settings"])
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"--resume: {path} is not a valid run file of this version ({type(exc).__name__}: {exc}); "
+                         f"{advice}") from None
+
+
+def check_resumable(out: Path, spec: TuneSpec) -> None:
+    """Refuse a resume, before anything is written, if a saved file of the run is corrupted."""
+    from .checkpoint import CHECKPOINT_NAME, inspect_checkpoint
+
+    history = out / "history.json"
+    if history.exists():
+        try:
+            data = json.loads(history.read_text())
+            if not isinstance(data, dict) or not isinstance(data.get("history"), list):
+                raise TypeError("no 'history' list")
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError, TypeError) as exc:
+            raise ValueError(f"--resume: {history} is not a valid history file ({type(exc).__name__}: {exc}); "
+                             f"delete {out} (or choose another --out) to start again") from None
+    meta = inspect_checkpoint(out / CHECKPOINT_NAME)
+    if meta.get("method") != spec.method:
+        raise ValueError(f"--resume: {out / CHECKPOINT_NAME} holds a {meta.get('method')!r} run, run.json a "
+                         f"{spec.method!r} one; delete {out} to start again")

@@ -1,0 +1,352 @@
+"""What a tuning run is: :class:`TuneSpec`, its JSON form (``run.json``'s settings), and how flags become one.
+
+A spec names the members (the stiffness values or the uncertainty box, the paths, the loop), the loss
+(weights, aggregation, requirements), the parametrisation and its bounds (tied and frozen entries,
+span, K_v floor) and the method with its budget. :func:`tuning.run.tune` runs one; ``fjsac-tune`` only
+turns its flags into one (:func:`spec_from_args`), and :func:`tune_spec` builds one in Python from the
+same options with the same defaults.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import importlib.util
+from typing import Any
+
+import numpy as np
+
+from fjsac_jax.commands.flags import parse_k_list, parse_k_range, plant_from_option
+from fjsac_jax.stability import sampling_limit
+
+from .members import GUARD_FACTORS, default_held_out_paths, held_out_stiffness, train_stiffness
+from .optimizer import DEFAULT_LR
+
+#: The stiffness range tuned for unless ``--k-range`` says otherwise [N·m/rad].
+DEFAULT_K_RANGE = (150.0, 900.0)
+#: Train stiffness values over the range, its two ends included.
+DEFAULT_TRAIN_POINTS = 4
+#: Held-out stiffness values (centres of equal log bins of the range, so never a train value).
+DEFAULT_EVAL_POINTS = 25
+#: The paths tuned on unless ``--path`` is given.
+DEFAULT_PATHS = ["square"]
+#: Gain entries tied together unless ``--tie`` says otherwise: the x and y entries of every gain
+#: (as the paper's are) and the two joints' K_v. Untied, the tuner fits the tuned path's geometry
+#: (entries 80× apart) and the gains diverge on other paths (``docs/tuner_research.md``).
+DEFAULT_TIE = ["axes", "joints"]
+#: Default method per controller: the population of Adam chains on the simulator's gradient, which runs on
+#: the core dependencies. In ``fjsac-compare`` (median final loss, 3 seeds, 180 s each) it won for DSAC
+#: (19 tied gains) by 4 % over CMA-ES and tied it for DMSAC (7 gains, 0.02 % behind).
+DEFAULT_METHOD = {"DSAC": "population", "DMSAC": "population"}
+#: Default optimiser steps per method (CMA-ES: generations).
+DEFAULT_ITERATIONS = {"population": 60, "adam": 120, "cmaes": 150}
+#: With ``--uncertain``, the overshoot weight unless ``--loss`` sets it: over a box that
+#: includes the payload the worst overshoot (at the heaviest corners) is the binding goal
+#: (see ``docs/tuner_research.md``).
+UNCERTAIN_OVERSHOOT_WEIGHT = 2.0
+
+#: Key streams of a noisy loop's draws (see fjsac_jax.loop.member_keys): train sample s, guards, held-out.
+TRAIN_KEY_STREAM, GUARD_KEY_STREAM, HELD_OUT_KEY_STREAM = 100, 200, 300
+#: Fields a ``run.json`` of an older version may lack, with the value they then had.
+_ADDED_FIELDS = {"time_budget": None, "require": {}, "tie": [], "kv_floor": None, "plant": None}
+#: Fields every ``run.json`` has.
+_REQUIRED_FIELDS = ("controller", "train_k", "eval_k", "iterations", "weights", "paths", "eval_paths", "method")
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneSpec:
+    """One tuning run, complete: members, loss, parametrisation, method and budget.
+
+    Its JSON form (:meth:`to_json`) is the ``settings`` object of ``run.json``; :meth:`from_json`
+    reads it back (``TuneSpec.from_json(spec.to_json()) == spec``). Build one with
+    :func:`tune_spec` or :func:`spec_from_args`, which fill in the defaults and check every value.
+
+    Attributes:
+        controller: ``"DSAC"`` or ``"DMSAC"``.
+        k_range: the stiffness range tuned for [N·m/rad] (None with ``uncertain``).
+        train_k: train stiffness values; eval_k: held-out values; guard_k: constraint-only members.
+        paths: the paths tuned on (``--path`` values); eval_paths: the held-out paths.
+        plant: the ``--plant`` file of the arm (None: SPEC §1's).
+        edge_sweep: ``[lo, hi, n]`` of the stable-stiffness-edge sweep.
+        require: the user's requirements (``--require``), checked on every path.
+        weights: the loss weights (:class:`tuning.LossWeights` fields).
+        aggregate: how the members' losses combine (``cvar``, ``softmax``, ``mean``, ``max``).
+        cvar_alpha: CVaR level; softmax_temperature: softmax sharpness.
+        method: ``population``, ``adam`` or ``cmaes``; chains: Adam chains of the population.
+        seed: seed of the jitter, CMA-ES, the samples and the loop's keys.
+        iterations: optimiser steps (CMA-ES: generations); time_budget: seconds, or None.
+        lr: peak learning rate in log-gain units (CMA-ES: initial σ).
+        init_gains: the start's gains file (None: the paper's).
+        tune: the tuned gain entries (None: all); freeze: entries kept; tie: entries tied together.
+        kv_floor: ``"auto"``, None or a K_v floor [N·m·s/rad]; span: the box around the start (×/÷).
+        save_every: rows recorded for the loss; duration: the horizon [s]; beta: reference feed-in.
+        checkpoint_every: steps between checkpoints; pareto: torque-weight runs of ``--pareto``.
+        quick: the tiny run of the tests.
+        uncertain: the box of ``--uncertain`` (None: stiffness only); uncertain_from: its source.
+        train_samples, eval_samples: plants drawn from the box; samples: the drawn plants.
+        loop: the realistic loop (settings, control period, delay, noise keys), None: the ideal loop.
+    """
+
+    controller: str
+    k_range: list[float] | None
+    train_k: list[float] | None
+    eval_k: list[float] | None
+    guard_k: list[float] | None
+    paths: list[str]
+    eval_paths: list[str]
+    plant: str | None
+    edge_sweep: list[float]
+    require: dict[str, Any]
+    weights: dict[str, float]
+    aggregate: str
+    cvar_alpha: float
+    softmax_temperature: float
+    method: str
+    chains: int
+    seed: int
+    iterations: int
+    time_budget: float | None
+    lr: float
+    init_gains: str | None
+    tune: list[str] | None
+    freeze: list[str]
+    tie: list[str]
+    kv_floor: str | float | None
+    span: float
+    save_every: int
+    duration: float
+    beta: float
+    checkpoint_every: int
+    pareto: int
+    quick: bool
+    uncertain: dict[str, list[float]] | None
+    uncertain_from: dict[str, Any] | None = None
+    train_samples: int | None = None
+    eval_samples: int | None = None
+    samples: dict[str, Any] | None = None
+    loop: dict[str, Any] | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        """The JSON-ready settings (``run.json``'s ``settings``)."""
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_json(cls, data: Any) -> TuneSpec:
+        """A spec from :meth:`to_json`'s form (or an older ``run.json``'s settings).
+
+        Raises:
+            ValueError: naming what is missing or unknown.
+        """
+        if not isinstance(data, dict):
+            raise ValueError(f"settings must be a JSON object, got {type(data).__name__}")
+        missing = sorted(set(_REQUIRED_FIELDS) - set(data))
+        if missing:
+            raise ValueError(f"settings lack {', '.join(missing)}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - names)
+        if unknown:
+            raise ValueError(f"unknown settings {', '.join(unknown)}")
+        return cls(**{**_ADDED_FIELDS, **data})
+
+    def replace(self, **changes: Any) -> TuneSpec:
+        """A copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+    def sim_config(self):
+        """The :class:`fjsac_jax.SimConfig` of the tuning loss (the loop's control period and delay included)."""
+        import fjsac_jax as fj
+
+        loop = self.loop or {}
+        return fj.SimConfig(duration=self.duration, controller=self.controller, save_every=self.save_every,
+                            beta=self.beta, control_period=loop.get("control_period"), delay=loop.get("delay", 0))
+
+
+def tune_spec(**options: Any) -> TuneSpec:
+    """A :class:`TuneSpec` from ``fjsac-tune``'s options by their Python names, the rest at their defaults.
+
+    ``tune_spec(controller="DMSAC", path=["square", "circle"], k_range="200:800")`` is the spec of
+    ``fjsac-tune --controller DMSAC --path square --path circle --k-range 200:800``.
+
+    Raises:
+        ValueError: for an unknown option or a bad value (naming it).
+    """
+    from .cli import build_parser
+
+    args = build_parser().parse_args([])
+    unknown = sorted(set(options) - set(vars(args)))
+    if unknown:
+        raise ValueError(f"unknown tuning options {unknown}; allowed: {sorted(vars(args))}")
+    return spec_from_args(argparse.Namespace(**{**vars(args), **options}))
+
+
+def parse_weights(items: list[str], defaults: dict[str, float] | None = None):
+    """``["overshoot=1", "peak_torque=20"]`` → :class:`LossWeights` (unnamed ones: ``defaults``, else the class's)."""
+    from .losses import LossWeights
+
+    values = LossWeights(**(defaults or {}))._asdict()
+    for item in items or []:
+        for part in item.split(","):
+            if not part:
+                continue
+            name, _, value = part.partition("=")
+            if name not in values:
+                raise ValueError(f"unknown loss weight {name!r}; allowed: {list(values)}")
+            try:
+                values[name] = float(value)
+            except ValueError:
+                raise ValueError(f"loss weight {name} needs a number, got {value!r}") from None
+            if not np.isfinite(values[name]) or values[name] < 0:
+                raise ValueError(f"loss weight {name} must be a finite number >= 0, got {value}")
+    return LossWeights(**values)
+
+
+def spec_from_args(args: argparse.Namespace) -> TuneSpec:
+    """The :class:`TuneSpec` of ``fjsac-tune``'s flags, validated (``ValueError`` naming the flag)."""
+    from .evaluate import EDGE_SWEEP, parse_requirements
+
+    quick = args.quick
+    method = args.method or DEFAULT_METHOD[args.controller]
+    if method == "cmaes" and importlib.util.find_spec("cma") is None:
+        raise ValueError("--method cmaes needs pycma, which is not installed: pip install -e '.[compare]', "
+                         "or use --method population (the default) or adam")
+    k_range = parse_k_range(args.k_range) if args.k_range else ((200.0, 500.0) if quick else DEFAULT_K_RANGE)
+    if args.train_points < 1:
+        raise ValueError(f"--train-points must be >= 1, got {args.train_points}")
+    train_k = parse_k_list(args.train_k) if args.train_k else train_stiffness(k_range, 2 if quick else
+                                                                              args.train_points)
+    eval_k = parse_k_list(args.eval_k) if args.eval_k else held_out_stiffness(k_range, 3 if quick else
+                                                                              DEFAULT_EVAL_POINTS)
+    paths = list(args.path or DEFAULT_PATHS)
+    if len(set(paths)) != len(paths):
+        raise ValueError(f"--path names a path twice: {paths}")
+    eval_paths = args.eval_path if args.eval_path is not None else default_held_out_paths(paths)
+    eval_paths = [] if eval_paths == ["none"] else [p for p in eval_paths if p not in paths]
+    if quick and args.eval_path is None:
+        eval_paths = eval_paths[:1]
+    settings = {
+        "controller": args.controller,
+        "k_range": list(k_range),
+        "train_k": train_k,
+        "eval_k": eval_k,
+        "guard_k": _guard_k(args.guard_k, train_k, quick),
+        "paths": paths,
+        "eval_paths": eval_paths,
+        "plant": args.plant,
+        "edge_sweep": [10.0, 10000.0, 7] if quick else list(EDGE_SWEEP),
+        "require": parse_requirements(args.require),
+        "weights": parse_weights(args.loss, {"overshoot": UNCERTAIN_OVERSHOOT_WEIGHT}
+                                 if args.uncertain or args.uncertain_from else None)._asdict(),
+        "aggregate": args.aggregate,
+        "cvar_alpha": args.cvar_alpha,
+        "softmax_temperature": args.softmax_temperature,
+        "method": method,
+        "chains": args.chains if method == "population" else 1,
+        "seed": args.seed,
+        "iterations": args.iterations if args.iterations is not None else (4 if quick else DEFAULT_ITERATIONS[method]),
+        "time_budget": args.time_budget,
+        "lr": args.lr if args.lr is not None else DEFAULT_LR[method],
+        "init_gains": args.init_gains,
+        "tune": args.tune,
+        "freeze": args.freeze,
+        "tie": list(DEFAULT_TIE if args.tie is None else args.tie),
+        "kv_floor": _kv_floor(args.kv_floor),
+        "span": args.span,
+        "save_every": args.save_every,
+        "duration": 20.0 if quick and args.duration == 60.0 else args.duration,
+        "beta": args.beta,
+        "checkpoint_every": args.checkpoint_every,
+        "pareto": args.pareto,
+        "quick": quick,
+        "uncertain": None,
+    }
+    if args.uncertain and args.uncertain_from:
+        raise ValueError("give --uncertain or --uncertain-from, not both")
+    if args.uncertain or args.uncertain_from:
+        from .uncertainty import box_from_identification, parse_uncertain, samples
+
+        if args.train_k or args.eval_k or args.k_range or args.guard_k != "auto":
+            raise ValueError("--uncertain sets the train, guard and held-out members itself; "
+                             "drop --k-range, --train-k, --guard-k and --eval-k")
+        for name in ("train_samples", "eval_samples"):
+            if getattr(args, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+        if args.uncertain_from:
+            if not args.sigmas > 0:
+                raise ValueError(f"--sigmas must be > 0, got {args.sigmas}")
+            box = box_from_identification(args.uncertain_from, plant_from_option(args.plant), args.sigmas)
+            settings["uncertain_from"] = {"file": args.uncertain_from, "sigmas": args.sigmas}
+        else:
+            box = parse_uncertain(args.uncertain)
+        settings["uncertain"] = {k: list(v) for k, v in box.items()}
+        settings["train_samples"] = args.train_samples
+        settings["eval_samples"] = args.eval_samples
+        settings["samples"] = samples(box, args.train_samples, args.eval_samples, args.seed)
+        settings["train_k"] = settings["eval_k"] = settings["guard_k"] = None
+        settings["k_range"] = None
+    settings["loop"] = _loop_settings(args)
+    if not settings["lr"] > 0:
+        raise ValueError(f"--lr must be > 0, got {settings['lr']}")
+    if settings["time_budget"] is not None and not settings["time_budget"] > 0:
+        raise ValueError(f"--time-budget must be > 0 seconds, got {settings['time_budget']}")
+    if not 0.0 <= settings["cvar_alpha"] < 1.0:
+        raise ValueError(f"--cvar-alpha must be in [0, 1), got {settings['cvar_alpha']}")
+    for name in ("iterations", "save_every", "checkpoint_every", "chains"):
+        if settings[name] < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
+    if settings["pareto"] < 0:
+        raise ValueError("--pareto must be >= 0")
+    return TuneSpec(**settings)
+
+
+def _loop_settings(args: argparse.Namespace) -> dict[str, Any] | None:
+    """The realistic loop of the flags, as JSON-ready settings (None: the ideal loop)."""
+    from fjsac_jax.commands.flags import loop_from_args
+
+    loop, config, _ = loop_from_args(args, 1e-3)
+    if loop is None and "control_period" not in config and not config["delay"]:
+        if args.noise_samples is not None:
+            raise ValueError("--noise-samples needs a noisy loop (--noise or --disturbance)")
+        return None
+    noisy = loop is not None and any(float(getattr(loop, n)) > 0 for n in
+                                     ("noise_pos", "noise_vel", "noise_motor_vel", "disturbance"))
+    samples = args.noise_samples if args.noise_samples is not None else (2 if noisy else 1)
+    if samples < 1:
+        raise ValueError(f"--noise-samples must be >= 1, got {samples}")
+    h = config.get("control_period") or 1e-3
+    inertia = float(np.min(np.asarray(plant_from_option(args.plant).motor_inertias)))
+    return {"settings": None if loop is None else {k: np.asarray(v).tolist() for k, v in loop._asdict().items()},
+            "control_period": config.get("control_period"), "delay": config["delay"], "noise_samples": samples,
+            # The start's K_v: at most half the sampled motor-damping loop's limit (see _stable_start).
+            "k_v_sampling_limit": sampling_limit(config["delay"]) * inertia / h,
+            "seed": args.seed, "key_streams": {"train": [TRAIN_KEY_STREAM + i for i in range(samples)],
+                                               "guard": GUARD_KEY_STREAM, "held_out": HELD_OUT_KEY_STREAM}}
+
+
+def loop_of(spec: TuneSpec):
+    """The :class:`~fjsac_jax.LoopSettings` of a run (None: ideal)."""
+    import fjsac_jax as fj
+
+    loop = spec.loop
+    if loop is None:
+        return None
+    return fj.loop_settings(**loop["settings"]) if loop["settings"] else fj.ideal_loop()
+
+
+def _kv_floor(text: str) -> str | float | None:
+    if text in ("auto", "none"):
+        return None if text == "none" else "auto"
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not np.isfinite(value) or value <= 0:
+        raise ValueError(f"--kv-floor takes auto, none or a value > 0 [N·m·s/rad], got {text!r}")
+    return value
+
+
+def _guard_k(text: str, train: list[float], quick: bool) -> list[float]:
+    if text == "none":
+        return []
+    if text != "auto":
+        return parse_k_list(text)
+    return [] if quick else [GUARD_FACTORS[0] * min(train), GUARD_FACTORS[1] * max(train)]
