@@ -253,6 +253,47 @@ def exported_step_timing(quick: bool) -> dict[str, Any]:
             "median_us": statistics.median(per_call) * 1e6, "blocks": len(per_call), "calls_per_block": 2000}
 
 
+def _dtype_entry(dtype: str, plant, gains, duration: float, repeats: int, batches: list[int],
+                 grad_batches: list[int]) -> dict[str, Any]:
+    """The single rollout, the batches and the gradients in one float type."""
+    import fjsac_jax as fj
+
+    steps = round(duration / 1e-3)
+    log(f"{dtype}: single rollout")
+    cfg = fj.SimConfig(duration=duration, dtype=dtype)
+    t0 = time.perf_counter()
+    _block(fj.simulate(plant, gains, cfg).y)
+    compile_fwd = time.perf_counter() - t0
+    t = _median_time(lambda cfg=cfg: _block(fj.simulate(plant, gains, cfg).y), repeats)
+    entry: dict[str, Any] = {"single": {"seconds": t, "us_per_step": t / steps * 1e6,
+                                        "compile_plus_first_run_s": compile_fwd}}
+    entry["batched"] = {}
+    for b in batches:
+        log(f"{dtype}: batch {b} (sweep, metrics in the scan)")
+        plants = fj.plant_batch(stiffness=np.linspace(150.0, 900.0, b))
+        _block(fj.sweep(plants, gains, cfg, chunk_size=b).metrics)
+        tb = _median_time(lambda plants=plants, cfg=cfg, b=b: fj.sweep(plants, gains, cfg, chunk_size=b),
+                          max(1, repeats // 2) if b >= 1024 else repeats)
+        entry["batched"][str(b)] = {"seconds": tb, "us_per_member_step": tb / (b * steps) * 1e6,
+                                    "rollouts_per_second": b / tb}
+    entry["grad"] = {}
+    for b in grad_batches:
+        log(f"{dtype}: value_and_grad of the tuning loss, batch {b}")
+        obj, theta, w = _grad_setup(b, duration, dtype, remat=True)
+        t0 = time.perf_counter()
+        _block(obj.value_and_grad(theta, w))
+        compile_grad = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        _block(obj.loss_jit(theta, w))
+        compile_loss = time.perf_counter() - t0
+        tg = _median_time(lambda obj=obj, theta=theta, w=w: _block(obj.value_and_grad(theta, w)), repeats)
+        tf = _median_time(lambda obj=obj, theta=theta, w=w: _block(obj.loss_jit(theta, w)), repeats)
+        entry["grad"][str(b)] = {"grad_seconds": tg, "forward_seconds": tf, "ratio": tg / tf,
+                                 "compile_grad_plus_first_s": compile_grad,
+                                 "compile_forward_plus_first_s": compile_loss}
+    return entry
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Measure everything; returns the bench.json content."""
     import fjsac_jax as fj
@@ -271,39 +312,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                                           "cores": os.cpu_count(), **versions()}}
     plant, gains = fj.default_plant(350.0), fj.paper_gains()
     for dtype in ("float64", "float32"):
-        log(f"{dtype}: single rollout")
-        cfg = fj.SimConfig(duration=duration, dtype=dtype)
-        t0 = time.perf_counter()
-        _block(fj.simulate(plant, gains, cfg).y)
-        compile_fwd = time.perf_counter() - t0
-        t = _median_time(lambda cfg=cfg: _block(fj.simulate(plant, gains, cfg).y), repeats)
-        entry: dict[str, Any] = {"single": {"seconds": t, "us_per_step": t / steps * 1e6,
-                                            "compile_plus_first_run_s": compile_fwd}}
-        entry["batched"] = {}
-        for b in batches:
-            log(f"{dtype}: batch {b} (sweep, metrics in the scan)")
-            plants = fj.plant_batch(stiffness=np.linspace(150.0, 900.0, b))
-            _block(fj.sweep(plants, gains, cfg, chunk_size=b).metrics)
-            tb = _median_time(lambda plants=plants, cfg=cfg, b=b: fj.sweep(plants, gains, cfg, chunk_size=b),
-                              max(1, repeats // 2) if b >= 1024 else repeats)
-            entry["batched"][str(b)] = {"seconds": tb, "us_per_member_step": tb / (b * steps) * 1e6,
-                                        "rollouts_per_second": b / tb}
-        entry["grad"] = {}
-        for b in grad_batches:
-            log(f"{dtype}: value_and_grad of the tuning loss, batch {b}")
-            obj, theta, w = _grad_setup(b, duration, dtype, remat=True)
-            t0 = time.perf_counter()
-            _block(obj.value_and_grad(theta, w))
-            compile_grad = time.perf_counter() - t0
-            t0 = time.perf_counter()
-            _block(obj.loss_jit(theta, w))
-            compile_loss = time.perf_counter() - t0
-            tg = _median_time(lambda obj=obj, theta=theta, w=w: _block(obj.value_and_grad(theta, w)), repeats)
-            tf = _median_time(lambda obj=obj, theta=theta, w=w: _block(obj.loss_jit(theta, w)), repeats)
-            entry["grad"][str(b)] = {"grad_seconds": tg, "forward_seconds": tf, "ratio": tg / tf,
-                                     "compile_grad_plus_first_s": compile_grad,
-                                     "compile_forward_plus_first_s": compile_loss}
-        result[dtype] = entry
+        result[dtype] = _dtype_entry(dtype, plant, gains, duration, repeats, batches, grad_batches)
     result["realistic_loop"] = realistic_loop_timing(duration, repeats, None if quick else 256)
     result["accuracy"] = accuracy_table(duration, quick)
     log("exported C controller: one step")

@@ -124,8 +124,6 @@ def theta_to_plant(theta: np.ndarray, fit_beta: bool):
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Fit, analyse and write ``calibration.json`` / ``calibration.md`` / ``calibration.png``."""
     import jax
-    import jax.numpy as jnp
-    import optax
 
     from fjsac_jax.gains import write_json_atomic
 
@@ -141,53 +139,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         args.beta = min(max(args.beta, 0.02), 0.98)
     t0 = time.perf_counter()
     residuals = make_residuals(duration, args.window, args.fit_beta)
-    beta0 = float(np.log(args.beta / (1 - args.beta))) if args.fit_beta else args.beta
-    theta0 = jnp.array([0.0, 0.0, np.log(0.1), np.log(0.1), beta0])
-    # Bounds: masses 0.05–50 kg; motor inertias above the DSAC K_v stability limit.
-    lower = jnp.array([np.log(0.05), np.log(0.05), np.log(0.07), np.log(0.07), -6.0 if args.fit_beta else beta0])
-    upper = jnp.array([np.log(50.0), np.log(50.0), np.log(10.0), np.log(10.0), 6.0 if args.fit_beta else beta0])
-    free = jnp.array([1.0, 1.0, 1.0, 1.0, 1.0 if args.fit_beta else 0.0])
-
-    def loss(theta):
-        r = residuals(theta)
-        return jnp.sum(r**2)
-
-    tx = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(args.lr))
-
-    @jax.jit
-    def step(theta, state):
-        value, grad = jax.value_and_grad(loss)(theta)
-        updates, state = tx.update(grad * free, state, theta)
-        return jnp.clip(theta + updates, lower, upper), state, value
-
-    theta, state = theta0, tx.init(theta0)
-    history, best = [], (np.inf, np.asarray(theta0))
-    log(f"calibrating {'masses, inertias and beta' if args.fit_beta else 'masses and inertias'}: "
-        f"{iterations} steps")
-    for i in range(iterations):
-        new_theta, state, value = step(theta, state)
-        value = float(value)
-        history.append({"iteration": i, "loss": value, "theta": np.asarray(theta).tolist()})
-        if np.isfinite(value) and value < best[0]:
-            best = (value, np.asarray(theta))
-        theta = new_theta
-        print(f"\r  step {i + 1}/{iterations} loss {value:.5f} best {best[0]:.5f}", end="", file=sys.stderr)
-    print(file=sys.stderr)
+    theta0, step, loss, opt_state = _optimiser(residuals, args)
     loss_jit = jax.jit(loss)  # one compilation for the final value and the profiles
-    final = float(loss_jit(theta))
-    if np.isfinite(final) and final < best[0]:
-        best = (final, np.asarray(theta))
-    theta_best = best[1]
+    theta_best, history = _descend(step, loss_jit, theta0, opt_state, iterations, args.fit_beta)
     log("curvature (Gauss-Newton) and profiles")
-    jac = np.asarray(jax.jit(jax.jacfwd(residuals))(jnp.asarray(theta_best)))  # one program, not op by op
     n_par = 5 if args.fit_beta else 4
     names = PARAM_NAMES + (["beta_logit"] if args.fit_beta else [])
-    jtj = jac[:, :n_par].T @ jac[:, :n_par]
-    eigval, eigvec = np.linalg.eigh(jtj)
-    profile = {}
-    factors = [0.5, 0.7, 1.0, 1.4, 2.0]
-    for j, name in enumerate(names[:4]):
-        profile[name] = [float(loss_jit(jnp.asarray(theta_best).at[j].add(np.log(f)))) for f in factors]
+    jac, eigval, eigvec, factors, profile = _curvature(residuals, loss_jit, theta_best, n_par, names)
     target = _targets(duration)
     fitted = exact_overshoots(theta_best, duration, args.window, args.fit_beta)
     default = exact_overshoots(np.asarray(theta0), duration, args.window, args.fit_beta)
@@ -217,6 +175,68 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     _plot(out / "calibration.png", result)
     log(f"done in {result['seconds']:.0f} s -> {out}")
     return result
+
+
+def _optimiser(residuals, args: argparse.Namespace):
+    """The start, the clipped Adam step within the bounds, the loss and the optimiser's state."""
+    import jax
+    import jax.numpy as jnp
+    import optax
+
+    beta0 = float(np.log(args.beta / (1 - args.beta))) if args.fit_beta else args.beta
+    theta0 = jnp.array([0.0, 0.0, np.log(0.1), np.log(0.1), beta0])
+    # Bounds: masses 0.05–50 kg; motor inertias above the DSAC K_v stability limit.
+    lower = jnp.array([np.log(0.05), np.log(0.05), np.log(0.07), np.log(0.07), -6.0 if args.fit_beta else beta0])
+    upper = jnp.array([np.log(50.0), np.log(50.0), np.log(10.0), np.log(10.0), 6.0 if args.fit_beta else beta0])
+    free = jnp.array([1.0, 1.0, 1.0, 1.0, 1.0 if args.fit_beta else 0.0])
+
+    def loss(theta):
+        r = residuals(theta)
+        return jnp.sum(r**2)
+
+    tx = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(args.lr))
+
+    @jax.jit
+    def step(theta, state):
+        value, grad = jax.value_and_grad(loss)(theta)
+        updates, state = tx.update(grad * free, state, theta)
+        return jnp.clip(theta + updates, lower, upper), state, value
+
+    return theta0, step, loss, tx.init(theta0)
+
+
+def _descend(step, loss_jit, theta0, state, iterations: int, fit_beta: bool):
+    """``iterations`` clipped Adam steps; the best parameters seen (the final point included) and the history."""
+    theta = theta0
+    history, best = [], (np.inf, np.asarray(theta0))
+    log(f"calibrating {'masses, inertias and beta' if fit_beta else 'masses and inertias'}: {iterations} steps")
+    for i in range(iterations):
+        new_theta, state, value = step(theta, state)
+        value = float(value)
+        history.append({"iteration": i, "loss": value, "theta": np.asarray(theta).tolist()})
+        if np.isfinite(value) and value < best[0]:
+            best = (value, np.asarray(theta))
+        theta = new_theta
+        print(f"\r  step {i + 1}/{iterations} loss {value:.5f} best {best[0]:.5f}", end="", file=sys.stderr)
+    print(file=sys.stderr)
+    final = float(loss_jit(theta))
+    if np.isfinite(final) and final < best[0]:
+        best = (final, np.asarray(theta))
+    return best[1], history
+
+
+def _curvature(residuals, loss_jit, theta_best, n_par: int, names: list[str]):
+    """The Gauss–Newton curvature of the residuals at the fit and the loss along each mass and inertia."""
+    import jax
+    import jax.numpy as jnp
+
+    jac = np.asarray(jax.jit(jax.jacfwd(residuals))(jnp.asarray(theta_best)))  # one program, not op by op
+    jtj = jac[:, :n_par].T @ jac[:, :n_par]
+    eigval, eigvec = np.linalg.eigh(jtj)
+    factors = [0.5, 0.7, 1.0, 1.4, 2.0]
+    profile = {name: [float(loss_jit(jnp.asarray(theta_best).at[j].add(np.log(f)))) for f in factors]
+               for j, name in enumerate(names[:4])}
+    return jac, eigval, eigvec, factors, profile
 
 
 def _write_report(path: Path, r: dict[str, Any]) -> None:

@@ -226,9 +226,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     """Run every method over the seeds and write compare.json / compare.png / report.md."""
     import jax
 
-    import fjsac_jax as fj
-    from fjsac_jax.gains import gains_to_dict, write_json_atomic
-    from tuning.evaluate import compare_held_out, held_out_metrics
+    from fjsac_jax.gains import write_json_atomic
     from tuning.losses import LossWeights
     from tuning.objective import make_objective
     from tuning.run import setup
@@ -239,31 +237,61 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     seeds = 1 if quick else args.seeds
     if budget_s <= 0 or seeds < 1:
         raise ValueError("--budget-seconds must be > 0 and --seeds >= 1")
-    available = {"cmaes": "cma", "optuna": "optuna"}
-    methods = []
-    for m in args.methods:
-        if m in available and importlib.util.find_spec(available[m]) is None:
-            log(f"skipping {m}: package {available[m]!r} not installed (pip install '.[compare]')")
-            continue
-        methods.append(m)
-    controller = args.controller
+    methods = _installed(args.methods)
     # fjsac-tune's default loss for this controller: its members, weights, parametrisation and bounds.
-    spec = tune_spec(controller=controller, duration=args.duration, quick=quick, plant=args.plant, noise=args.noise,
-                     disturbance=args.disturbance, torque_limit=args.torque_limit, control_rate=args.control_rate,
-                     delay=args.delay, seed=args.seed)
+    spec = tune_spec(controller=args.controller, duration=args.duration, quick=quick, plant=args.plant,
+                     noise=args.noise, disturbance=args.disturbance, torque_limit=args.torque_limit,
+                     control_rate=args.control_rate, delay=args.delay, seed=args.seed)
     # fjsac-tune's start: the paper's gains, K_v under a sampled loop's limit.
     cfg, _, _, start, param, members = setup(spec)
     objective = make_objective(param, members.train, cfg, guards=members.guards, alpha=spec.cvar_alpha)
     n_members = len(members.table)
     weights = LossWeights(*(jax.numpy.asarray(w, float) for w in LossWeights(**spec.weights)))
-    theta0 = np.asarray(param.init())
-    lower, upper = param.theta_bounds()
-    evaluate = _batched_loss(objective, weights)
     costs = _measure_costs(objective, weights, n_members, repeats=1 if quick else 3)
     log(f"{n_members} members; a gradient costs {costs['gradient_over_forward']:.2f} forward batches "
         f"({costs['gradient']:.1f} rollouts); a population step of {costs['chains']} chains "
         f"{costs['population'] / n_members:.2f} ({costs['population']:.1f} rollouts)")
-    runners = {
+    cold = not (quick or args.warm)
+    if cold:  # nothing from an earlier process either
+        jax.config.update("jax_enable_compilation_cache", False)
+    runners = _runners(objective, weights, param, costs, n_members)
+    results = _run_methods(runners, methods, seeds, budget_s, quick, objective, param, args.controller)
+    log("held-out check of every final gain set (held-out stiffness values and paths)")
+    held = members.held_out
+    paper_summary = _check_held_out(results, start, held, cfg.replace(save_every=1))
+    out = {"budget_seconds": budget_s, "seeds": seeds, "loss": {"paths": spec.paths,
+           "train_k": spec.train_k, "guard_k": spec.guard_k, "tie": spec.tie,
+           "weights": spec.weights, "members": n_members}, "eval_paths": held.paths,
+           "eval_k": spec.eval_k, "duration": spec.duration, "costs": costs,
+           "gradient_cost_rollouts": costs["gradient"], "gradient_over_forward": costs["gradient_over_forward"],
+           "methods": results, "paper_heldout": paper_summary, "verdict": _verdict(results), "cold_caches": cold,
+           "warm_cache": bool(args.warm), "versions": versions()}
+    path = Path(args.out)
+    path.mkdir(parents=True, exist_ok=True)
+    write_json_atomic(path / "compare.json", jsonable(out))
+    _plot(path / "compare.png", results)
+    _report(path / "report.md", out)
+    return out
+
+
+def _installed(requested: list[str]) -> list[str]:
+    """The requested methods whose packages are installed (the others are skipped with a line)."""
+    available = {"cmaes": "cma", "optuna": "optuna"}
+    methods = []
+    for m in requested:
+        if m in available and importlib.util.find_spec(available[m]) is None:
+            log(f"skipping {m}: package {available[m]!r} not installed (pip install '.[compare]')")
+            continue
+        methods.append(m)
+    return methods
+
+
+def _runners(objective, weights, param, costs: dict[str, Any], n_members: int) -> dict[str, Any]:
+    """Each method as ``run(budget, seed)`` on the same objective, start and bounds."""
+    theta0 = np.asarray(param.init())
+    lower, upper = param.theta_bounds()
+    evaluate = _batched_loss(objective, weights)
+    return {
         "gradient": lambda b, s: run_tuner(objective, weights, b, s, "population", costs["population"]),
         "adam": lambda b, s: run_tuner(objective, weights, b, s, "adam", costs["gradient"]),
         "cmaes": lambda b, s: run_tuner(objective, weights, b, s, "cmaes", n_members * _cma_popsize(theta0.size)),
@@ -271,9 +299,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "random": lambda b, s: run_random(evaluate, theta0, lower, upper, b, s, n_members),
         "finite_difference": lambda b, s: run_finite_difference(evaluate, theta0, lower, upper, b, s, n_members),
     }
-    cold = not (quick or args.warm)
-    if cold:  # nothing from an earlier process either
-        jax.config.update("jax_enable_compilation_cache", False)
+
+
+def _run_methods(runners, methods, seeds: int, budget_s: float, quick: bool, objective, param,
+                 controller: str) -> dict[str, Any]:
+    """Every method for every seed under the budget: curves, final gains and losses."""
+    import jax
+
+    from fjsac_jax.gains import gains_to_dict
+
+    theta0 = np.asarray(param.init())
     results: dict[str, Any] = {m: {"curves": [], "final_gains": [], "final_loss": [], "seconds_used": []}
                                for m in methods}
     # Seed-major order spreads the VM's drift in speed evenly over the methods. Every run starts
@@ -296,12 +331,17 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             results[method]["seconds_used"].append(budget.curve[-1][0] if budget.curve else 0.0)
             log(f"  best loss {budget.best:.4f} after {budget.rollouts:.0f} rollouts; first point after "
                 f"{budget.curve[0][0] if budget.curve else float('nan'):.1f} s")
-    log("held-out check of every final gain set (held-out stiffness values and paths)")
-    eval_cfg = cfg.replace(save_every=1)
-    held = members.held_out
+    return results
+
+
+def _check_held_out(results: dict[str, Any], start, held, eval_cfg) -> dict[str, Any] | None:
+    """Each method's final gains on the held-out members (into ``results``); the start's summary per path."""
+    import fjsac_jax as fj
+    from tuning.evaluate import compare_held_out, held_out_metrics
+
     paper_per = held_out_metrics(start, held, eval_cfg)
     paper_summary = None
-    for method, entry in results.items():
+    for entry in results.values():
         evals = []
         for g in entry["final_gains"]:
             gains, _ = fj.gains_from_dict(g)
@@ -310,20 +350,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             evals.append({p["path"]: {"summary": p["tuned"]["summary"], "ratios": p["ratios"],
                                       "stable_from": p["tuned"]["edge"]["stable_from"]} for p in checked["paths"]})
         entry["heldout"] = {"per_seed": evals, "median": _median_heldout(evals)}
-    verdict = _verdict(results)
-    out = {"budget_seconds": budget_s, "seeds": seeds, "loss": {"paths": spec.paths,
-           "train_k": spec.train_k, "guard_k": spec.guard_k, "tie": spec.tie,
-           "weights": spec.weights, "members": n_members}, "eval_paths": held.paths,
-           "eval_k": spec.eval_k, "duration": spec.duration, "costs": costs,
-           "gradient_cost_rollouts": costs["gradient"], "gradient_over_forward": costs["gradient_over_forward"],
-           "methods": results, "paper_heldout": paper_summary, "verdict": verdict, "cold_caches": cold,
-           "warm_cache": bool(args.warm), "versions": versions()}
-    path = Path(args.out)
-    path.mkdir(parents=True, exist_ok=True)
-    write_json_atomic(path / "compare.json", jsonable(out))
-    _plot(path / "compare.png", results)
-    _report(path / "report.md", out)
-    return out
+    return paper_summary
 
 
 def _cma_popsize(n: int) -> int:

@@ -273,32 +273,8 @@ def fit(problem: Problem, start: np.ndarray, *, windows: tuple[float, ...] = WIN
         end, free = plan.pop(0)
         free = np.ones(len(names), bool) if free is None else free
         mask = (replay.t <= end).astype(float)[:, None]
-        lam = 1e-3
-        sim, jac, diverged = _host(problem.jacobian(u))
-        evaluations += 1
-        if diverged:
-            raise ValueError("the starting plant's replay diverges: start closer (--plant) or check the log")
-        cost = _cost(sim, replay, noise, mask)
-        for _ in range(max_iterations):
-            r = ((sim - replay.measured) / noise * mask).reshape(-1)
-            jw = (jac / noise[None, :, None] * mask[..., None]).reshape(-1, len(names))
-            jtj, jtr = jw.T @ jw, jw.T @ r
-            improved = False
-            while lam < 1e12:
-                step = np.zeros(len(names))
-                sub = jtj[np.ix_(free, free)]
-                step[free] = np.linalg.solve(sub + lam * np.diag(np.diag(sub) + 1e-12), -jtr[free])
-                trial = np.maximum(u + step, lower_u)
-                sim_t, jac_t, div_t = _host(problem.jacobian(trial))
-                evaluations += 1
-                cost_t = math.inf if div_t else _cost(sim_t, replay, noise, mask)
-                if cost_t < cost:
-                    rel = (cost - cost_t) / max(cost, 1e-300)
-                    u, sim, jac, cost, lam, improved = trial, sim_t, jac_t, cost_t, max(lam / 5.0, 1e-9), True
-                    break
-                lam *= 8.0
-            if not improved or rel < tolerance:
-                break
+        u, sim, jac, used = _lm_stage(problem, u, noise, mask, free, lower_u, max_iterations, tolerance)
+        evaluations += used
         used_noise, noise = noise, _estimate_noise(sim, replay, mask)
         if not plan and reweightings < MAX_REWEIGHTINGS and np.max(np.abs(np.log(noise / used_noise))) > 0.1:
             # The whole-log stage ran with noise levels more than 10 % off the ones its residuals show:
@@ -314,6 +290,53 @@ def fit(problem: Problem, start: np.ndarray, *, windows: tuple[float, ...] = WIN
             shown = ", ".join(f"{n} {v:.5g}" for n, v in zip(names, values, strict=True))
             which = "" if free.all() else f" ({', '.join(n for n, f in zip(names, free, strict=True) if f)})"
             progress(f"window {'whole log' if math.isinf(end) else f'{end:g} s'}{which}: {shown}")
+    values, se, corr, cond, undetermined, white_se = _fit_errors(names, u, sim, jac, replay, noise)
+    res = sim - replay.measured
+    return FitResult(values, se, corr, {c: float(v) for c, v in zip(replay.columns, noise, strict=True)},
+                     {c: float(np.sqrt(np.mean(res[:, i] ** 2))) for i, c in enumerate(replay.columns)},
+                     evaluations, stages, undetermined, cond, time.perf_counter() - t0, white_se)
+
+
+def _lm_stage(problem: Problem, u, noise, mask, free, lower_u, max_iterations: int, tolerance: float):
+    """One Levenberg–Marquardt stage over the rows ``mask`` keeps, moving the ``free`` parameters.
+
+    Returns ``(u, sim, jac, evaluations)``.
+
+    Raises:
+        ValueError: when the stage's starting replay diverges.
+    """
+    replay, names = problem.replay, problem.names
+    lam = 1e-3
+    sim, jac, diverged = _host(problem.jacobian(u))
+    evaluations = 1
+    if diverged:
+        raise ValueError("the starting plant's replay diverges: start closer (--plant) or check the log")
+    cost = _cost(sim, replay, noise, mask)
+    for _ in range(max_iterations):
+        r = ((sim - replay.measured) / noise * mask).reshape(-1)
+        jw = (jac / noise[None, :, None] * mask[..., None]).reshape(-1, len(names))
+        jtj, jtr = jw.T @ jw, jw.T @ r
+        improved = False
+        while lam < 1e12:
+            step = np.zeros(len(names))
+            sub = jtj[np.ix_(free, free)]
+            step[free] = np.linalg.solve(sub + lam * np.diag(np.diag(sub) + 1e-12), -jtr[free])
+            trial = np.maximum(u + step, lower_u)
+            sim_t, jac_t, div_t = _host(problem.jacobian(trial))
+            evaluations += 1
+            cost_t = math.inf if div_t else _cost(sim_t, replay, noise, mask)
+            if cost_t < cost:
+                rel = (cost - cost_t) / max(cost, 1e-300)
+                u, sim, jac, cost, lam, improved = trial, sim_t, jac_t, cost_t, max(lam / 5.0, 1e-9), True
+                break
+            lam *= 8.0
+        if not improved or rel < tolerance:
+            break
+    return u, sim, jac, evaluations
+
+
+def _fit_errors(names, u, sim, jac, replay, noise):
+    """Values, standard errors (the larger of cluster-robust and white), correlations, condition, undetermined."""
     r = ((sim - replay.measured) / noise).reshape(-1)
     jw = (jac / noise[None, :, None]).reshape(-1, len(names))
     jtj = jw.T @ jw
@@ -341,10 +364,7 @@ def fit(problem: Problem, start: np.ndarray, *, windows: tuple[float, ...] = WIN
     if cond > 1e12:
         undetermined = sorted(set(undetermined) | set(names[i] for i in np.flatnonzero(
             np.abs(np.linalg.eigh(jtj)[1][:, 0]) > 0.5)))
-    res = sim - replay.measured
-    return FitResult(values, se, corr, {c: float(v) for c, v in zip(replay.columns, noise, strict=True)},
-                     {c: float(np.sqrt(np.mean(res[:, i] ** 2))) for i, c in enumerate(replay.columns)},
-                     evaluations, stages, undetermined, cond, time.perf_counter() - t0, white_se)
+    return values, se, corr, cond, undetermined, white_se
 
 
 def cluster_covariance(jacobians: list[np.ndarray], residuals: list[np.ndarray]) -> np.ndarray:

@@ -1,21 +1,16 @@
 """``fjsac-export``: the C and Python controllers in closed loop with the simulator's plant equal ``simulate``.
 
-The C is compiled here with the system's compiler (``cc -std=c99 -O2 -Wall -Wextra -Werror``) and
-loaded with ctypes; the Python module is imported from the exported folder. Each runs the loop a
-real arm would: at every control instant it gets the desired state and the (delayed) link angles,
-link rates and motor rates of the plant, its torque is held over the period while the plant is
-integrated by the simulator's own RK4 step. Its torques are compared with the torques of
-``fjsac_jax.simulate`` on the sampled loop with the command held (``hold_command=True``).
+The C is compiled here with the system's compiler (``cc -std=c99 -O2 -Wall -Wextra -Werror -pedantic``)
+and loaded with ctypes; the Python module is imported from the exported folder. Each runs the loop a
+real arm would (:func:`fjsac_jax.exportcheck.closed_loop_torques`): at every control instant it gets
+the desired state and the (delayed) link angles, link rates and motor rates of the plant, its torque
+is held over the period while the plant is integrated by the simulator's own RK4 step. Its torques
+are compared with the torques of ``fjsac_jax.simulate`` on the sampled loop with the command held.
 """
 
-import ctypes
-import importlib.util
 import json
 import math
-import shutil
-import subprocess
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -23,82 +18,19 @@ import pytest
 import fjsac_jax as fj
 from fjsac_jax.commands import export as export_cli
 from fjsac_jax.export import controller_spec, export_controller
-from fjsac_jax.trajectory import desired_state
+from fjsac_jax.exportcheck import check_export, find_compiler
 
 #: Agreement asked of the exported controllers' torques with the simulated ones [N·m].
 TORQUE_TOL = 1e-9
 LIMIT = 25.0  # [N·m]: below the peaks the unlimited loops ask for
-_DP = ctypes.POINTER(ctypes.c_double)
 
 
 @pytest.fixture(scope="module")
 def compiler():
-    cc = shutil.which("cc") or shutil.which("gcc")
+    cc = find_compiler()
     if cc is None:
         pytest.fail("no C compiler (cc or gcc) on PATH: the exported C controller cannot be checked")
     return cc
-
-
-def _build(spec, folder, cc):
-    export_controller(spec, folder)
-    lib_path = folder / "libfjsac.so"
-    subprocess.run([cc, "-std=c99", "-O2", "-Wall", "-Wextra", "-Werror", "-pedantic", "-shared", "-fPIC",
-                    str(folder / "fjsac_controller.c"), "-o", str(lib_path), "-lm"], check=True)
-    lib = ctypes.CDLL(str(lib_path))
-    lib.fjsac_step.argtypes = [ctypes.c_void_p, ctypes.c_void_p] + [_DP] * 6
-    lib.fjsac_init.argtypes = [ctypes.c_void_p, _DP]
-    module_spec = importlib.util.spec_from_file_location(f"exported_{folder.name}", folder / "controller.py")
-    module = importlib.util.module_from_spec(module_spec)
-    module_spec.loader.exec_module(module)
-    return lib, module
-
-
-def _ptr(a):
-    return a.ctypes.data_as(_DP)
-
-
-def _closed_loop(kind, lib, module, plant, cfg, desired, start, q0, delay, with_y):
-    """Torques (n, 2) of the exported controller ``kind`` in closed loop with the simulator's plant."""
-    m, dt = cfg.control_every, cfg.dt
-
-    @jax.jit
-    def advance(x, tau):
-        def body(xx, _):
-            return fj.rk4_step(lambda s: fj.plant_derivative(plant, s, tau), xx, dt), None
-
-        return jax.lax.scan(body, x, None, length=m)[0]
-
-    x = jnp.concatenate([q0, jnp.zeros(2), q0, jnp.zeros(2)])
-    if kind == "c":
-        state = (ctypes.c_double * 28)()
-        lib.fjsac_init(state, _ptr(np.ascontiguousarray(start)))
-        params = ctypes.addressof(ctypes.c_char.in_dll(lib, "FJSAC_GAINS"))
-    else:
-        ctl = module.Controller(start)
-    rest = np.concatenate([np.asarray(q0), np.zeros(4)])
-    history = [rest] * (delay + 1)
-    l1, l2 = np.asarray(plant.link_lengths, float)
-    taus = np.zeros((desired.shape[0], 2))
-    for c in range(desired.shape[0]):
-        xn = np.asarray(x)
-        history = history[1:] + [np.concatenate([xn[0:2], xn[2:4], xn[6:8]])]
-        seen = np.ascontiguousarray(history[0])
-        q, qd = seen[0:2], seen[2:4]
-        y = None
-        if with_y:  # the end effector as a separate sensor would report it
-            j = np.array([[-l1 * np.sin(q[0]) - l2 * np.sin(q.sum()), -l2 * np.sin(q.sum())],
-                          [l1 * np.cos(q[0]) + l2 * np.cos(q.sum()), l2 * np.cos(q.sum())]])
-            y = np.concatenate([[l1 * np.cos(q[0]) + l2 * np.cos(q.sum()), l1 * np.sin(q[0]) + l2 * np.sin(q.sum())],
-                                j @ qd])
-        if kind == "c":
-            tau = np.zeros(2)
-            lib.fjsac_step(state, params, _ptr(np.ascontiguousarray(desired[c])), _ptr(seen[0:2].copy()),
-                           _ptr(seen[2:4].copy()), _ptr(seen[4:6].copy()), None if y is None else _ptr(y), _ptr(tau))
-        else:
-            tau = ctl.step(desired[c], seen[0:2], seen[2:4], seen[4:6], y)
-        taus[c] = tau
-        x = advance(x, jnp.asarray(tau))
-    return taus
 
 
 CASES = {  # name: controller, control rate [Hz], delay, torque limit, horizon [s], K_v, y measured
@@ -116,28 +48,24 @@ def test_exported_controllers_equal_the_simulated_loop(name, compiler, tmp_path)
     gains = fj.paper_gains(controller)
     if k_v is not None:  # the paper's K_v = 120 is beyond the sampled limit at these rates
         gains = gains._replace(k_v=jnp.array([k_v, k_v]))
-    ideal = rate == 1000.0
-    cfg = fj.SimConfig(controller=controller, duration=duration, control_period=None if ideal else 1.0 / rate,
-                       delay=delay, hold_command=True)
-    trajectory = fj.square_trajectory()
-    rollout = fj.simulate(plant, gains, cfg, trajectory=trajectory, loop=fj.loop_settings(torque_limit=limit))
-    assert not bool(rollout.diverged)
-    spec = controller_spec(gains, controller, plant, cfg.control_every * cfg.dt, torque_limit=limit, delay=delay)
-    lib, module = _build(spec, tmp_path / name, compiler)
-    m = cfg.control_every
-    t = (jnp.arange(cfg.num_steps) * cfg.dt)[::m]
-    path = jax.tree_util.tree_map(jnp.asarray, trajectory)
-    x_rd, xd_rd = jax.vmap(desired_state, in_axes=(None, 0))(path, t)
-    desired = np.asarray(jnp.concatenate([x_rd, xd_rd], axis=1))
-    start = np.asarray(trajectory.waypoints[0], float)
-    q0 = fj.inverse_kinematics(plant, jnp.asarray(start))
-    simulated = np.asarray(rollout.tau)[::m]
+    spec = controller_spec(gains, controller, plant, 1.0 / rate, torque_limit=limit, delay=delay)
+    export_controller(spec, tmp_path)
+    result = check_export(spec, tmp_path, plant, duration=duration, delay=delay, cc=compiler, measure_y=with_y)
+    assert result["instants"] == round(duration * rate)
     if math.isfinite(limit):  # the clip is exercised
-        assert np.max(np.abs(simulated)) == pytest.approx(limit)
-    for kind in ("c", "python"):
-        taus = _closed_loop(kind, lib, module, plant, cfg, desired, start, q0, delay, with_y)
-        worst = float(np.max(np.abs(taus - simulated)))
-        assert worst <= TORQUE_TOL, f"{kind}: max torque difference {worst:.3g} N·m"
+        assert result["peak_torque"] == pytest.approx(limit)
+    for kind in ("C", "Python"):
+        assert result[kind] <= TORQUE_TOL, f"{kind}: max torque difference {result[kind]:.3g} N·m"
+
+
+def test_a_controller_that_differs_from_the_simulated_one_is_caught(compiler, tmp_path):
+    # The check is not blind: code exported for other gains than the simulated ones fails it.
+    plant = fj.default_plant(300.0)
+    spec = controller_spec(fj.paper_gains(), "DSAC", plant, 1e-3)
+    other = controller_spec(fj.paper_gains()._replace(k_v=np.array([121.0, 121.0])), "DSAC", plant, 1e-3)
+    export_controller(other, tmp_path)
+    result = check_export(spec, tmp_path, plant, duration=2.0, cc=compiler)
+    assert result["C"] > 1e-6 and result["Python"] > 1e-6
 
 
 def _gains_file(tmp_path, controller="DSAC", **changes):
@@ -173,7 +101,7 @@ def test_export_refuses_a_non_finite_gain(tmp_path, capsys):
     assert not out.exists()
 
 
-def test_export_takes_the_tuning_runs_loop(tmp_path):
+def test_export_takes_the_tuning_runs_loop(tmp_path, capsys):
     gains = _gains_file(tmp_path, k_v=np.array([30.0, 30.0]))
     loop = {"settings": {"torque_limit": [12.0, 12.0]}, "control_period": 0.004, "delay": 1}
     (tmp_path / "run.json").write_text(json.dumps({"settings": {"beta": 1.0, "loop": loop, "paths": ["square"]}}))
@@ -181,7 +109,8 @@ def test_export_takes_the_tuning_runs_loop(tmp_path):
     # K_v = 30 at 250 Hz with one period of delay: 30 · 0.004 / 0.1 = 1.2 > 1, refused.
     assert export_cli.main(["--gains", str(gains), "--out", str(out)]) == 2
     gains = _gains_file(tmp_path, k_v=np.array([20.0, 20.0]))
-    assert export_cli.main(["--gains", str(gains), "--out", str(out)]) == 0
+    assert export_cli.main(["--gains", str(gains), "--out", str(out), "--check", "2"]) == 0
+    assert "checked in closed loop with the simulated arm, 500 instants" in capsys.readouterr().out
     source = (out / "fjsac_controller.c").read_text()
     assert "{12.0, 12.0}" in source and "0.004," in source
     readme = (out / "README.md").read_text()

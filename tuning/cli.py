@@ -40,6 +40,15 @@ def build_parser() -> argparse.ArgumentParser:
         "it and over the paths you give, and check paper vs tuned gains on held-out stiffness values "
         "and on paths the tuning never saw (with each gain set's stable stiffness edge).",
     )
+    _add_member_options(p)
+    _add_loss_options(p)
+    _add_method_options(p)
+    _add_run_options(p)
+    return p
+
+
+def _add_member_options(p: argparse.ArgumentParser) -> None:
+    """What the gains must hold on: stiffness values or an uncertainty box, paths, the arm, the loop."""
     p.add_argument("--controller", choices=("DSAC", "DMSAC"), default="DSAC")
     p.add_argument("--k-range", default=None, metavar="LO:HI",
                    help=f"joint stiffness range of your arm [N·m/rad] (default {DEFAULT_K_RANGE[0]:g}:"
@@ -57,6 +66,34 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--eval-path", action="append", default=None, metavar="PATH",
                    help="held-out path to check the gains on (repeatable; default: each tuned path reversed, and "
                    "the circle both ways); 'none' checks the tuned paths only")
+    p.add_argument("--guard-k", default="auto",
+                   help=f"constraint-only guard stiffness values (peak torque, divergence): 'auto' = "
+                   f"{GUARD_FACTORS[0]:g}*min and {GUARD_FACTORS[1]:g}*max of the train values (a stability "
+                   "margin around the range), 'none', or a list")
+    p.add_argument("--uncertain", nargs="+", default=None, metavar="NAME=LO:HI",
+                   help="tune robustly over several parameters at once instead of stiffness alone, e.g. "
+                   "k1=150:900 k2=150:900 payload=0:2 motor_inertia=0.8:1.2 (names: k, k1, k2, payload [kg], "
+                   "motor_inertia, motor_inertia1, motor_inertia2 [factor on the default]); train members by a "
+                   "seeded Latin hypercube that touches every face of the box, guard members at its corners; the "
+                   f"overshoot weight defaults to {UNCERTAIN_OVERSHOOT_WEIGHT:g} (--loss overshoot=W sets it)")
+    p.add_argument("--uncertain-from", default=None, metavar="identification.json",
+                   help="tune over what a fjsac-identify fit left uncertain: each estimate ± --sigmas standard "
+                   "errors (clipped to physical values) is a range of --uncertain; use with --plant plant.json")
+    p.add_argument("--sigmas", type=float, default=3.0, help="half-width of --uncertain-from's ranges in standard "
+                   "errors (default 3)")
+    p.add_argument("--train-samples", type=int, default=8,
+                   help="train plants of --uncertain (Latin hypercube, default 8)")
+    p.add_argument("--eval-samples", type=int, default=64,
+                   help="held-out plants of --uncertain (fresh uniform sample, default 64; plus the box corners)")
+    p.add_argument("--noise-samples", type=int, default=None, metavar="N",
+                   help="noise keys per train member on a noisy loop (common random numbers: fixed keys, so the "
+                   "loss is a deterministic function of the gains; default 2 with noise or a disturbance, else 1); "
+                   "the held-out check draws fresh keys")
+    add_loop_options(p, seed=False)
+
+
+def _add_loss_options(p: argparse.ArgumentParser) -> None:
+    """The loss: requirements, weights and the aggregation over the members."""
     p.add_argument("--require", action="append", default=[], metavar="NAME=LIMIT",
                    help="your requirements, checked on every path: NAME=0.1x (a ratio to the paper gains) or "
                    "NAME=VALUE (mm; N·m for torque; mrad for deflection); names: overshoot model_error "
@@ -64,20 +101,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--loss", action="append", default=[], metavar="NAME=W",
                    help="loss weights, e.g. --loss overshoot=1,peak_torque=50 (repeatable); names: "
                    "overshoot tracking path oscillation effort peak_torque divergence torque_limit")
-    p.add_argument("--guard-k", default="auto",
-                   help=f"constraint-only guard stiffness values (peak torque, divergence): 'auto' = "
-                   f"{GUARD_FACTORS[0]:g}*min and {GUARD_FACTORS[1]:g}*max of the train values (a stability "
-                   "margin around the range), 'none', or a list")
     p.add_argument("--aggregate", choices=("mean", "softmax", "cvar"), default="cvar",
                    help="robust aggregation over the train members (default cvar)")
     p.add_argument("--cvar-alpha", type=float, default=0.6,
                    help="CVaR level (default 0.6: the mean of the worst 40 %% of the train members)")
     p.add_argument("--softmax-temperature", type=float, default=10.0)
+
+
+def _add_method_options(p: argparse.ArgumentParser) -> None:
+    """The optimiser, its budget and the gains it may move (parametrisation and bounds)."""
     p.add_argument("--method", choices=METHODS, default=None,
                    help="'population': Adam chains on gradients through the simulator, vmapped in one update; "
                    "'adam': one chain with backtracking; 'cmaes': pycma's CMA-ES, each generation one vmapped "
-                   "batch (needs the compare extra); default: the winner of fjsac-compare for the controller "
-                   f"({', '.join(f'{c}: {m}' for c, m in DEFAULT_METHOD.items())})")
+                   "batch (needs the compare extra); default: "
+                   f"{', '.join(f'{c}: {m}' for c, m in DEFAULT_METHOD.items())}")
     p.add_argument("--chains", type=int, default=4, help="chains of the population method (default 4)")
     p.add_argument("--seed", type=int, default=0, help="seed of the population's jitter, CMA-ES and the samples")
     p.add_argument("--iterations", type=int, default=None,
@@ -100,6 +137,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "rate K_v/J_m >= 150 1/s for DSAC, 80 1/s for DMSAC (K_v >= 15 and 8 on the SPEC arm; lower K_v "
                    "tracks the tuned path better but loses stability on other paths), 'none' leaves only --span, "
                    "or a value")
+
+
+def _add_run_options(p: argparse.ArgumentParser) -> None:
+    """The horizon, checkpoints, outputs and devices."""
     p.add_argument("--save-every", type=int, default=10, help="loss sampling: every n-th step (default 10)")
     p.add_argument("--duration", type=float, default=60.0, help="horizon in s")
     p.add_argument("--beta", type=float, default=0.0, help="reference-model velocity feed-in")
@@ -111,29 +152,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cpu-devices", type=int, default=0, metavar="N",
                    help="CPU devices the tuning members and the final sweep are split over "
                    "(default 0: one per core; 1 turns it off)")
-    p.add_argument("--uncertain", nargs="+", default=None, metavar="NAME=LO:HI",
-                   help="tune robustly over several parameters at once instead of stiffness alone, e.g. "
-                   "k1=150:900 k2=150:900 payload=0:2 motor_inertia=0.8:1.2 (names: k, k1, k2, payload [kg], "
-                   "motor_inertia, motor_inertia1, motor_inertia2 [factor on the default]); train members by a "
-                   "seeded Latin hypercube that touches every face of the box, guard members at its corners; the "
-                   f"overshoot weight defaults to {UNCERTAIN_OVERSHOOT_WEIGHT:g} (--loss overshoot=W sets it)")
-    p.add_argument("--uncertain-from", default=None, metavar="identification.json",
-                   help="tune over what a fjsac-identify fit left uncertain: each estimate ± --sigmas standard "
-                   "errors (clipped to physical values) is a range of --uncertain; use with --plant plant.json")
-    p.add_argument("--sigmas", type=float, default=3.0, help="half-width of --uncertain-from's ranges in standard "
-                   "errors (default 3)")
-    p.add_argument("--train-samples", type=int, default=8,
-                   help="train plants of --uncertain (Latin hypercube, default 8)")
-    p.add_argument("--eval-samples", type=int, default=64,
-                   help="held-out plants of --uncertain (fresh uniform sample, default 64; plus the box corners)")
-    p.add_argument("--noise-samples", type=int, default=None, metavar="N",
-                   help="noise keys per train member on a noisy loop (common random numbers: fixed keys, so the "
-                   "loss is a deterministic function of the gains; default 2 with noise or a disturbance, else 1); "
-                   "the held-out check draws fresh keys")
-    add_loop_options(p, seed=False)
     p.add_argument("--quick", action="store_true",
                    help="tiny run for tests: 20 s horizon, 2 train / 3 held-out k, 4 iterations, short edge sweeps")
-    return p
 
 
 

@@ -94,34 +94,8 @@ def make_objective(
 
     n_members = scenario_size(every)
     mesh = device_mesh(jax.local_devices() if devices is None else devices)
-    n_dev = mesh.devices.size
-    padded = -(-n_members // n_dev) * n_dev
-    if padded != n_members:  # repeat the last member; its terms are dropped again below
-        every = take_members(every, np.minimum(np.arange(padded), n_members - 1))
-    paths_batched = is_batched(every.trajectory)
-
-    def local_terms(gains, members_, torque_scale_):
-        r = rollout_batch(members_.plant, gains, ref_model, members_.trajectory, config.dt,
-                          config.divergence_bound, static, loop=members_.loop, key=members_.key)
-        return jax.vmap(loss_terms)(r, torque_scale_)
-
-    if n_dev > 1:
-        # Members are independent: each device runs its share (one CPU device per core, or
-        # GPUs); 2 CPU devices make a B = 7 gradient about 1.7× faster on 2 cores. check_vma
-        # is off because the loop's constant initial carry (zero gains, no divergence) is
-        # typed replicated while the scan makes it per-device; the terms and the gradient
-        # equal the one-device ones (tests/test_tuning.py checks it).
-        spec = PartitionSpec("batch")
-        member_spec = Scenario(spec, spec if paths_batched else PartitionSpec(),
-                               None if every.loop is None else spec, None if every.key is None else spec)
-        local_terms = jax.shard_map(local_terms, mesh=mesh, in_specs=(PartitionSpec(), member_spec, spec),
-                                    out_specs=spec, check_vma=False)
-
-    def batch_terms(theta, members_, torque_scale):
-        ts = jnp.broadcast_to(torque_scale, (n_members,))
-        ts = jnp.concatenate([ts, jnp.repeat(ts[-1:], padded - n_members)])
-        terms = local_terms(parametrization.to_gains(theta), members_, ts)
-        return jax.tree_util.tree_map(lambda a: a[:n_members], terms)
+    batch_terms = _batch_terms(parametrization, every, static, ref_model, config, mesh)
+    every = _pad_members(every, mesh.devices.size)
 
     theta0 = np.asarray(parametrization.init())
     terms_jit = jax.jit(batch_terms)
@@ -151,3 +125,45 @@ def make_objective(
         parametrization=parametrization,
         config=config,
     )
+
+
+def _pad_members(every: Scenario, n_dev: int) -> Scenario:
+    """The members padded to a multiple of the device count (the last one repeated; its terms are dropped)."""
+    n_members = scenario_size(every)
+    padded = -(-n_members // n_dev) * n_dev
+    if padded != n_members:
+        every = take_members(every, np.minimum(np.arange(padded), n_members - 1))
+    return every
+
+
+def _batch_terms(parametrization: GainParametrization, every: Scenario, static, ref_model, config: SimConfig, mesh):
+    """``batch_terms(theta, members, torque_scale)``: every member's loss terms, the members split over ``mesh``."""
+    n_members = scenario_size(every)
+    n_dev = mesh.devices.size
+    padded = -(-n_members // n_dev) * n_dev
+    paths_batched = is_batched(every.trajectory)
+
+    def local_terms(gains, members_, torque_scale_):
+        r = rollout_batch(members_.plant, gains, ref_model, members_.trajectory, config.dt,
+                          config.divergence_bound, static, loop=members_.loop, key=members_.key)
+        return jax.vmap(loss_terms)(r, torque_scale_)
+
+    if n_dev > 1:
+        # Members are independent: each device runs its share (one CPU device per core, or
+        # GPUs); 2 CPU devices make a B = 7 gradient about 1.7× faster on 2 cores. check_vma
+        # is off because the loop's constant initial carry (zero gains, no divergence) is
+        # typed replicated while the scan makes it per-device; the terms and the gradient
+        # equal the one-device ones (tests/test_tuning.py checks it).
+        spec = PartitionSpec("batch")
+        member_spec = Scenario(spec, spec if paths_batched else PartitionSpec(),
+                               None if every.loop is None else spec, None if every.key is None else spec)
+        local_terms = jax.shard_map(local_terms, mesh=mesh, in_specs=(PartitionSpec(), member_spec, spec),
+                                    out_specs=spec, check_vma=False)
+
+    def batch_terms(theta, members_, torque_scale):
+        ts = jnp.broadcast_to(torque_scale, (n_members,))
+        ts = jnp.concatenate([ts, jnp.repeat(ts[-1:], padded - n_members)])
+        terms = local_terms(parametrization.to_gains(theta), members_, ts)
+        return jax.tree_util.tree_map(lambda a: a[:n_members], terms)
+
+    return batch_terms

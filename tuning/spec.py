@@ -209,28 +209,10 @@ def spec_from_args(args: argparse.Namespace) -> TuneSpec:
     if method == "cmaes" and importlib.util.find_spec("cma") is None:
         raise ValueError("--method cmaes needs pycma, which is not installed: pip install -e '.[compare]', "
                          "or use --method population (the default) or adam")
-    k_range = parse_k_range(args.k_range) if args.k_range else ((200.0, 500.0) if quick else DEFAULT_K_RANGE)
-    if args.train_points < 1:
-        raise ValueError(f"--train-points must be >= 1, got {args.train_points}")
-    train_k = parse_k_list(args.train_k) if args.train_k else train_stiffness(k_range, 2 if quick else
-                                                                              args.train_points)
-    eval_k = parse_k_list(args.eval_k) if args.eval_k else held_out_stiffness(k_range, 3 if quick else
-                                                                              DEFAULT_EVAL_POINTS)
-    paths = list(args.path or DEFAULT_PATHS)
-    if len(set(paths)) != len(paths):
-        raise ValueError(f"--path names a path twice: {paths}")
-    eval_paths = args.eval_path if args.eval_path is not None else default_held_out_paths(paths)
-    eval_paths = [] if eval_paths == ["none"] else [p for p in eval_paths if p not in paths]
-    if quick and args.eval_path is None:
-        eval_paths = eval_paths[:1]
     settings = {
         "controller": args.controller,
-        "k_range": list(k_range),
-        "train_k": train_k,
-        "eval_k": eval_k,
-        "guard_k": _guard_k(args.guard_k, train_k, quick),
-        "paths": paths,
-        "eval_paths": eval_paths,
+        **_stiffness_members(args),
+        **_paths(args),
         "plant": args.plant,
         "edge_sweep": [10.0, 10000.0, 7] if quick else list(EDGE_SWEEP),
         "require": parse_requirements(args.require),
@@ -259,31 +241,68 @@ def spec_from_args(args: argparse.Namespace) -> TuneSpec:
         "quick": quick,
         "uncertain": None,
     }
+    settings.update(_uncertain_members(args))
+    settings["loop"] = _loop_settings(args)
+    _check_budget(settings)
+    return TuneSpec(**settings)
+
+
+def _stiffness_members(args: argparse.Namespace) -> dict[str, Any]:
+    """The stiffness range and its train, held-out and guard values (``--k-range``, ``--train-k``, ...)."""
+    quick = args.quick
+    k_range = parse_k_range(args.k_range) if args.k_range else ((200.0, 500.0) if quick else DEFAULT_K_RANGE)
+    if args.train_points < 1:
+        raise ValueError(f"--train-points must be >= 1, got {args.train_points}")
+    train_k = parse_k_list(args.train_k) if args.train_k else train_stiffness(k_range, 2 if quick else
+                                                                              args.train_points)
+    eval_k = parse_k_list(args.eval_k) if args.eval_k else held_out_stiffness(k_range, 3 if quick else
+                                                                              DEFAULT_EVAL_POINTS)
+    return {"k_range": list(k_range), "train_k": train_k, "eval_k": eval_k,
+            "guard_k": _guard_k(args.guard_k, train_k, quick)}
+
+
+def _paths(args: argparse.Namespace) -> dict[str, list[str]]:
+    """The tuned paths and the held-out ones (by default each tuned path reversed, and the circle both ways)."""
+    paths = list(args.path or DEFAULT_PATHS)
+    if len(set(paths)) != len(paths):
+        raise ValueError(f"--path names a path twice: {paths}")
+    eval_paths = args.eval_path if args.eval_path is not None else default_held_out_paths(paths)
+    eval_paths = [] if eval_paths == ["none"] else [p for p in eval_paths if p not in paths]
+    if args.quick and args.eval_path is None:
+        eval_paths = eval_paths[:1]
+    return {"paths": paths, "eval_paths": eval_paths}
+
+
+def _uncertain_members(args: argparse.Namespace) -> dict[str, Any]:
+    """With ``--uncertain`` or ``--uncertain-from``: the box and its drawn plants, replacing the stiffness lists."""
     if args.uncertain and args.uncertain_from:
         raise ValueError("give --uncertain or --uncertain-from, not both")
-    if args.uncertain or args.uncertain_from:
-        from .uncertainty import box_from_identification, parse_uncertain, samples
+    if not (args.uncertain or args.uncertain_from):
+        return {}
+    from .uncertainty import box_from_identification, parse_uncertain, samples
 
-        if args.train_k or args.eval_k or args.k_range or args.guard_k != "auto":
-            raise ValueError("--uncertain sets the train, guard and held-out members itself; "
-                             "drop --k-range, --train-k, --guard-k and --eval-k")
-        for name in ("train_samples", "eval_samples"):
-            if getattr(args, name) < 1:
-                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-        if args.uncertain_from:
-            if not args.sigmas > 0:
-                raise ValueError(f"--sigmas must be > 0, got {args.sigmas}")
-            box = box_from_identification(args.uncertain_from, plant_from_option(args.plant), args.sigmas)
-            settings["uncertain_from"] = {"file": args.uncertain_from, "sigmas": args.sigmas}
-        else:
-            box = parse_uncertain(args.uncertain)
-        settings["uncertain"] = {k: list(v) for k, v in box.items()}
-        settings["train_samples"] = args.train_samples
-        settings["eval_samples"] = args.eval_samples
-        settings["samples"] = samples(box, args.train_samples, args.eval_samples, args.seed)
-        settings["train_k"] = settings["eval_k"] = settings["guard_k"] = None
-        settings["k_range"] = None
-    settings["loop"] = _loop_settings(args)
+    if args.train_k or args.eval_k or args.k_range or args.guard_k != "auto":
+        raise ValueError("--uncertain sets the train, guard and held-out members itself; "
+                         "drop --k-range, --train-k, --guard-k and --eval-k")
+    for name in ("train_samples", "eval_samples"):
+        if getattr(args, name) < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    out: dict[str, Any] = {}
+    if args.uncertain_from:
+        if not args.sigmas > 0:
+            raise ValueError(f"--sigmas must be > 0, got {args.sigmas}")
+        box = box_from_identification(args.uncertain_from, plant_from_option(args.plant), args.sigmas)
+        out["uncertain_from"] = {"file": args.uncertain_from, "sigmas": args.sigmas}
+    else:
+        box = parse_uncertain(args.uncertain)
+    out.update(uncertain={k: list(v) for k, v in box.items()}, train_samples=args.train_samples,
+               eval_samples=args.eval_samples, samples=samples(box, args.train_samples, args.eval_samples, args.seed),
+               train_k=None, eval_k=None, guard_k=None, k_range=None)
+    return out
+
+
+def _check_budget(settings: dict[str, Any]) -> None:
+    """The optimiser's numbers: a positive step size, budget and counts."""
     if not settings["lr"] > 0:
         raise ValueError(f"--lr must be > 0, got {settings['lr']}")
     if settings["time_budget"] is not None and not settings["time_budget"] > 0:
@@ -295,7 +314,6 @@ def spec_from_args(args: argparse.Namespace) -> TuneSpec:
             raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
     if settings["pareto"] < 0:
         raise ValueError("--pareto must be >= 0")
-    return TuneSpec(**settings)
 
 
 def _loop_settings(args: argparse.Namespace) -> dict[str, Any] | None:

@@ -38,6 +38,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="clip each joint torque at ±L N·m (default: the tuning run's, else none)")
     p.add_argument("--beta", type=float, default=None, help="reference-model velocity feed-in (default: the run's, 0)")
     add_plant_option(p)
+    p.add_argument("--check", type=float, nargs="?", const=10.0, default=None, metavar="SECONDS",
+                   help="after writing, compile the C with the system's cc and run it and controller.py in closed "
+                   "loop with the simulated arm on the square for SECONDS (default 10), against fjsac_jax.simulate; "
+                   "exit 1 if a torque differs by more than 1e-9 N·m")
     p.add_argument("--out", required=True, metavar="DIR", help=f"folder to write {', '.join(FILES)} into")
     return p
 
@@ -85,7 +89,10 @@ def main(argv: list[str] | None = None) -> int:
                     kv_bound=sampling_limit(delay) if isinstance(delay, int) and delay >= 0 else math.nan)
         spec = controller_spec(gains, controller, plant, period, torque_limit=limit, delay=delay, beta=beta,
                                provenance=prov)
+        if args.check is not None and not (math.isfinite(args.check) and args.check > 0):
+            raise ValueError(f"--check takes a horizon > 0 s, got {args.check}")
         paths = export_controller(spec, args.out)
+        check = _check(spec, args, plant, delay) if args.check is not None else None
     except (ValueError, OSError) as exc:
         print(f"fjsac-export: error: {exc}", file=sys.stderr)
         return 2
@@ -93,7 +100,29 @@ def main(argv: list[str] | None = None) -> int:
           f"{'none' if math.isinf(spec.torque_limit[0]) else spec.torque_limit}, from {gains_path}")
     for path in paths:
         print(f"  wrote {path}")
+    if check is not None:
+        print(f"checked in closed loop with the simulated arm, {check['instants']} instants on the square: max torque "
+              f"difference C {check['C']:.2g} N·m, Python {check['Python']:.2g} N·m")
+        if max(check["C"], check["Python"]) > CHECK_TOL:
+            print(f"fjsac-export: the exported code differs from the simulated controller by more than {CHECK_TOL} "
+                  "N·m", file=sys.stderr)
+            return 1
     return 0
+
+
+#: ``--check`` fails above this torque difference [N·m].
+CHECK_TOL = 1e-9
+
+
+def _check(spec, args, plant, delay: int) -> dict:
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from ..compilation import use_compilation_cache
+    from ..exportcheck import check_export
+
+    use_compilation_cache()
+    return check_export(spec, args.out, plant, duration=args.check, delay=delay)
 
 
 if __name__ == "__main__":

@@ -16,10 +16,11 @@ from ..params import PlantParams, default_plant, load_plant
 from ..paths import REVERSED
 
 
-def add_loop_options(parser, seed: bool = True) -> None:
+def add_loop_options(parser, seed: bool = True, hold: bool = False) -> None:
     """The realistic-loop flags of every CLI (``--noise``, ``--disturbance``, ``--torque-limit``, ...).
 
-    ``seed=False`` for a tool that has its own ``--seed`` (it then seeds the loop's draws too).
+    ``seed=False`` for a tool that has its own ``--seed`` (it then seeds the loop's draws too);
+    ``hold=True`` adds ``--hold-command`` (the reference model sees the path at the control instants).
     """
     g = parser.add_argument_group("the realistic loop (default: the ideal loop of SPEC §6; docs/loop.md)")
     g.add_argument("--noise", metavar="pos=S,vel=S,motor_vel=S",
@@ -32,6 +33,10 @@ def add_loop_options(parser, seed: bool = True) -> None:
                    help="the controller runs at HZ with a zero-order hold (1/HZ a whole number of dt; default every "
                    "step)")
     g.add_argument("--delay", type=int, default=0, metavar="N", help="measurement delay in control periods")
+    if hold:
+        g.add_argument("--hold-command", action="store_true",
+                       help="the reference model gets the path at the control instants only, held over the period, "
+                       "as the exported controller (fjsac-export) on the arm does (default: at every step)")
     if seed:
         g.add_argument("--seed", type=int, default=0,
                        help="seed of the random draws (loop noise and disturbance, a --log's noise; default 0)")
@@ -103,6 +108,8 @@ def loop_from_args(args, dt: float) -> tuple[LoopSettings | None, dict, jax.Arra
     if args.delay < 0:
         raise ValueError(f"--delay must be a whole number of control periods >= 0, got {args.delay}")
     config["delay"] = args.delay
+    if getattr(args, "hold_command", False):
+        config["hold_command"] = True
     loop = loop_settings(**kwargs) if kwargs else None
     return loop, config, jax.random.PRNGKey(args.seed)
 

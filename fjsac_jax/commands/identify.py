@@ -462,19 +462,9 @@ def _describe_loop(loop: dict[str, Any]) -> str:
 
 def _markdown(path: Path, report: dict[str, Any]) -> None:
     from ..identify import FIT_PARAMETERS
-    from ..logs import LOG_COLUMNS
 
     sh = report["shooting"]
-    if sh:
-        side = ("link side (the logged motor angles drive the links)" if sh["subsystem"] == "link" else
-                "whole arm (the logged torques drive it)")
-        method = f"multiple shooting on the {side}, {sh['windows']} windows of {sh['window_s']:g} s"
-    elif report["shooting_estimate"]:
-        method = ("multiple shooting, then Levenberg-Marquardt on the closed-loop replay (the replay explains the "
-                  "log down to its sensor noise, so the loop ran without noise that matters)")
-    else:
-        method = {"replay": "Levenberg-Marquardt on the closed-loop replay",
-                  "cmaes": "CMA-ES on the closed-loop replay"}[report["method"]]
+    method = _method_text(report)
     lines = [f"# Identification from {report['log']}", "",
              f"{report['samples']} samples over {report['duration_s']:g} s of {', '.join(report['columns'])}; "
              f"{method}; {report['seconds']:.1f} s in all.", "",
@@ -506,6 +496,33 @@ def _markdown(path: Path, report: dict[str, Any]) -> None:
               "|---|" + "---|" * len(names)]
     for name, row in zip(names, report["correlation"], strict=True):
         lines.append(f"| {name} | " + " | ".join(f"{v:+.2f}" for v in row) + " |")
+    lines += _residual_table(report)
+    lines += _replay_table(report)
+    lines += ["", "The fitted arm is in `plant.json` (`--plant plant.json` in every command)."]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def _method_text(report: dict[str, Any]) -> str:
+    """How the fit was made, in a sentence."""
+    sh = report["shooting"]
+    if sh:
+        side = ("link side (the logged motor angles drive the links)" if sh["subsystem"] == "link" else
+                "whole arm (the logged torques drive it)")
+        method = f"multiple shooting on the {side}, {sh['windows']} windows of {sh['window_s']:g} s"
+    elif report["shooting_estimate"]:
+        method = ("multiple shooting, then Levenberg-Marquardt on the closed-loop replay (the replay explains the "
+                  "log down to its sensor noise, so the loop ran without noise that matters)")
+    else:
+        method = {"replay": "Levenberg-Marquardt on the closed-loop replay",
+                  "cmaes": "CMA-ES on the closed-loop replay"}[report["method"]]
+    return method
+
+
+def _residual_table(report: dict[str, Any]) -> list[str]:
+    """The residual table: noise, RMS, whiteness and cross-correlation with the torque per column."""
+    from ..logs import LOG_COLUMNS
+
+    lines: list[str] = []
     lines += ["", "## Residuals of the fit", "", "| column | estimated noise | residual RMS | autocorrelation, lags "
               "1-25 outside the 99 % bound | largest cross-correlation with the torque, input leading (bound) |",
               "|---|---|---|---|---|"]
@@ -524,6 +541,12 @@ def _markdown(path: Path, report: dict[str, Any]) -> None:
             cross = "; ".join(parts)
         outside = "—" if entry is None else f"{entry['autocorrelation_outside']} of {len(analysis['lags']) - 1}"
         lines.append(f"| {column} | {report['noise'][column]:.3g} {unit} | {rms:.3g} {unit} | {outside} | {cross} |")
+    return lines
+
+
+def _replay_table(report: dict[str, Any]) -> list[str]:
+    """The closed-loop replay of the stated loop on the fitted arm, per candidate delay."""
+    lines: list[str] = []
     lines += ["", "`residuals.png` draws the correlations with their bounds.", "",
               "## The closed-loop replay on the fitted arm", "",
               "The stated gains, path and loop replayed without noise from rest, RMS residual per column "
@@ -536,8 +559,7 @@ def _markdown(path: Path, report: dict[str, Any]) -> None:
         score = "diverged" if c["diverged"] else f"{c['score']:.3f}"
         lines.append(f"| {c['delay']}{mark} | {score} | " + " | ".join(
             f"{c['residual_rms'][k]:.3g}" for k in cols) + " |")
-    lines += ["", "The fitted arm is in `plant.json` (`--plant plant.json` in every command)."]
-    path.write_text("\n".join(lines) + "\n")
+    return lines
 
 
 def _figure(path: Path, plot: dict[str, Any], noise: dict[str, float]) -> None:

@@ -58,7 +58,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "--noise pos, x and y are logged as the controller measured them instead")
     g.add_argument("--log-start", type=float, default=0.0, metavar="T",
                    help="start the log T seconds into the run (a log cut from a moving arm; its times restart at 0)")
-    add_loop_options(p)
+    add_loop_options(p, hold=True)
     return p
 
 
@@ -147,6 +147,54 @@ def _shown(name: str, value):
     return measured
 
 
+def _run_inputs(args: argparse.Namespace):
+    """The controller, gains, loop, key, arm, path and config the flags describe (``ValueError`` naming a flag)."""
+    if args.stiffness is not None and len(args.stiffness) not in (1, 2):
+        raise ValueError("--stiffness takes one or two values")
+    if args.gains:
+        gains, controller = load_gains(args.gains)
+        if controller != args.controller:
+            print(f"note: {args.gains} holds {controller} gains; using --controller {controller}")
+    else:
+        controller = args.controller
+        gains = paper_gains(controller)
+    if isinstance(args.laps, bool) or args.laps < 1:
+        raise ValueError(f"--laps must be a whole number >= 1, got {args.laps}")
+    loop, loop_config, key = loop_from_args(args, args.dt)
+    plant = plant_from_option(args.plant)
+    if args.stiffness is not None:
+        plant = validate_plant(plant._replace(stiffness=np.broadcast_to(np.asarray(args.stiffness, float), (2,))))
+    if args.laps > 1:
+        lap = lap_path(args.path, plant, args.dt)
+    else:
+        lap = path_from_option(args.path, 60.0 if args.duration is None else args.duration, plant)
+    trajectory = repeat_trajectory(lap, args.laps)
+    duration = args.duration if args.duration is not None else (
+        60.0 if args.laps == 1 else float(np.asarray(trajectory.times)[-1]))
+    config = SimConfig(dt=args.dt, duration=duration, beta=args.beta, controller=controller,
+                       record_gains=args.laps > 1, **loop_config)
+    return controller, gains, loop, key, plant, trajectory, config
+
+
+def _print_run(args, controller: str, plant, loop, config, result: dict, samples: int, measured_xy) -> None:
+    """The run's settings and metrics, and what was saved."""
+    arm = f", plant {args.plant}" if args.plant else ""
+    print(f"{controller}, k = {plant.stiffness.tolist()} N·m/rad, beta = {args.beta}, path = {args.path}{arm}")
+    if loop is not None or config.control_every > 1 or config.delay:
+        print(f"  loop: control every {config.control_every * config.dt * 1e3:g} ms, delay {config.delay} "
+              f"period(s), noise {args.noise or 'none'}, disturbance {args.disturbance or 'none'}, "
+              f"torque limit {args.torque_limit or 'none'}, seed {args.seed}")
+    for name, value in result.items():
+        print(f"  {name:22s} {_shown(name, value)}")
+    if args.out:
+        print(f"saved {args.out}")
+    if args.log:
+        xy = "x, y as the controller measured them, " if measured_xy is not None else ""
+        start = f", from t = {args.log_start:g} s of the run" if args.log_start else ""
+        print(f"saved {args.log} ({samples} samples at {args.log_rate:g} Hz of {args.log_columns}{start}, "
+              f"{xy}noise {args.log_noise}, seed {args.seed})")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point; returns the process exit code."""
     args = build_parser().parse_args(argv)
@@ -156,30 +204,7 @@ def main(argv: list[str] | None = None) -> int:
         jax.config.update("jax_enable_x64", True)
     use_compilation_cache()
     try:
-        if args.stiffness is not None and len(args.stiffness) not in (1, 2):
-            raise ValueError("--stiffness takes one or two values")
-        if args.gains:
-            gains, controller = load_gains(args.gains)
-            if controller != args.controller:
-                print(f"note: {args.gains} holds {controller} gains; using --controller {controller}")
-        else:
-            controller = args.controller
-            gains = paper_gains(controller)
-        if isinstance(args.laps, bool) or args.laps < 1:
-            raise ValueError(f"--laps must be a whole number >= 1, got {args.laps}")
-        loop, loop_config, key = loop_from_args(args, args.dt)
-        plant = plant_from_option(args.plant)
-        if args.stiffness is not None:
-            plant = validate_plant(plant._replace(stiffness=np.broadcast_to(np.asarray(args.stiffness, float), (2,))))
-        if args.laps > 1:
-            lap = lap_path(args.path, plant, args.dt)
-        else:
-            lap = path_from_option(args.path, 60.0 if args.duration is None else args.duration, plant)
-        trajectory = repeat_trajectory(lap, args.laps)
-        duration = args.duration if args.duration is not None else (
-            60.0 if args.laps == 1 else float(np.asarray(trajectory.times)[-1]))
-        config = SimConfig(dt=args.dt, duration=duration, beta=args.beta, controller=controller,
-                           record_gains=args.laps > 1, **loop_config)
+        controller, gains, loop, key, plant, trajectory, config = _run_inputs(args)
         log_settings = _log_settings(args, config.dt) if args.log else None
         log_start = _log_start(args, config) if args.log else 0
         rollout = simulate(plant, gains, config, trajectory=trajectory, loop=loop, key=key)
@@ -207,21 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(result, indent=2))
     else:
-        arm = f", plant {args.plant}" if args.plant else ""
-        print(f"{controller}, k = {plant.stiffness.tolist()} N·m/rad, beta = {args.beta}, path = {args.path}{arm}")
-        if loop is not None or config.control_every > 1 or config.delay:
-            print(f"  loop: control every {config.control_every * config.dt * 1e3:g} ms, delay {config.delay} "
-                  f"period(s), noise {args.noise or 'none'}, disturbance {args.disturbance or 'none'}, "
-                  f"torque limit {args.torque_limit or 'none'}, seed {args.seed}")
-        for name, value in result.items():
-            print(f"  {name:22s} {_shown(name, value)}")
-        if args.out:
-            print(f"saved {args.out}")
-        if args.log:
-            xy = "x, y as the controller measured them, " if measured_xy is not None else ""
-            start = f", from t = {args.log_start:g} s of the run" if args.log_start else ""
-            print(f"saved {args.log} ({samples} samples at {args.log_rate:g} Hz of {args.log_columns}{start}, "
-                  f"{xy}noise {args.log_noise}, seed {args.seed})")
+        _print_run(args, controller, plant, loop, config, result, samples, measured_xy)
     return 1 if result["diverged"] else 0
 
 

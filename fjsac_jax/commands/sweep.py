@@ -55,7 +55,7 @@ def build_parser() -> argparse.ArgumentParser:
     add_plant_option(p)
     p.add_argument("--chunk-size", type=int, default=256, help="members per compiled call")
     p.add_argument("--out", default="results/sweep", help="output folder")
-    add_loop_options(p, seed=False)
+    add_loop_options(p, seed=False, hold=True)
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted sweep in --out (same arguments): finished chunks, saved in "
                    "OUT/partial/ as they complete, are not run again")
