@@ -1,5 +1,8 @@
 """``fjsac-calibrate``: fit the unpublished arm parameters to the paper's nine overshoots.
 
+Fit link masses and motor inertias (and optionally beta) to the paper's nine published corner
+overshoots, and report residuals, curvature and profiles.
+
 Link masses and motor inertias (per joint, in log space) and optionally the
 reference-model β are fitted with Optax through the differentiable simulator
 to the published corner overshoots of DSAC at k = 500 and 200 and DMSAC at
@@ -17,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from fjsac_jax.commands.common import jsonable, log, run_cli, versions
+from fjsac_jax.commands.common import command_parser, help_text, jsonable, log, run_cli, versions
 
 from .common import PAPER_OVERSHOOTS
 
@@ -28,12 +31,7 @@ PARAM_NAMES = ["link_mass_1", "link_mass_2", "motor_inertia_1", "motor_inertia_2
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``fjsac-calibrate``."""
-    p = argparse.ArgumentParser(
-        prog="fjsac-calibrate",
-        description="Fit link masses and motor inertias (and optionally beta) to the paper's nine "
-        "published corner overshoots, and report residuals, curvature and profiles.",
-    )
-    p.add_argument("--out", default="results/calibrate", help="output folder")
+    p = command_parser("fjsac-calibrate", help_text(__doc__), out="results/calibrate")
     p.add_argument("--iterations", type=int, default=60, help="Adam steps (default 60)")
     p.add_argument("--lr", type=float, default=0.03, help="Adam learning rate (log units, default 0.03)")
     p.add_argument("--fit-beta", action="store_true", help="also fit beta in [0, 1]")

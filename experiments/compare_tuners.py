@@ -1,5 +1,8 @@
 """``fjsac-compare``: gradient tuning head-to-head with the black-box tuners.
 
+Compare the Optax gradient tuner with CMA-ES, Optuna (TPE), random search and finite-difference
+gradients on the same loss, budget and simulator.
+
 Every method minimises ``fjsac-tune``'s default loss for the controller (the
 same train and guard members, weights and aggregation, built by
 :func:`tuning.members.build_members`), from the same starting gains, in the same
@@ -22,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from fjsac_jax.commands.common import jsonable, log, run_cli, versions
+from fjsac_jax.commands.common import command_parser, help_text, jsonable, log, run_cli, versions
 from fjsac_jax.commands.flags import add_cpu_devices_option, add_loop_options, add_plant_option
 
 METHODS = ("gradient", "adam", "cmaes", "optuna", "random", "finite_difference")
@@ -39,18 +42,13 @@ METHOD_DESCRIPTIONS = {
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``fjsac-compare``."""
-    p = argparse.ArgumentParser(
-        prog="fjsac-compare",
-        description="Compare the Optax gradient tuner with CMA-ES, Optuna (TPE), random search and "
-        "finite-difference gradients on the same loss, budget and simulator.",
-    )
+    p = command_parser("fjsac-compare", help_text(__doc__), out="results/compare")
     p.add_argument("--budget-seconds", type=float, default=80.0, help="wall-clock budget per method and seed")
     p.add_argument("--seeds", type=int, default=3, help="seeds per method (default 3)")
     p.add_argument("--methods", nargs="*", default=list(METHODS), choices=METHODS)
     p.add_argument("--controller", choices=("DSAC", "DMSAC"), default="DSAC")
     p.add_argument("--duration", type=float, default=60.0, help="horizon in s")
     p.add_argument("--eval-k", default="150:900:25", help="held-out stiffness values ('A:B:N' or a list)")
-    p.add_argument("--out", default="results/compare", help="output folder")
     add_plant_option(p)
     add_loop_options(p)
     p.add_argument("--warm", action="store_true",

@@ -1,4 +1,8 @@
-"""``fjsac-reproduce``: the paper's Figs. 1–4, the overshoot table and a plain report."""
+"""``fjsac-reproduce``: the paper's Figs. 1–4, the overshoot table and a plain report.
+
+Run the paper's four cases (DSAC / DMSAC, k = 500 and 200 N·m/rad) with the paper's gains, for beta
+= 0 and beta = 1, and write figures, overshoots.json and report.md.
+"""
 
 from __future__ import annotations
 
@@ -9,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from fjsac_jax.commands.common import jsonable, log, run_cli, versions
+from fjsac_jax.commands.common import command_parser, help_text, jsonable, log, run_cli, versions
 from fjsac_jax.commands.flags import (
     add_loop_options,
     add_path_option,
@@ -24,12 +28,7 @@ from .common import PAPER_CASES, PAPER_OVERSHOOTS
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``fjsac-reproduce``."""
-    p = argparse.ArgumentParser(
-        prog="fjsac-reproduce",
-        description="Run the paper's four cases (DSAC / DMSAC, k = 500 and 200 N·m/rad) with the "
-        "paper's gains, for beta = 0 and beta = 1, and write figures, overshoots.json and report.md.",
-    )
-    p.add_argument("--out", default="results/reproduce", help="output folder")
+    p = command_parser("fjsac-reproduce", help_text(__doc__), out="results/reproduce")
     p.add_argument("--beta", type=float, default=0.0, help="main reference-model beta (default 0)")
     p.add_argument("--dt", type=float, default=1e-3, help="integration step in s")
     p.add_argument("--duration", type=float, default=60.0, help="horizon in s (reduced settings for tests)")

@@ -1,5 +1,8 @@
 """``fjsac-sensitivity``: d(worst corner overshoot)/d(stiffness) over a range of k, from one vmap(grad).
 
+Worst corner overshoot of the paper's gains and its derivative with respect to the joint stiffness,
+over a range of k, from one jax.vmap(jax.grad(...)); central differences check a few slopes.
+
 The README's example of differentiating with respect to the plant: the public
 constructor ``fj.default_plant`` takes the traced stiffness, ``jax.grad``
 differentiates the 60 s closed loop and ``jax.vmap`` runs every k at once. A
@@ -15,23 +18,18 @@ from typing import Any
 
 import numpy as np
 
-from fjsac_jax.commands.common import jsonable, log, run_cli, versions
+from fjsac_jax.commands.common import command_parser, help_text, jsonable, log, run_cli, versions
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``fjsac-sensitivity``."""
-    p = argparse.ArgumentParser(
-        prog="fjsac-sensitivity",
-        description="Worst corner overshoot of the paper's gains and its derivative with respect to the joint "
-        "stiffness, over a range of k, from one jax.vmap(jax.grad(...)); central differences check a few slopes.",
-    )
+    p = command_parser("fjsac-sensitivity", help_text(__doc__), out="results/sensitivity")
     p.add_argument("--controller", choices=("DSAC", "DMSAC"), default="DSAC")
     p.add_argument("--k-min", type=float, default=150.0, help="lowest stiffness [N·m/rad] (default 150)")
     p.add_argument("--k-max", type=float, default=900.0, help="highest stiffness [N·m/rad] (default 900)")
     p.add_argument("--num", type=int, default=16, help="stiffness values (default 16)")
     p.add_argument("--checks", type=int, default=3, help="slopes checked by central differences (default 3)")
     p.add_argument("--duration", type=float, default=60.0, help="horizon in s")
-    p.add_argument("--out", default="results/sensitivity", help="output folder")
     return p
 
 

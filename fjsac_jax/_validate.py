@@ -97,3 +97,16 @@ def csv_lines(path, what: str) -> list[tuple[int, list[str]]]:
     except (OSError, UnicodeDecodeError) as exc:
         raise ValueError(f"cannot read {what} {path}: {exc}") from None
     return [(n, r) for n, r in enumerate(rows, start=1) if any(cell.strip() for cell in r)]
+
+
+def csv_table(path, what: str, needs: str) -> tuple[list[tuple[int, list[str]]], int, list[str], list[str]]:
+    """A CSV file's rows, its header row number, its header and the header's names (stripped, lower case).
+
+    Raises:
+        ValueError: when the file cannot be read, or is empty (``needs`` says what it should hold).
+    """
+    lines = csv_lines(path, what)
+    if not lines:
+        raise ValueError(f"{path} is empty; {needs}")
+    header_row, header = lines[0]
+    return lines, header_row, header, [cell.strip().lower() for cell in header]

@@ -17,7 +17,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ._validate import csv_lines
+from ._validate import csv_table
 
 #: Measured columns a log may hold: name -> (what it is, unit, largest plausible magnitude).
 LOG_COLUMNS = {
@@ -54,11 +54,7 @@ def load_log(path: str | Path, dt: float = 1e-3) -> RunLog:
             an angle above 100 rad (degrees, or a unit slip).
     """
     path = Path(path)
-    lines = csv_lines(path, "log file")
-    if not lines:
-        raise ValueError(f"{path} is empty; a log needs a header with 't' and measured columns")
-    header_row, header = lines[0]
-    names = [cell.strip().lower() for cell in header]
+    lines, header_row, header, names = csv_table(path, "log file", "a log needs a header with 't' and measured columns")
     if "t" not in names:
         raise ValueError(f"{path} row {header_row}: no column 't' (time in s) in the header {header}")
     unknown = [n for n in names if n != "t" and n not in LOG_COLUMNS]

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._validate import csv_lines
+from ._validate import csv_table
 from .params import PlantParams, default_plant
 from .trajectory import Trajectory, circle_trajectory, polyline_trajectory, reverse_trajectory, square_trajectory
 
@@ -109,11 +109,7 @@ def load_path_csv(path: str | Path, plant: PlantParams | None = None) -> Traject
             a first time other than 0, fewer than two rows, or a point out of reach.
     """
     path = Path(path)
-    lines = csv_lines(path, "path file")
-    if not lines:
-        raise ValueError(f"{path} is empty; it needs a header 't,x,y' and at least two rows")
-    header_line, header = lines[0]
-    names = [cell.strip().lower() for cell in header]
+    lines, header_line, header, names = csv_table(path, "path file", "it needs a header 't,x,y' and at least two rows")
     if sorted(names) != ["t", "x", "y"]:
         raise ValueError(f"{path} row {header_line}: the header must name the columns t, x, y, got {header}")
     order = [names.index(c) for c in ("t", "x", "y")]

@@ -293,20 +293,25 @@ def make_realistic_period(
             out = pack_row(x_, y_, tau, k_held, record_gains)
             return held_step(x_, y_, t_, u_m[0] if hold_command else u_m_, tau, d_, diverged_, diverged_time_), out
 
-        carry = (x, diverged, diverged_time)
-        if steps <= UNROLL_PERIOD:
-            later = []
-            for j in range(1, steps):
-                carry, out = hold(carry, (t[j], u_m[j], disturbance[j]))
-                later.append(out)
-            later = jnp.stack(later)
-        else:
-            carry, later = jax.lax.scan(hold, carry, (t[1:], u_m[1:], disturbance[1:]))
-        x, diverged, diverged_time = carry
+        x, diverged, diverged_time, later = _hold_period(hold, (x, diverged, diverged_time), t, u_m, disturbance)
         new_state = new_state._replace(x=x, diverged=diverged, diverged_time=diverged_time)
         return new_state, jnp.concatenate([first[None], later])
 
     return step_period
+
+
+def _hold_period(hold, carry, t, u_m, disturbance):
+    """The plant steps 1…m−1 of a control period under its held torque: unrolled up to :data:`UNROLL_PERIOD`."""
+    steps = t.shape[0]
+    if steps <= UNROLL_PERIOD:
+        later = []
+        for j in range(1, steps):
+            carry, out = hold(carry, (t[j], u_m[j], disturbance[j]))
+            later.append(out)
+        later = jnp.stack(later)
+    else:
+        carry, later = jax.lax.scan(hold, carry, (t[1:], u_m[1:], disturbance[1:]))
+    return (*carry, later)
 
 
 def _run_realistic(period_step, state, inputs, num_steps: int, se: int, ce: int, unroll: int, loop, key, dt,
@@ -370,6 +375,11 @@ def _run_realistic(period_step, state, inputs, num_steps: int, se: int, ce: int,
         return carry, rows.reshape((-1,) + rows.shape[2:])
 
     members = state.diverged.shape[-1] if batched else 1
+    return _in_chunks(blocks, periods, draws, state, inputs, num_steps, block_steps, members)
+
+
+def _in_chunks(blocks, periods, draws, state, inputs, num_steps: int, block_steps: int, members: int):
+    """Run the horizon a chunk of whole blocks at a time (:data:`DRAW_BUDGET`), then a shorter tail."""
     per_chunk = max(1, DRAW_BUDGET // members // block_steps) * block_steps
     chunks, rest = divmod(num_steps, per_chunk)
     out = []
@@ -450,6 +460,20 @@ def run_loop(
                                         batched, gains_batched, paths_batched, loop, key)
         return final, t[::se], u_m[::se], packed
 
+    final, packed, inputs = _ideal_loop(plant, gains, reference, dt, bound, state, static, num_rows, t, u_m,
+                                        batched, gains_batched, paths_batched)
+    # The time and the command of each row are inputs, not outputs of the scan.
+    return final, inputs[0][:, 0], inputs[1][:, 0], packed
+
+
+def _ideal_loop(plant, gains, reference, dt, bound, state, static: _Static, num_rows: int, t, u_m, batched: bool,
+                gains_batched: bool, paths_batched: bool):
+    """:func:`run_loop` on the ideal loop: :func:`make_step` vmapped over a batch, one scan step a recorded row.
+
+    Returns ``(final, packed, inputs)``, ``inputs`` the per-row blocks of times and commands.
+    """
+    se = static.save_every
+
     def member(plant_, gains_):
         return make_step(plant_, gains_, reference, dt, bound, static.controller, static.record_gains)
 
@@ -484,8 +508,7 @@ def run_loop(
         block = jax.checkpoint(block)
     unroll = static.unroll if skip == 0 else 1
     final, packed = jax.lax.scan(block, state, inputs, length=num_rows, unroll=unroll)
-    # The time and the command of each row are inputs, not outputs of the scan.
-    return final, inputs[0][:, 0], inputs[1][:, 0], packed
+    return final, packed, inputs
 
 
 def _realistic_loop(plant, gains, reference, dt, bound, state, static: _Static, num_rows: int, start, t, u_m,

@@ -225,14 +225,7 @@ def sweep(
             chunk_paths = jax.device_put(_take(trajectory, idx), shard) if is_batched(trajectory) else trajectory
             chunk_loop = chunk_key = None
             if static.realistic:  # per-member loops and keys (a Scenario's), or the ideal loop's
-                n_members = total
-                loop_all = loop if loop is not None else ideal_loop()
-                if np.ndim(loop_all.noise_pos) == 0:
-                    loop_all = LoopSettings(*(np.broadcast_to(np.asarray(v), (n_members,) + np.shape(v))
-                                              for v in loop_all))
-                key_all = np.zeros((n_members, 2), np.uint32) if key is None else np.asarray(key)
-                chunk_loop = jax.device_put(_take(loop_all, idx), shard)
-                chunk_key = jax.device_put(_take(key_all, idx), shard)
+                chunk_loop, chunk_key = _chunk_loop(loop, key, total, idx, shard)
             m, dtime = _sweep_chunk(chunk_plants, chunk_gains, reference, chunk_paths, config.dt,
                                     config.divergence_bound, static, tc, config.num_steps // tc, gains_batched,
                                     chunk_loop, chunk_key)
@@ -247,3 +240,12 @@ def sweep(
             progress(chunk.stop, total, time.perf_counter() - t0)
     metrics = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *metrics_parts)
     return SweepResult(metrics, np.concatenate(time_parts), time.perf_counter() - t0, n_dev)
+
+
+def _chunk_loop(loop: LoopSettings | None, key, total: int, idx: np.ndarray, shard):
+    """The loops and keys of a chunk's members (each its own, or the shared loop, or the ideal loop), placed."""
+    loop_all = loop if loop is not None else ideal_loop()
+    if np.ndim(loop_all.noise_pos) == 0:
+        loop_all = LoopSettings(*(np.broadcast_to(np.asarray(v), (total,) + np.shape(v)) for v in loop_all))
+    key_all = np.zeros((total, 2), np.uint32) if key is None else np.asarray(key)
+    return jax.device_put(_take(loop_all, idx), shard), jax.device_put(_take(key_all, idx), shard)

@@ -1,4 +1,9 @@
-"""``fjsac-tune``: tune the adaptation gains, robustly over the arm's uncertainty and over paths."""
+"""``fjsac-tune``: tune the adaptation gains, robustly over the arm's uncertainty and over paths.
+
+Tune DSAC/DMSAC adaptation gains for the stiffness range of your arm, robustly over it and over the
+paths you give, and check paper vs tuned gains on held-out stiffness values and on paths the tuning
+never saw (with each gain set's stable stiffness edge).
+"""
 
 from __future__ import annotations
 
@@ -10,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from fjsac_jax.commands.common import command_parser, help_text
 from fjsac_jax.commands.flags import add_loop_options, add_path_option, add_plant_option
 from fjsac_jax.compilation import use_compilation_cache
 from fjsac_jax.devices import use_cpu_cores
@@ -34,12 +40,7 @@ PROCESS_START = time.perf_counter()
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``fjsac-tune``."""
-    p = argparse.ArgumentParser(
-        prog="fjsac-tune",
-        description="Tune DSAC/DMSAC adaptation gains for the stiffness range of your arm, robustly over "
-        "it and over the paths you give, and check paper vs tuned gains on held-out stiffness values "
-        "and on paths the tuning never saw (with each gain set's stable stiffness edge).",
-    )
+    p = command_parser("fjsac-tune", help_text(__doc__), out="results/tune")
     _add_member_options(p)
     _add_loss_options(p)
     _add_method_options(p)
@@ -147,7 +148,6 @@ def _add_run_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--checkpoint-every", type=int, default=5)
     p.add_argument("--pareto", type=int, default=0, metavar="N",
                    help="run N tunings over the torque-penalty weight and plot the front")
-    p.add_argument("--out", default="results/tune", help="output folder (default results/tune)")
     p.add_argument("--resume", action="store_true", help="continue the run saved in --out")
     p.add_argument("--cpu-devices", type=int, default=0, metavar="N",
                    help="CPU devices the tuning members and the final sweep are split over "

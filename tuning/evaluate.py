@@ -310,8 +310,6 @@ def requirement_text(requirements: dict[str, dict[str, Any]]) -> str:
 
 def write_evaluation_markdown(path, evaluation: dict[str, Any], paper_gains: Gains, tuned_gains: Gains) -> None:
     """``evaluation.md``: one held-out table per path (paper vs tuned), stable edges, the two gain sets."""
-    from fjsac_jax.gains import gains_to_dict
-
     controller = evaluation["controller"]
     held = evaluation["held_out"]
     first = held["paths"][0]
@@ -338,6 +336,26 @@ def write_evaluation_markdown(path, evaluation: dict[str, Any], paper_gains: Gai
     if reqs:
         verdict = "met on every path" if held["requirements_met"] else "**not met** on every path"
         lines += [f"Your requirements: {requirement_text(reqs)}, no divergence: {verdict}.", ""]
+    lines += _worst_case_table(held, reqs)
+    lo, hi, count = first["paper"]["edge"]["swept"]
+    lines += ["", "## Stable stiffness edge", "",
+              f"A log sweep of both joints' stiffness over [{lo:g}, {hi:g}] N·m/rad ({count} values) on each "
+              "path, the rest of the arm as tuned:", "",
+              "| path | paper gains | tuned gains |", "|---|---|---|"]
+    for entry in held["paths"]:
+        lines.append(f"| {entry['path']} | {_edge_text(entry['paper']['edge'])} | "
+                     f"{_edge_text(entry['tuned']['edge'])} |")
+    lines += ["", f"Tuning took {evaluation['tune_seconds']:.0f} s ({evaluation['iterations_done']} "
+              f"{'generations' if evaluation.get('method') == 'cmaes' else 'iterations'}, "
+              f"method {evaluation.get('method', 'population')}).", "",
+              "## Gains", "", "| gain | paper | tuned | tuned / paper |", "|---|---|---|---|"]
+    lines += _gain_rows(paper_gains, tuned_gains, controller)
+    Path(path).write_text("\n".join(lines) + "\n")
+
+
+def _worst_case_table(held: dict[str, Any], reqs: dict[str, Any]) -> list[str]:
+    """The worst case of each metric on each path, paper vs tuned (with the requirements' verdicts)."""
+    lines: list[str] = []
     lines += ["## Worst case on each path", "", "| path | metric | paper | tuned | tuned / paper |"
               + (" requirement |" if reqs else ""), "|---|---|---|---|---|" + ("---|" if reqs else "")]
     for entry in held["paths"]:
@@ -357,18 +375,14 @@ def write_evaluation_markdown(path, evaluation: dict[str, Any], paper_gains: Gai
             label = ""
         lines.append(f"| | diverged plants | {paper['diverged_count']} | {tuned['diverged_count']} | |"
                      + (" |" if reqs else ""))
-    lo, hi, count = first["paper"]["edge"]["swept"]
-    lines += ["", "## Stable stiffness edge", "",
-              f"A log sweep of both joints' stiffness over [{lo:g}, {hi:g}] N·m/rad ({count} values) on each "
-              "path, the rest of the arm as tuned:", "",
-              "| path | paper gains | tuned gains |", "|---|---|---|"]
-    for entry in held["paths"]:
-        lines.append(f"| {entry['path']} | {_edge_text(entry['paper']['edge'])} | "
-                     f"{_edge_text(entry['tuned']['edge'])} |")
-    lines += ["", f"Tuning took {evaluation['tune_seconds']:.0f} s ({evaluation['iterations_done']} "
-              f"{'generations' if evaluation.get('method') == 'cmaes' else 'iterations'}, "
-              f"method {evaluation.get('method', 'population')}).", "",
-              "## Gains", "", "| gain | paper | tuned | tuned / paper |", "|---|---|---|---|"]
+    return lines
+
+
+def _gain_rows(paper_gains: Gains, tuned_gains: Gains, controller: str) -> list[str]:
+    """One table row per gain entry: paper, tuned and their ratio."""
+    from fjsac_jax.gains import gains_to_dict
+
+    lines: list[str] = []
     start, end = gains_to_dict(paper_gains, controller), gains_to_dict(tuned_gains, controller)
     for name, values in start.items():
         if name == "controller" or not isinstance(values, list):
@@ -376,4 +390,4 @@ def write_evaluation_markdown(path, evaluation: dict[str, Any], paper_gains: Gai
         for i, (a, b) in enumerate(zip(values, end[name], strict=True)):
             ratio = f"{b / a:.3g}" if a else "—"
             lines.append(f"| {name}[{i}] | {a:.4g} | {b:.4g} | {ratio} |")
-    Path(path).write_text("\n".join(lines) + "\n")
+    return lines

@@ -87,3 +87,17 @@ def save_figure(fig, path) -> None:
     fig.savefig(tmp, dpi=110)
     os.replace(tmp, path)
     plt.close(fig)
+
+
+def command_parser(prog: str, description: str, out: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser of a tool: its name, what it does and, with ``out``, ``--out`` (the results folder)."""
+    parser = argparse.ArgumentParser(prog=prog, description=description)
+    if out is not None:
+        parser.add_argument("--out", default=out, help=f"output folder (default {out})")
+    return parser
+
+
+def help_text(docstring: str | None) -> str:
+    """A command module's docstring as its ``--help`` description: what follows the title line."""
+    body = (docstring or "").partition("\n")[2].strip()
+    return " ".join(body.split("\n\n")[0].split())

@@ -1,4 +1,11 @@
-"""``fjsac-export``: a gain set as C99 and plain-Python controller code for the arm."""
+"""``fjsac-export``: a gain set as C99 and plain-Python controller code for the arm.
+
+Write the controller a gains file describes as code for the arm: fjsac_controller.h/.c (C99, no
+dynamic memory, only <math.h>), controller.py (NumPy only) and a README with the gains' provenance
+and call sequence. The code is the simulator's discrete-time controller at the given rate: in closed
+loop with the simulated arm its torques equal fjsac_jax.simulate's to 1e-9 N·m. Defaults come from
+the run.json next to the gains file (the loop they were tuned on), else the ideal loop.
+"""
 
 from __future__ import annotations
 
@@ -12,19 +19,13 @@ from ..export import FILES, controller_spec, export_controller, provenance, spec
 from ..gains import CONTROLLERS, load_gains
 from ..params import plant_from_dict
 from ..stability import sampling_limit
+from .common import command_parser, help_text
 from .flags import add_plant_option, plant_from_option
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``fjsac-export``."""
-    p = argparse.ArgumentParser(
-        prog="fjsac-export",
-        description="Write the controller a gains file describes as code for the arm: fjsac_controller.h/.c "
-        "(C99, no dynamic memory, only <math.h>), controller.py (NumPy only) and a README with the gains' "
-        "provenance and call sequence. The code is the simulator's discrete-time controller at the given rate: "
-        "in closed loop with the simulated arm its torques equal fjsac_jax.simulate's to 1e-9 N·m. Defaults "
-        "come from the run.json next to the gains file (the loop they were tuned on), else the ideal loop.",
-    )
+    p = command_parser("fjsac-export", help_text(__doc__))
     p.add_argument("--gains", required=True, metavar="FILE.json", help="gains file (fjsac-tune's gains.json)")
     p.add_argument("--controller", choices=CONTROLLERS, default=None,
                    help="the controller the code is for; refused if the gains file holds the other one")

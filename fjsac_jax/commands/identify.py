@@ -1,5 +1,9 @@
 """``fjsac-identify``: fit the arm's uncertain parameters to a logged run.
 
+Identify your arm from a logged run: fit the named parameters (default k1, k2, payload) by multiple
+shooting on the logged signals, with standard errors that hold for a real loop's log, check the
+stated loop by replaying it, and analyse the residuals.
+
 By default the fit is multiple shooting on the link side (:mod:`fjsac_jax.shooting`):
 the logged motor angles drive the links, so the noise, disturbances and torque
 limits of the loop the arm ran cannot bias it, and its standard errors come from
@@ -22,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from .common import jsonable, log, run_cli, versions
+from .common import command_parser, help_text, jsonable, log, run_cli, versions
 from .flags import add_path_option, add_plant_option, plant_from_option
 
 #: Parameters fitted unless ``--fit`` names others.
@@ -40,12 +44,7 @@ def build_parser() -> argparse.ArgumentParser:
     from ..identify import FIT_PARAMETERS
     from ..shooting import WINDOW_S
 
-    p = argparse.ArgumentParser(
-        prog="fjsac-identify",
-        description="Identify your arm from a logged run: fit the named parameters (default k1, k2, payload) "
-        "by multiple shooting on the logged signals, with standard errors that hold for a real loop's log, "
-        "check the stated loop by replaying it, and analyse the residuals.",
-    )
+    p = command_parser("fjsac-identify", help_text(__doc__), out="results/identify")
     p.add_argument("--log", required=True, metavar="FILE.csv",
                    help="the logged run: a header row, a column t [s] from 0 strictly increasing (at most 1 kHz), and "
                    "any of x, y [m], q1, q2, qm1, qm2 [rad], tau1, tau2 [N·m] (the torques the motors received)")
@@ -82,7 +81,6 @@ def build_parser() -> argparse.ArgumentParser:
                    "rest on the path at 0; default 0)")
     p.add_argument("--budget-seconds", type=float, default=300.0, help="CMA-ES time budget (default 300 s)")
     p.add_argument("--seed", type=int, default=0, help="CMA-ES seed")
-    p.add_argument("--out", default="results/identify", help="output folder (default results/identify)")
     return p
 
 

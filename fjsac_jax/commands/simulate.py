@@ -1,4 +1,8 @@
-"""``fjsac-simulate``: one closed-loop run, saved as .npz, metrics printed."""
+"""``fjsac-simulate``: one closed-loop run, saved as .npz, metrics printed.
+
+Simulate the flexible-joint arm tracking a path (the paper's square by default) under DSAC or DMSAC
+and print the SPEC §7 metrics.
+"""
 
 from __future__ import annotations
 
@@ -19,16 +23,13 @@ from ..params import validate_plant
 from ..paths import lap_path, path_from_option
 from ..simulate import simulate
 from ..trajectory import repeat_trajectory
+from .common import command_parser, help_text
 from .flags import add_loop_options, add_path_option, add_plant_option, loop_from_args, parse_sigmas, plant_from_option
 
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``fjsac-simulate``."""
-    p = argparse.ArgumentParser(
-        prog="fjsac-simulate",
-        description="Simulate the flexible-joint arm tracking a path (the paper's square by default) "
-        "under DSAC or DMSAC and print the SPEC §7 metrics.",
-    )
+    p = command_parser("fjsac-simulate", help_text(__doc__))
     p.add_argument("--controller", choices=CONTROLLERS, default="DSAC", help="control law")
     p.add_argument(
         "--stiffness", type=float, nargs="+", default=None, metavar="K",

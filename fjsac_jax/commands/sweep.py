@@ -1,4 +1,8 @@
-"""``fjsac-sweep``: where does a gain set stay safe? Metrics over stiffness (and more)."""
+"""``fjsac-sweep``: where does a gain set stay safe? Metrics over stiffness (and more).
+
+Evaluate gain sets over many plants (vmapped, chunked, sharded over all devices): corner overshoot,
+RMS errors, torque and divergence vs joint stiffness, 2-D grids, or Monte-Carlo samples.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from ..loop import describe_loop, member_keys
-from .common import jsonable, log, run_cli, versions
+from .common import command_parser, help_text, jsonable, log, run_cli, versions
 from .flags import (
     add_cpu_devices_option,
     add_loop_options,
@@ -25,12 +29,7 @@ GRIDS = ("k-payload", "k-inertia", "k1-k2")
 
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``fjsac-sweep``."""
-    p = argparse.ArgumentParser(
-        prog="fjsac-sweep",
-        description="Evaluate gain sets over many plants (vmapped, chunked, sharded over all "
-        "devices): corner overshoot, RMS errors, torque and divergence vs joint stiffness, 2-D "
-        "grids, or Monte-Carlo samples.",
-    )
+    p = command_parser("fjsac-sweep", help_text(__doc__), out="results/sweep")
     p.add_argument("--gains", action="append", default=[], metavar="FILE",
                    help="gains JSON (repeatable); default: paper DSAC and paper DMSAC")
     p.add_argument("--k-min", type=float, default=50.0, help="lowest stiffness [N·m/rad]")
@@ -54,7 +53,6 @@ def build_parser() -> argparse.ArgumentParser:
     add_path_option(p)
     add_plant_option(p)
     p.add_argument("--chunk-size", type=int, default=256, help="members per compiled call")
-    p.add_argument("--out", default="results/sweep", help="output folder")
     add_loop_options(p, seed=False, hold=True)
     p.add_argument("--resume", action="store_true",
                    help="continue an interrupted sweep in --out (same arguments): finished chunks, saved in "
