@@ -26,7 +26,8 @@ from .common import PAPER_OVERSHOOTS
 
 #: The fitted cases: (controller, stiffness) with published overshoots.
 FIT_CASES = [("DSAC", 500.0), ("DSAC", 200.0), ("DMSAC", 200.0)]
-PARAM_NAMES = ["link_mass_1", "link_mass_2", "motor_inertia_1", "motor_inertia_2"]
+#: The fitted parameters, as fjsac_jax.named spells them (here absolute, in log units, not factors).
+PARAM_NAMES = ["link_mass1", "link_mass2", "motor_inertia1", "motor_inertia2"]
 
 
 def build_parser() -> argparse.ArgumentParser:

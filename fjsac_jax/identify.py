@@ -40,26 +40,14 @@ from .dynamics import coriolis_matrix, inverse_kinematics, mass_matrix
 from .gains import Gains
 from .logs import LOG_COLUMNS, RunLog
 from .loop import loop_settings
+from .named import PARAMETERS, base_values, check_names, with_values
 from .params import PlantParams, validate_plant
 from .reference_model import reference_from_config
 from .simulate import prepare, rollout, static_config
 from .trajectory import Trajectory
 
-#: What ``--fit`` can name: what it is, its unit in the results, and how it is fitted.
-#: Stiffness and payload are absolute; inertias and masses are factors on the starting plant's.
-FIT_PARAMETERS = {
-    "k": ("joint stiffness, both joints", "N·m/rad"),
-    "k1": ("joint-1 stiffness", "N·m/rad"),
-    "k2": ("joint-2 stiffness", "N·m/rad"),
-    "payload": ("tip payload mass", "kg"),
-    "motor_inertia": ("both motor inertias, factor on the starting plant's", "×"),
-    "motor_inertia1": ("motor-1 inertia, factor", "×"),
-    "motor_inertia2": ("motor-2 inertia, factor", "×"),
-    "link_mass1": ("link-1 mass, factor", "×"),
-    "link_mass2": ("link-2 mass, factor", "×"),
-}
-#: Names that set the same plant entry; at most one of each group.
-_CLASHES = (("k", "k1"), ("k", "k2"), ("motor_inertia", "motor_inertia1"), ("motor_inertia", "motor_inertia2"))
+#: What ``--fit`` can name: what it is and its unit in the results (:data:`fjsac_jax.named.PARAMETERS`).
+FIT_PARAMETERS = {name: (p.what, p.unit) for name, p in PARAMETERS.items()}
 #: Parameters fitted on the growing windows; the others (inertia and mass factors) join on the whole log.
 PRIMARY = ("k", "k1", "k2", "payload")
 #: Whole-log stages repeated at most this many times with re-estimated noise levels.
@@ -81,44 +69,17 @@ def check_fit_names(names: list[str]) -> list[str]:
     """
     if not names:
         raise ValueError(f"--fit needs at least one of {', '.join(FIT_PARAMETERS)}")
-    for name in names:
-        if name not in FIT_PARAMETERS:
-            raise ValueError(f"--fit: unknown parameter {name!r}; allowed: {', '.join(FIT_PARAMETERS)}")
-    if len(set(names)) != len(names):
-        raise ValueError(f"--fit names a parameter twice: {names}")
-    for a, b in _CLASHES:
-        if a in names and b in names:
-            raise ValueError(f"--fit {a} and {b} both set the same plant entry; give one of them")
-    return list(names)
+    return check_names(names, "--fit")
 
 
 def start_values(base: PlantParams, names: list[str]) -> np.ndarray:
     """The starting plant's value of each fitted parameter, in result units."""
-    k = np.asarray(base.stiffness, float)
-    table = {"k": float(np.sqrt(k[0] * k[1])), "k1": k[0], "k2": k[1], "payload": float(base.payload_mass)}
-    return np.asarray([table.get(n, 1.0) for n in names], float)
+    return base_values(base, names)
 
 
 def plant_with(base: PlantParams, names: list[str], values) -> PlantParams:
     """``base`` with the fitted parameters set to ``values`` (result units; traced values allowed)."""
-    stiffness, inertia = jnp.asarray(base.stiffness), jnp.asarray(base.motor_inertias)
-    masses, payload = jnp.asarray(base.link_masses), jnp.asarray(base.payload_mass)
-    for name, v in zip(names, values, strict=True):
-        if name in ("k", "k1"):
-            stiffness = stiffness.at[0].set(v)
-        if name in ("k", "k2"):
-            stiffness = stiffness.at[1].set(v)
-        if name == "payload":
-            payload = v
-        if name in ("motor_inertia", "motor_inertia1"):
-            inertia = inertia.at[0].set(v * base.motor_inertias[0])
-        if name in ("motor_inertia", "motor_inertia2"):
-            inertia = inertia.at[1].set(v * base.motor_inertias[1])
-        if name == "link_mass1":
-            masses = masses.at[0].set(v * base.link_masses[0])
-        if name == "link_mass2":
-            masses = masses.at[1].set(v * base.link_masses[1])
-    return PlantParams(jnp.asarray(base.link_lengths), masses, inertia, stiffness, payload)
+    return with_values(base, names, values)
 
 
 def to_internal(names: list[str], values: np.ndarray) -> np.ndarray:

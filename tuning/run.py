@@ -14,6 +14,7 @@ import numpy as np
 
 from fjsac_jax.commands.flags import plant_from_option
 from fjsac_jax.loop import describe_loop
+from fjsac_jax.named import PARAMETERS
 
 from .losses import LossWeights
 from .spec import TuneSpec, loop_of
@@ -39,10 +40,9 @@ def _floors(spec: TuneSpec, base) -> dict[str, float]:
         inertia = np.asarray(base.motor_inertias, float)
         box = spec.uncertain or {}
         for name, (lo, _) in box.items():  # the lightest motor of an uncertain box sets it
-            if name in ("motor_inertia", "motor_inertia1"):
-                inertia[0] *= lo
-            if name in ("motor_inertia", "motor_inertia2"):
-                inertia[1] *= lo
+            if PARAMETERS[name].field == "motor_inertias":
+                for joint in PARAMETERS[name].joints:
+                    inertia[joint] *= lo
         values = joint_damping_floor(inertia, spec.controller)
     else:
         values = np.full(2, float(floor))

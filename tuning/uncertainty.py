@@ -18,22 +18,11 @@ from typing import Any
 
 import numpy as np
 
+from fjsac_jax.named import PARAMETERS, check_names, may_be_zero, physical_value, with_values
 from fjsac_jax.params import PlantParams
 
-#: What ``--uncertain`` can vary, and how each name maps onto the plant.
-UNCERTAIN_PARAMETERS = {
-    "k": "joint stiffness of both joints [N·m/rad]",
-    "k1": "joint-1 stiffness [N·m/rad]",
-    "k2": "joint-2 stiffness [N·m/rad]",
-    "payload": "tip payload mass [kg]",
-    "motor_inertia": "both motor inertias, as a factor on the default",
-    "motor_inertia1": "motor-1 inertia, as a factor on the default",
-    "motor_inertia2": "motor-2 inertia, as a factor on the default",
-    "link_mass1": "link-1 mass, as a factor on the default",
-    "link_mass2": "link-2 mass, as a factor on the default",
-}
-#: Names that set the same plant entry; at most one of each group may be given.
-_CLASHES = (("k", "k1"), ("k", "k2"), ("motor_inertia", "motor_inertia1"), ("motor_inertia", "motor_inertia2"))
+#: What ``--uncertain`` can vary (:data:`fjsac_jax.named.PARAMETERS`): name -> what it is, with its unit.
+UNCERTAIN_PARAMETERS = {name: f"{p.what} [{p.unit}]" for name, p in PARAMETERS.items()}
 
 
 def parse_uncertain(items: list[str]) -> dict[str, tuple[float, float]]:
@@ -60,16 +49,14 @@ def parse_uncertain(items: list[str]) -> dict[str, tuple[float, float]]:
             raise ValueError(f"--uncertain {name}: the range must be LO:HI with two finite numbers, got {text!r}")
         if not lo < hi:
             raise ValueError(f"--uncertain {name}: LO must be below HI, got {lo:g}:{hi:g}")
-        if name == "payload" and lo < 0:
-            raise ValueError(f"--uncertain payload: the mass must be >= 0 kg, got {lo:g}")
-        if name != "payload" and lo <= 0:
+        if may_be_zero(name) and lo < 0:
+            raise ValueError(f"--uncertain {name}: the value must be >= 0 {PARAMETERS[name].unit}, got {lo:g}")
+        if not may_be_zero(name) and lo <= 0:
             raise ValueError(f"--uncertain {name}: values must be > 0, got {lo:g}")
         if name in box:
             raise ValueError(f"--uncertain {name} is given twice")
         box[name] = (lo, hi)
-    for a, b in _CLASHES:
-        if a in box and b in box:
-            raise ValueError(f"--uncertain {a} and {b} both set the same plant entry; give one of them")
+    check_names(box, "--uncertain")
     return box
 
 
@@ -110,31 +97,7 @@ def scale(box: dict[str, tuple[float, float]], unit: np.ndarray) -> np.ndarray:
 
 def plants_at(base: PlantParams, box: dict[str, tuple[float, float]], points: np.ndarray) -> PlantParams:
     """A batch of plants: ``base`` with the box's parameters set to each row of ``points``."""
-    points = np.atleast_2d(np.asarray(points, dtype=np.float64))
-    n = points.shape[0]
-    stiffness = np.tile(np.asarray(base.stiffness, np.float64), (n, 1))
-    inertia = np.tile(np.asarray(base.motor_inertias, np.float64), (n, 1))
-    masses = np.tile(np.asarray(base.link_masses, np.float64), (n, 1))
-    payload = np.full(n, float(np.asarray(base.payload_mass)))
-    for column, name in enumerate(box):
-        v = points[:, column]
-        if name in ("k", "k1"):
-            stiffness[:, 0] = v
-        if name in ("k", "k2"):
-            stiffness[:, 1] = v
-        if name == "payload":
-            payload = v.copy()
-        if name in ("motor_inertia", "motor_inertia1"):
-            inertia[:, 0] = v * float(np.asarray(base.motor_inertias)[0])
-        if name in ("motor_inertia", "motor_inertia2"):
-            inertia[:, 1] = v * float(np.asarray(base.motor_inertias)[1])
-        if name in ("link_mass1", "link_mass2"):
-            j = int(name[-1]) - 1
-            masses[:, j] = v * float(np.asarray(base.link_masses)[j])
-    fields = {name: np.tile(np.asarray(value, np.float64), (n,) + (1,) * np.ndim(value))
-              for name, value in base._asdict().items()}
-    fields.update(stiffness=stiffness, motor_inertias=inertia, link_masses=masses, payload_mass=payload)
-    return PlantParams(**fields)
+    return with_values(base, list(box), np.atleast_2d(np.asarray(points, dtype=np.float64)))
 
 
 def samples(box: dict[str, tuple[float, float]], train: int, evaluate: int, seed: int) -> dict[str, Any]:
@@ -182,25 +145,16 @@ def box_from_identification(path, base: PlantParams, sigmas: float = 3.0) -> dic
                 raise KeyError(name)
             value, se = float(e["value"]), float(e["std_error"])
             if e.get("physical_value") is not None:  # a factor: on the tuned arm's value
-                reference = _base_value(name, base)
+                reference = physical_value(base, name)
                 value, se = float(e["physical_value"]) / reference, float(e["physical_std_error"]) / reference
             if not (math.isfinite(value) and math.isfinite(se) and se >= 0):
                 raise ValueError(f"{name}: estimate {value!r} ± {se!r}")
-            lo = max(value - sigmas * se, 0.0 if name == "payload" else 0.1 * value)
+            lo = max(value - sigmas * se, 0.0 if may_be_zero(name) else 0.1 * value)
             hi = max(value + sigmas * se, lo + 1e-9 * max(abs(value), 1.0))
             box[name] = (lo, hi)
     except (OSError, UnicodeDecodeError, json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"--uncertain-from: {path} is not a readable fjsac-identify result "
                          f"({type(exc).__name__}: {exc})") from None
-    for a, b in _CLASHES:
-        if a in box and b in box:
-            raise ValueError(f"--uncertain-from: {path} fits both {a} and {b}")
+    check_names(box, f"--uncertain-from: {path} fits")
     return box
 
-
-def _base_value(name: str, base: PlantParams) -> float:
-    if name == "motor_inertia":
-        return float(np.sqrt(np.prod(np.asarray(base.motor_inertias))))
-    if name.startswith("motor_inertia"):
-        return float(np.asarray(base.motor_inertias)[int(name[-1]) - 1])
-    return float(np.asarray(base.link_masses)[int(name[-1]) - 1])
