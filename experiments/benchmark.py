@@ -93,7 +93,7 @@ def sweep_probe(points: int) -> dict[str, float]:
 
 def run_sweep_scaling(points: list[int], out: Path) -> list[dict[str, float]]:
     """Throughput and peak memory of ``fj.sweep`` for each point count; writes sweep_scaling.json."""
-    from fjsac_jax.gains import write_json_atomic
+    from fjsac_jax.files import write_json_atomic
 
     rows = []
     for n in points:
@@ -297,7 +297,7 @@ def _dtype_entry(dtype: str, plant, gains, duration: float, repeats: int, batche
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Measure everything; returns the bench.json content."""
     import fjsac_jax as fj
-    from fjsac_jax.gains import write_json_atomic
+    from fjsac_jax.files import write_json_atomic
     from fjsac_jax.numpy_reference import reference_simulate
     from fjsac_jax.simulate import TRACE_COUNT  # noqa: F401  (imported to warm the module)
 

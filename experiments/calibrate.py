@@ -124,7 +124,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     """Fit, analyse and write ``calibration.json`` / ``calibration.md`` / ``calibration.png``."""
     import jax
 
-    from fjsac_jax.gains import write_json_atomic
+    from fjsac_jax.files import write_json_atomic
 
     from .reproduce import claims, run_cases
 

@@ -224,7 +224,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     """Run every method over the seeds and write compare.json / compare.png / report.md."""
     import jax
 
-    from fjsac_jax.gains import write_json_atomic
+    from fjsac_jax.files import write_json_atomic
     from tuning.losses import LossWeights
     from tuning.objective import make_objective
     from tuning.run import setup

@@ -213,7 +213,7 @@ def run(out: Path, beta: float, dt: float, duration: float, beta_one: bool,
     ``plant_file`` (``--plant``) replaces the SPEC §1 arm; each case still sets the stiffness.
     """
     import fjsac_jax as fj
-    from fjsac_jax.gains import write_json_atomic
+    from fjsac_jax.files import write_json_atomic
 
     plant = plant_from_option(plant_file)
     trajectory = fj.path_from_option(path, duration, plant)

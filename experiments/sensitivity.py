@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     """Compute, check, plot and save; returns the ``sensitivity.json`` content."""
     import jax
 
-    from fjsac_jax.gains import write_json_atomic
+    from fjsac_jax.files import write_json_atomic
 
     if args.num < 2 or not 0 < args.k_min < args.k_max:
         raise ValueError(f"need --num >= 2 and 0 < --k-min < --k-max, got {args.num}, {args.k_min}, {args.k_max}")

@@ -26,6 +26,7 @@ from typing import Any
 
 import numpy as np
 
+from .files import write_text_atomic
 from .gains import FEEDFORWARD_FIELDS, Gains, check_controller
 from .params import PlantParams
 from .stability import sampling_limit
@@ -529,14 +530,10 @@ def export_controller(spec: ControllerSpec, out_dir: str | os.PathLike[str]) -> 
     """Write the files of :data:`FILES` for ``spec`` into ``out_dir`` (each atomically); return their paths."""
     texts = render(spec)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     paths = []
     for name, text in texts.items():
-        path = out / name
-        tmp = out / f".{name}.tmp"
-        tmp.write_text(text)
-        os.replace(tmp, path)
-        paths.append(path)
+        write_text_atomic(out / name, text)
+        paths.append(out / name)
     return paths
 
 

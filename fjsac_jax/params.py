@@ -210,7 +210,7 @@ def save_plant(path: str | os.PathLike[str], plant: PlantParams) -> None:
     Example:
         >>> save_plant("arm.json", default_plant(stiffness=[420.0, 380.0]))  # doctest: +SKIP
     """
-    from .gains import write_json_atomic
+    from .files import write_json_atomic
 
     write_json_atomic(path, plant_to_dict(plant))
 

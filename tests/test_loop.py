@@ -258,7 +258,7 @@ def test_tuning_members_on_a_noisy_loop_use_fixed_train_keys_and_fresh_held_out_
     # One period of delay halves the sampled damping loop's limit: K_v h / J_m < 1, so K_v < 0.1 / 0.002 = 50.
     assert sampling_limit(0) == pytest.approx(2.0) and sampling_limit(1) == pytest.approx(1.0)
     assert loop["k_v_sampling_limit"] == pytest.approx(50.0)
-    start = stable_start(fj.paper_gains(), settings, fj.default_plant(), fj.SimConfig(control_period=2e-3,
+    start = stable_start(fj.paper_gains(), settings, fj.SimConfig(control_period=2e-3,
                                                                                             delay=1))
     np.testing.assert_allclose(start.k_v, [25.0, 25.0])
     members = build_members(settings)

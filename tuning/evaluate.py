@@ -261,12 +261,6 @@ def evaluate_held_out(paper_gains: Gains, tuned_gains: Gains, held: HeldOutSet, 
                             held_out_metrics(tuned_gains, held, config), held, requirements)
 
 
-def worst_over_paths(held: dict[str, Any], key: str, which: str = "ratios") -> float:
-    """The largest tuned / paper ratio of ``key`` over the paths (``which="ratios"``), NaN-skipping."""
-    values = [p[which][key] for p in held["paths"] if not np.isnan(p[which][key])]
-    return max(values) if values else float("nan")
-
-
 #: Rows of ``evaluation.md``: summary key, label, unit scale, unit.
 _MD_ROWS = (
     ("worst_overshoot", "worst corner overshoot", 1e3, "mm"),

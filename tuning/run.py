@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import platform
 import sys
 import time
 from pathlib import Path
@@ -12,12 +11,13 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
+from fjsac_jax.commands.common import versions
 from fjsac_jax.commands.flags import plant_from_option
 from fjsac_jax.loop import describe_loop
 from fjsac_jax.named import PARAMETERS
 
 from .losses import LossWeights
-from .spec import TuneSpec, loop_of
+from .spec import DT, TuneSpec, loop_of
 
 
 def build_parametrization(spec: TuneSpec, init, base, dt: float):
@@ -49,24 +49,6 @@ def _floors(spec: TuneSpec, base) -> dict[str, float]:
     return {f"k_v[{i}]": float(v) for i, v in enumerate(values)}
 
 
-def _versions() -> dict[str, str]:
-    import jax
-    import optax
-
-    import fjsac_jax
-
-    out = {"fjsac_jax": fjsac_jax.__version__, "jax": jax.__version__, "optax": optax.__version__,
-           "numpy": np.__version__, "python": platform.python_version(), "platform": platform.platform(),
-           "devices": [str(d) for d in jax.devices()]}
-    try:
-        import cma
-
-        out["cma"] = cma.__version__
-    except ImportError:
-        pass
-    return out
-
-
 def loss_definition(spec: TuneSpec, members, param, objective) -> dict[str, Any]:
     """What the loss is, in full: members, normalisation, aggregation, weights, limits, parametrisation."""
     lower, upper = param.theta_bounds()
@@ -85,7 +67,7 @@ def loss_definition(spec: TuneSpec, members, param, objective) -> dict[str, Any]
         "parametrisation": {"free": param.names, "tie": spec.tie, "span": spec.span,
                             "kv_floor": spec.kv_floor, "log_bounds": [lower.tolist(), upper.tolist()]},
         "simulation": {"duration": spec.duration, "save_every": spec.save_every,
-                       "beta": spec.beta, "dt": 1e-3},
+                       "beta": spec.beta, "dt": DT},
         "loop": spec.loop or "ideal (SPEC §6)",
     }
 
@@ -108,7 +90,7 @@ def setup(spec: TuneSpec) -> TuneSetup:
     config = spec.sim_config()
     base = plant_from_option(spec.plant)
     paper = _start_gains(spec)
-    init = stable_start(paper, spec, base, config)
+    init = stable_start(paper, spec, config)
     param = build_parametrization(spec, init, base, config.dt)
     return TuneSetup(config, base, paper, init, param, build_members(spec, base))
 
@@ -136,7 +118,7 @@ def tune(spec: TuneSpec, out: str | Path, resume: bool = False, started: float |
         KeyboardInterrupt: after saving the best gains so far (continue with ``resume=True``).
     """
     import fjsac_jax as fj
-    from fjsac_jax.gains import write_json_atomic
+    from fjsac_jax.files import write_json_atomic
 
     from .objective import make_objective
 
@@ -153,7 +135,7 @@ def tune(spec: TuneSpec, out: str | Path, resume: bool = False, started: float |
     arm = {"file": spec.plant, "values": fj.plant_to_dict(s.base)}
     write_json_atomic(out / "run.json", {"settings": spec.to_json(), "plant": arm,
                                          "loss": loss_definition(spec, s.members, s.param, objective),
-                                         "versions": _versions(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+                                         "versions": versions(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
     result, first_step = _optimise(spec, s, objective, out, resume, started)
     tune_seconds = time.perf_counter() - t0
     tuned = s.param.to_gains(jax.numpy.asarray(result.best_theta))
@@ -175,7 +157,7 @@ def tune(spec: TuneSpec, out: str | Path, resume: bool = False, started: float |
 def _optimise(spec: TuneSpec, s: TuneSetup, objective, out: Path, resume: bool, started: float):
     """The optimiser's run, saving gains, history and checkpoints as it goes; ``(result, [first step s])``."""
     import fjsac_jax as fj
-    from fjsac_jax.gains import write_json_atomic
+    from fjsac_jax.files import write_json_atomic
 
     from .optimizer import TuneResult, run_tuning
 
@@ -232,7 +214,7 @@ def _start_gains(spec: TuneSpec):
     return init
 
 
-def stable_start(paper, spec: TuneSpec, base, config):
+def stable_start(paper, spec: TuneSpec, config):
     """The start of the tune: the paper's (or --init-gains) gains, K_v brought under a sampled loop's limit.
 
     A control period h with a delay of D periods keeps the motor-damping loop stable only while
@@ -268,7 +250,7 @@ def _loop_summary(spec: TuneSpec) -> dict[str, Any] | None:
     if loop is None:
         return None
 
-    text = describe_loop(loop_of(spec), loop["control_period"], loop["delay"], 1e-3)
+    text = describe_loop(loop_of(spec), loop["control_period"], loop["delay"], DT)
     return {**loop, "description": text,
             "reference": "paper gains on the ideal loop (SPEC §6); tuned gains on this loop with fresh noise keys "
                          f"(stream {loop['key_streams']['held_out']} of seed {loop['seed']})"}
@@ -303,7 +285,7 @@ def _pareto(out: Path, spec: TuneSpec, objective, param, weights, members, init,
     import jax
 
     import fjsac_jax as fj
-    from fjsac_jax.gains import write_json_atomic
+    from fjsac_jax.files import write_json_atomic
 
     from .evaluate import compare_held_out, held_out_metrics
     from .optimizer import run_tuning

@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from fjsac_jax.commands.flags import parse_k_list, parse_k_range, plant_from_option
+from fjsac_jax.config import SimConfig
 from fjsac_jax.stability import sampling_limit
 
 from .members import GUARD_FACTORS, default_held_out_paths, held_out_stiffness, train_stiffness
@@ -45,6 +46,8 @@ DEFAULT_ITERATIONS = {"population": 60, "adam": 120, "cmaes": 150}
 #: (see ``docs/tuner_research.md``).
 UNCERTAIN_OVERSHOOT_WEIGHT = 2.0
 
+#: The integration step of every tune (SPEC §6; fjsac-tune has no --dt).
+DT = SimConfig().dt
 #: Key streams of a noisy loop's draws (see fjsac_jax.loop.member_keys): train sample s, guards, held-out.
 TRAIN_KEY_STREAM, GUARD_KEY_STREAM, HELD_OUT_KEY_STREAM = 100, 200, 300
 #: Fields a ``run.json`` of an older version may lack, with the value they then had.
@@ -320,7 +323,7 @@ def _loop_settings(args: argparse.Namespace) -> dict[str, Any] | None:
     """The realistic loop of the flags, as JSON-ready settings (None: the ideal loop)."""
     from fjsac_jax.commands.flags import loop_from_args
 
-    loop, config, _ = loop_from_args(args, 1e-3)
+    loop, config, _ = loop_from_args(args, DT)
     if loop is None and "control_period" not in config and not config["delay"]:
         if args.noise_samples is not None:
             raise ValueError("--noise-samples needs a noisy loop (--noise or --disturbance)")
@@ -330,7 +333,7 @@ def _loop_settings(args: argparse.Namespace) -> dict[str, Any] | None:
     samples = args.noise_samples if args.noise_samples is not None else (2 if noisy else 1)
     if samples < 1:
         raise ValueError(f"--noise-samples must be >= 1, got {samples}")
-    h = config.get("control_period") or 1e-3
+    h = config.get("control_period") or DT
     inertia = float(np.min(np.asarray(plant_from_option(args.plant).motor_inertias)))
     return {"settings": None if loop is None else {k: np.asarray(v).tolist() for k, v in loop._asdict().items()},
             "control_period": config.get("control_period"), "delay": config["delay"], "noise_samples": samples,

@@ -29,7 +29,21 @@ def versions() -> dict[str, str]:
         "numpy": np.__version__, "matplotlib": matplotlib.__version__,
         "python": platform.python_version(), "platform": platform.platform(),
         "devices": [str(d) for d in jax.devices()],
+        **_optional_versions(),
     }
+
+
+def _optional_versions() -> dict[str, str]:
+    """Versions of the optional packages that are installed (pycma, Optuna)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in ("cma", "optuna"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            pass
+    return out
 
 
 def run_cli(prog: str, parser, run, argv: list[str] | None, show: str | None = None,

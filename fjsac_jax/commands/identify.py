@@ -147,7 +147,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     """Fit, check the loop, analyse the residuals, then write plant.json, identification.json / .md and figures."""
     import fjsac_jax as fj
 
-    from ..gains import write_json_atomic
+    from ..files import write_json_atomic
     from ..identify import plant_with, start_values
     from ..loopcheck import rate_warnings
 

@@ -248,7 +248,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     """
     import fjsac_jax as fj
 
-    from ..gains import write_json_atomic
+    from ..files import write_json_atomic
     from ..progress import Progress
 
     out = Path(args.out)
@@ -359,7 +359,7 @@ class PartialStore:
         if folder.exists():
             shutil.rmtree(folder)
         folder.mkdir(parents=True)
-        from ..gains import write_json_atomic
+        from ..files import write_json_atomic
 
         write_json_atomic(manifest, {"fingerprint": fingerprint})
 
