@@ -35,6 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--grad-batches", type=int, nargs="*", default=None,
                    help="batch sizes of the value_and_grad items (default 1 16)")
     p.add_argument("--no-numpy", action="store_true", help="skip the NumPy-reference baseline")
+    p.add_argument("--float64-only", action="store_true", help="skip the float32 column (and its accuracy row)")
     p.add_argument("--sweep-scaling", type=int, nargs="+", metavar="N",
                    help="only measure fj.sweep throughput and peak RSS for these point counts "
                    "(each in a fresh subprocess), e.g. 1 64 256 4096")
@@ -120,7 +121,7 @@ def _probe_subprocess(batch: int, remat: bool, duration: float, dtype: str) -> f
     return json.loads(out.stdout.strip().splitlines()[-1])["peak_rss_mb"]
 
 
-def accuracy_table(duration: float, quick: bool = False) -> dict[str, Any]:
+def accuracy_table(duration: float, quick: bool = False, float32: bool = True) -> dict[str, Any]:
     """Overshoot and path error of cheaper settings against float64 at dt = 0.1 ms.
 
     ``quick`` (tests) checks only the dt = 1 ms settings, whose programs the
@@ -137,7 +138,7 @@ def accuracy_table(duration: float, quick: bool = False) -> dict[str, Any]:
     log("accuracy of dt / float32 against float64, dt = 0.1 ms")
     ref_o, ref_y, ref_t = run_at(1e-4, "float64")
     table = {}
-    settings = ((1e-3, "float64"), (1e-3, "float32"))
+    settings = ((1e-3, "float64"), (1e-3, "float32")) if float32 else ((1e-3, "float64"),)
     for dt, dtype in settings if quick else (*settings, (5e-4, "float64"), (1.5e-3, "float64")):
         o, y, t = run_at(dt, dtype)
         stride = round(dt / 1e-4)
@@ -311,10 +312,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                               "machine": {"cpu": platform.processor() or platform.machine(),
                                           "cores": os.cpu_count(), **versions()}}
     plant, gains = fj.default_plant(350.0), fj.paper_gains()
-    for dtype in ("float64", "float32"):
+    for dtype in ("float64",) if args.float64_only else ("float64", "float32"):
         result[dtype] = _dtype_entry(dtype, plant, gains, duration, repeats, batches, grad_batches)
     result["realistic_loop"] = realistic_loop_timing(duration, repeats, None if quick else 256)
-    result["accuracy"] = accuracy_table(duration, quick)
+    result["accuracy"] = accuracy_table(duration, quick, float32=not args.float64_only)
     log("exported C controller: one step")
     result["exported_c_step"] = exported_step_timing(quick)
     mem_b = grad_batches[0] if quick else 16  # memory is reported for B = 16
@@ -345,8 +346,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
 def _print_table(r: dict[str, Any]) -> None:
     print(f"\nfjsac_jax benchmark: {r['steps']} steps ({r['duration_s']:g} s), median of {r['repeats']}, "
           f"{r['machine']['cores']} cores, jax {r['machine']['jax']}")
-    print(f"{'item':44s} {'float64':>14s} {'float32':>14s}")
-    row = lambda label, f: print(f"{label:44s} {f('float64'):>14s} {f('float32'):>14s}")  # noqa: E731
+    dtypes = [d for d in ("float64", "float32") if d in r]
+    print(f"{'item':44s}" + "".join(f" {d:>14s}" for d in dtypes))
+    row = lambda label, f: print(f"{label:44s}" + "".join(f" {f(d):>14s}" for d in dtypes))  # noqa: E731
     row("one rollout [s]", lambda d: f"{r[d]['single']['seconds']:.4f}")
     row("one rollout [µs/step]", lambda d: f"{r[d]['single']['us_per_step']:.3f}")
     row("compile + first rollout [s]", lambda d: f"{r[d]['single']['compile_plus_first_run_s']:.2f}")

@@ -46,10 +46,12 @@ def test_calibrate_quick(tmp_path):
 def test_benchmark_quick_writes_valid_json(tmp_path):
     from experiments import benchmark
 
-    # One batch and one gradient size keep the compilations (most of the test's time) few.
-    assert benchmark.main(["--quick", "--batches", "2", "--grad-batches", "1", "--out", str(tmp_path)]) == 0
+    # One batch, one gradient size and one float type keep the compilations (most of the test's time) few.
+    assert benchmark.main(["--quick", "--batches", "2", "--grad-batches", "1", "--float64-only",
+                           "--out", str(tmp_path)]) == 0
     data = json.loads((tmp_path / "bench.json").read_text())
-    for dtype in ("float64", "float32"):
+    assert "float32" not in data and set(data["accuracy"]["settings"]) == {"dt=0.001,float64"}
+    for dtype in ("float64",):
         assert data[dtype]["single"]["seconds"] > 0
         assert set(data[dtype]["batched"]) == {"2"}
         assert data[dtype]["grad"]["1"]["ratio"] > 0
