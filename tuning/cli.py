@@ -91,6 +91,10 @@ def _add_member_options(p: argparse.ArgumentParser) -> None:
                    "loss is a deterministic function of the gains; default 2 with noise or a disturbance, else 1); "
                    "the held-out check draws fresh keys")
     add_loop_options(p, seed=False)
+    p.add_argument("--ideal-first", default="auto", metavar="auto|N",
+                   help="on a realistic loop, tune N steps on the ideal loop first and start the tune on the stated "
+                   "loop from those gains (a curriculum). auto (the default): unless --init-gains, half the method's "
+                   "steps on the ideal loop and the other half on the stated loop (population: 30 + 30); 0: none")
 
 
 def _add_loss_options(p: argparse.ArgumentParser) -> None:

@@ -326,6 +326,10 @@ def write_evaluation_markdown(path, evaluation: dict[str, Any], paper_gains: Gai
         lines += [f"**The loop:** {evaluation['loop']['description']}. The paper column is the "
                   f"{evaluation['loop']['reference']}: what tuning gives back on this loop against what the paper "
                   "promised on a perfect one.", ""]
+    if evaluation.get("ideal_first"):
+        lines += [f"**A curriculum:** {evaluation['ideal_first']} steps on the ideal loop first, from the paper's "
+                  "gains; their result started the tune on this loop (`--ideal-first`; the first stage's files are "
+                  "in `ideal_stage/`).", ""]
     reqs = held.get("requirements") or {}
     if reqs:
         verdict = "met on every path" if held["requirements_met"] else "**not met** on every path"

@@ -83,14 +83,18 @@ class TuneSetup(NamedTuple):
     members: Any  # Members: train, guards, held out
 
 
-def setup(spec: TuneSpec) -> TuneSetup:
-    """The config, arm, start, parametrisation and members of ``spec`` (shared by :func:`tune` and fjsac-compare)."""
+def setup(spec: TuneSpec, start=None) -> TuneSetup:
+    """The config, arm, start, parametrisation and members of ``spec`` (shared by :func:`tune` and fjsac-compare).
+
+    ``start``: gains to start from instead of the paper's (or ``--init-gains``), which stay the
+    reference the held-out check compares with (the curriculum's second stage).
+    """
     from .members import build_members
 
     config = spec.sim_config()
     base = plant_from_option(spec.plant)
     paper = _start_gains(spec)
-    init = stable_start(paper, spec, config)
+    init = stable_start(paper if start is None else start, spec, config)
     param = build_parametrization(spec, init, base, config.dt)
     return TuneSetup(config, base, paper, init, param, build_members(spec, base))
 
@@ -124,7 +128,7 @@ def tune(spec: TuneSpec, out: str | Path, resume: bool = False, started: float |
 
     out = Path(out)
     started = time.perf_counter() if started is None else started
-    s = setup(spec)
+    s = setup(spec, _ideal_stage(spec, out, resume, started) if spec.ideal_first else None)
     print(f"fjsac-tune: {spec.controller}, {s.param.size} free gains, {s.members.description}, method "
           f"{spec.method}, {spec.iterations} {'generations' if spec.method == 'cmaes' else 'iterations'} -> {out}",
           file=sys.stderr)
@@ -152,6 +156,30 @@ def tune(spec: TuneSpec, out: str | Path, resume: bool = False, started: float |
     if spec.pareto:
         _pareto(out, spec, objective, s.param, LossWeights(**spec.weights), s.members, s.init, eval_config)
     return TuneOutcome(spec, tuned, evaluation, result, out)
+
+
+#: The folder (under the run's) of the curriculum's ideal-loop stage.
+IDEAL_STAGE = "ideal_stage"
+
+
+def _ideal_stage(spec: TuneSpec, out: Path, resume: bool, started: float):
+    """The curriculum's first stage: ``spec`` on the ideal loop for ``spec.ideal_first`` steps; its best gains.
+
+    Its gains, history and checkpoint go to ``out/ideal_stage``; a resumed run continues (or reuses) it.
+    """
+    from .checkpoint import CHECKPOINT_NAME
+    from .objective import make_objective
+
+    stage = spec.replace(loop=None, iterations=spec.ideal_first, ideal_first=0, pareto=0, time_budget=None)
+    folder = out / IDEAL_STAGE
+    s = setup(stage)
+    print(f"fjsac-tune: stage 1 of 2, the ideal loop, {stage.iterations} steps -> {folder}", file=sys.stderr)
+    objective = make_objective(s.param, s.members.train, s.config, aggregate_method=stage.aggregate,
+                               temperature=stage.softmax_temperature, alpha=stage.cvar_alpha, guards=s.members.guards)
+    folder.mkdir(parents=True, exist_ok=True)
+    result, _ = _optimise(stage, s, objective, folder, resume and (folder / CHECKPOINT_NAME).exists(), started)
+    print("fjsac-tune: stage 2 of 2, the stated loop, from the ideal stage's gains", file=sys.stderr)
+    return s.param.to_gains(jax.numpy.asarray(result.best_theta))
 
 
 def _optimise(spec: TuneSpec, s: TuneSetup, objective, out: Path, resume: bool, started: float):
@@ -238,6 +266,7 @@ def _evaluation(spec: TuneSpec, held: dict[str, Any], tune_seconds: float, resul
         "k_range": spec.k_range, "train_k": spec.train_k, "uncertain": spec.uncertain,
         "samples": spec.samples, "seed": spec.seed,
         "start_gains": spec.init_gains or "paper",
+        "ideal_first": spec.ideal_first,
         "paper": first["paper"], "tuned": first["tuned"], "ratios": first["ratios"],
         "held_out": held, "tune_seconds": tune_seconds, "iterations_done": len(result.history),
         "loop": _loop_summary(spec),

@@ -51,7 +51,7 @@ DT = SimConfig().dt
 #: Key streams of a noisy loop's draws (see fjsac_jax.loop.member_keys): train sample s, guards, held-out.
 TRAIN_KEY_STREAM, GUARD_KEY_STREAM, HELD_OUT_KEY_STREAM = 100, 200, 300
 #: Fields a ``run.json`` of an older version may lack, with the value they then had.
-_ADDED_FIELDS = {"time_budget": None, "require": {}, "tie": [], "kv_floor": None, "plant": None}
+_ADDED_FIELDS = {"time_budget": None, "require": {}, "tie": [], "kv_floor": None, "plant": None, "ideal_first": 0}
 #: Fields every ``run.json`` has.
 _REQUIRED_FIELDS = ("controller", "train_k", "eval_k", "iterations", "weights", "paths", "eval_paths", "method")
 
@@ -88,6 +88,8 @@ class TuneSpec:
         uncertain: the box of ``--uncertain`` (None: stiffness only); uncertain_from: its source.
         train_samples, eval_samples: plants drawn from the box; samples: the drawn plants.
         loop: the realistic loop (settings, control period, delay, noise keys), None: the ideal loop.
+        ideal_first: on a realistic loop, the steps of a first stage on the ideal loop whose gains
+            start the tune on the stated loop (a curriculum; 0: none).
     """
 
     controller: str
@@ -128,6 +130,7 @@ class TuneSpec:
     eval_samples: int | None = None
     samples: dict[str, Any] | None = None
     loop: dict[str, Any] | None = None
+    ideal_first: int = 0
 
     def to_json(self) -> dict[str, Any]:
         """The JSON-ready settings (``run.json``'s ``settings``)."""
@@ -246,8 +249,33 @@ def spec_from_args(args: argparse.Namespace) -> TuneSpec:
     }
     settings.update(_uncertain_members(args))
     settings["loop"] = _loop_settings(args)
+    settings["ideal_first"] = _ideal_first(args, settings)
     _check_budget(settings)
     return TuneSpec(**settings)
+
+
+def _ideal_first(args: argparse.Namespace, settings: dict[str, Any]) -> int:
+    """``--ideal-first auto|N``: steps on the ideal loop before a realistic-loop tune (a curriculum; 0: none).
+
+    ``auto``: on a realistic loop without ``--init-gains``, half the method's default steps (the rest
+    of them, unless ``--iterations`` says otherwise, on the stated loop); otherwise none.
+    """
+    text = getattr(args, "ideal_first", "auto")
+    if text == "auto":
+        if settings["loop"] is None or settings["init_gains"]:
+            return 0
+        if args.iterations is None:
+            settings["iterations"] = 2 if settings["quick"] else DEFAULT_ITERATIONS[settings["method"]] // 2
+        return 2 if settings["quick"] else DEFAULT_ITERATIONS[settings["method"]] // 2
+    try:
+        steps = int(text)
+    except (TypeError, ValueError):
+        steps = -1
+    if steps < 0:
+        raise ValueError(f"--ideal-first takes auto or a number of steps >= 0, got {text!r}")
+    if steps and settings["loop"] is None:
+        raise ValueError("--ideal-first is a stage before a realistic loop: give the loop flags (--control-rate, ...)")
+    return steps
 
 
 def _stiffness_members(args: argparse.Namespace) -> dict[str, Any]:
