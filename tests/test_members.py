@@ -144,19 +144,21 @@ def test_a_tune_spec_survives_its_json_round_trip_and_matches_the_flags():
         TuneSpec.from_json({**tune_spec().to_json(), "colour": "red"})
 
 
-def test_a_realistic_tune_starts_with_an_ideal_loop_stage_unless_told_otherwise(tmp_path):
+def test_an_ideal_loop_stage_goes_only_before_a_realistic_loop_and_auto_halves_the_steps(tmp_path):
     from tuning import TuneSpec, tune_spec
 
     loop = {"control_rate": 500.0, "delay": 1, "noise": "pos=1e-3", "torque_limit": "30"}
-    spec = tune_spec(**loop)
+    assert (tune_spec(**loop).ideal_first, tune_spec(**loop).iterations) == (0, 60)  # the default is one stage
+    spec = tune_spec(**loop, ideal_first="auto")
     assert (spec.ideal_first, spec.iterations) == (30, 30)  # half the population's 60 steps on each loop
     assert TuneSpec.from_json(spec.to_json()) == spec
-    assert (tune_spec(**loop, quick=True).ideal_first, tune_spec(**loop, iterations=50).iterations) == (2, 50)
-    assert (tune_spec(**loop, ideal_first="0").ideal_first, tune_spec(**loop, ideal_first="0").iterations) == (0, 60)
-    assert tune_spec().ideal_first == 0  # the ideal loop needs no first stage
+    assert tune_spec(**loop, ideal_first="auto", quick=True).ideal_first == 2
+    assert tune_spec(**loop, ideal_first="auto", iterations=50).iterations == 50
+    assert (tune_spec(**loop, ideal_first="12").ideal_first, tune_spec(**loop, ideal_first="12").iterations) == (12, 60)
+    assert tune_spec(ideal_first="auto").ideal_first == 0  # the ideal loop needs no first stage
     gains = tmp_path / "g.json"
     fj.save_gains(gains, fj.paper_gains(), "DSAC")
-    assert tune_spec(**loop, init_gains=str(gains)).ideal_first == 0  # the user's start is kept
+    assert tune_spec(**loop, ideal_first="auto", init_gains=str(gains)).ideal_first == 0  # the user's start is kept
     with pytest.raises(ValueError, match="--ideal-first is a stage before a realistic loop"):
         tune_spec(ideal_first="5")
     with pytest.raises(ValueError, match="--ideal-first takes auto or a number"):

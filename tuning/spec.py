@@ -255,12 +255,12 @@ def spec_from_args(args: argparse.Namespace) -> TuneSpec:
 
 
 def _ideal_first(args: argparse.Namespace, settings: dict[str, Any]) -> int:
-    """``--ideal-first auto|N``: steps on the ideal loop before a realistic-loop tune (a curriculum; 0: none).
+    """``--ideal-first N|auto``: steps on the ideal loop before a realistic-loop tune (a curriculum; 0: none).
 
     ``auto``: on a realistic loop without ``--init-gains``, half the method's default steps (the rest
     of them, unless ``--iterations`` says otherwise, on the stated loop); otherwise none.
     """
-    text = getattr(args, "ideal_first", "auto")
+    text = getattr(args, "ideal_first", "0")
     if text == "auto":
         if settings["loop"] is None or settings["init_gains"]:
             return 0
