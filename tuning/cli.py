@@ -91,11 +91,13 @@ def _add_member_options(p: argparse.ArgumentParser) -> None:
                    "loss is a deterministic function of the gains; default 2 with noise or a disturbance, else 1); "
                    "the held-out check draws fresh keys")
     add_loop_options(p, seed=False)
-    p.add_argument("--ideal-first", default="0", metavar="N|auto",
-                   help="on a realistic loop, tune N steps on the ideal loop first and start the tune on the stated "
-                   "loop from those gains (a curriculum); auto: unless --init-gains, half the method's steps on the "
-                   "ideal loop and the other half on the stated loop (population: 30 + 30); default 0: none "
-                   "(docs/loop.md has both measured)")
+    p.add_argument("--ideal-first", default="0", metavar="N|auto", help=IDEAL_FIRST_HELP)
+
+
+#: ``--ideal-first`` (docs/loop.md has the curriculum measured beside the one-stage tune).
+IDEAL_FIRST_HELP = ("on a realistic loop, tune N steps on the ideal loop first and start the tune on the stated loop "
+                    "from those gains (a curriculum); auto: unless --init-gains, half the method's steps on each "
+                    "(population: 30 + 30); default 0: none")
 
 
 def _add_loss_options(p: argparse.ArgumentParser) -> None:
