@@ -149,9 +149,10 @@ def controller_spec(
     ratio = h / REFERENCE_STEP
     substeps = max(1, round(ratio)) if abs(ratio - round(ratio)) <= WHOLE * max(ratio, 1.0) else math.ceil(ratio)
     lengths = np.asarray(plant.link_lengths, float)
+    record = {"delay": delay, "motor_inertias": [float(v) for v in jm], "kv_bound": sampling_limit(delay),
+              **(provenance or {})}
     return ControllerSpec(controller, Gains(**arrays), (float(lengths[0]), float(lengths[1])), h, int(substeps),
-                          (float(limit[0]), float(limit[1])), float(omega_n), float(zeta), float(beta),
-                          dict(provenance or {}))
+                          (float(limit[0]), float(limit[1])), float(omega_n), float(zeta), float(beta), record)
 
 
 def _c_number(value: float) -> str:

@@ -18,7 +18,6 @@ from pathlib import Path
 from ..export import FILES, controller_spec, export_controller, provenance, spec_defaults_from_run
 from ..gains import CONTROLLERS, load_gains
 from ..params import plant_from_dict
-from ..stability import sampling_limit
 from .common import command_parser, help_text
 from .flags import add_plant_option, plant_from_option
 
@@ -85,11 +84,8 @@ def main(argv: list[str] | None = None) -> int:
         limit = args.torque_limit if args.torque_limit is not None else defaults.get("torque_limit", math.inf)
         beta = args.beta if args.beta is not None else defaults.get("beta", 0.0)
         plant = _plant(args, run)
-        prov = provenance(gains_path, run)
-        prov.update(delay=delay, motor_inertias=[float(v) for v in plant.motor_inertias],
-                    kv_bound=sampling_limit(delay) if isinstance(delay, int) and delay >= 0 else math.nan)
         spec = controller_spec(gains, controller, plant, period, torque_limit=limit, delay=delay, beta=beta,
-                               provenance=prov)
+                               provenance=provenance(gains_path, run))
         if args.check is not None and not (math.isfinite(args.check) and args.check > 0):
             raise ValueError(f"--check takes a horizon > 0 s, got {args.check}")
         paths = export_controller(spec, args.out)
