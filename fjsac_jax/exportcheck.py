@@ -69,24 +69,21 @@ class CController:
         self._lib.fjsac_init.argtypes = [ctypes.c_void_p, _DP]
         self._params = ctypes.addressof(ctypes.c_char.in_dll(self._lib, "FJSAC_GAINS"))
         self._state = (ctypes.c_double * _STATE_DOUBLES)()
-        self._lib.fjsac_init(self._state, _pointer(np.asarray(start, float)))
+        start = _contiguous(start)
+        self._lib.fjsac_init(self._state, start.ctypes.data_as(_DP))
 
     def step(self, desired, q, qd, qd_m, y=None) -> np.ndarray:
         """``fjsac_step``: the torques [N·m] of one instant."""
         tau = np.zeros(2)
-        arrays = [np.asarray(v, float) for v in (desired, q, qd, qd_m)]
-        self._lib.fjsac_step(self._state, self._params, *(_pointer(a) for a in arrays),
-                             None if y is None else _pointer(np.asarray(y, float)), _pointer(tau))
+        arrays = [_contiguous(v) for v in (desired, q, qd, qd_m)]  # alive (locals) until the call returns
+        measured = None if y is None else _contiguous(y)
+        self._lib.fjsac_step(self._state, self._params, *(a.ctypes.data_as(_DP) for a in arrays),
+                             None if measured is None else measured.ctypes.data_as(_DP), tau.ctypes.data_as(_DP))
         return tau
 
 
-def _pointer(a: np.ndarray):
-    a = np.ascontiguousarray(a, dtype=float)
-    _KEEP.append(a)  # alive until the call returns (cleared by the next loop)
-    return a.ctypes.data_as(_DP)
-
-
-_KEEP: list[np.ndarray] = []
+def _contiguous(a) -> np.ndarray:
+    return np.ascontiguousarray(np.asarray(a, float))
 
 
 def python_controller(folder: str | Path, start) -> Any:
@@ -138,7 +135,6 @@ def closed_loop_torques(controller, plant: PlantParams, config: SimConfig, traje
         q, qd, qd_m = history[0][0:2], history[0][2:4], history[0][4:6]
         y = _end_effector(plant, q, qd) if measure_y else None
         taus[c] = controller.step(desired[c], q, qd, qd_m, y)
-        _KEEP.clear()
         x = advance(x, jnp.asarray(taus[c]))
     return taus
 
