@@ -1,4 +1,4 @@
-"""User paths: the ``--path`` option (square, circle or a CSV file) and the reach check.
+"""User paths: the ``--path`` option (square, circle, a random polyline or a CSV file) and the reach check.
 
 A CSV path has a header naming the columns ``t, x, y`` (any order) and one
 waypoint per row: the desired point moves along straight segments between
@@ -139,12 +139,84 @@ def load_path_csv(path: str | Path, plant: PlantParams | None = None) -> Traject
     return trajectory
 
 
+#: Prefix of a ``--path`` value naming a random polyline by its seed (``random:7``).
+RANDOM = "random:"
+#: Random polylines stay in this band of radii about the base [m] (the square's sides run at 6.3–8.9 m,
+#: the circle at 6 m; the arm reaches 12.6 m, and |sin q2| ≥ 0.2 holds from 1.3 to 12.5 m).
+RANDOM_RADII = (4.0, 10.5)
+#: Corners of a random polyline: at most this many, at least enough that no side is longer than
+#: :data:`RANDOM_LONGEST_SEGMENT` on average; each a turn of 20°–160° either way.
+RANDOM_MAX_CORNERS = 5
+#: Longest mean segment of a random polyline in time [s] (the square's sides take 15 s).
+RANDOM_LONGEST_SEGMENT = 16.0
+#: No segment of a random polyline is shorter than this in time [s] (the corners' transients settle).
+RANDOM_MIN_SEGMENT = 5.0
+
+
+def random_polyline(seed: int, duration: float = 60.0, speed: float = SQUARE_SPEED,
+                    plant: PlantParams | None = None) -> Trajectory:
+    """A random polyline of the square's family: ``duration`` seconds at ``speed``, drawn from ``seed``.
+
+    It starts at rest at a random point of the band :data:`RANDOM_RADII` and turns by 20°–160°, left or
+    right (sharp and shallow corners, both directions), at random times: 3–5 corners over 60 s, no
+    segment shorter than :data:`RANDOM_MIN_SEGMENT`, every point in the band. The same seed gives the
+    same path.
+
+    Raises:
+        ValueError: for a seed that is not an integer >= 0, or a duration under 15 s (two corners).
+    """
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise ValueError(f"a random path's seed must be an integer >= 0, got {seed!r}")
+    if not duration >= 3 * RANDOM_MIN_SEGMENT:
+        raise ValueError(f"a random path needs a duration of at least {3 * RANDOM_MIN_SEGMENT:g} s, got {duration!r}")
+    rng = np.random.default_rng([int(seed), 0x9A7])
+    fewest = max(2, math.ceil(duration / RANDOM_LONGEST_SEGMENT) - 1)
+    most = min(max(fewest, RANDOM_MAX_CORNERS), int(duration // RANDOM_MIN_SEGMENT) - 1)
+    corners = int(rng.integers(min(fewest, most), most + 1))
+    waypoints = None
+    while waypoints is None:
+        times = _segment_times(rng, corners + 1, duration)
+        waypoints = _random_walk(rng, speed * np.diff(times))
+    trajectory = polyline_trajectory(waypoints, times, corners="all")
+    check_reach(trajectory, plant, source=f"random path {seed}")
+    return trajectory
+
+
+def _segment_times(rng: np.random.Generator, segments: int, duration: float) -> np.ndarray:
+    """Arrival times of ``segments`` segments over ``duration``, none shorter than the minimum."""
+    spare = duration - segments * RANDOM_MIN_SEGMENT
+    lengths = RANDOM_MIN_SEGMENT + spare * rng.dirichlet(np.full(segments, 2.0))
+    return np.concatenate([[0.0], np.cumsum(lengths)[:-1], [duration]])
+
+
+def _random_walk(rng: np.random.Generator, lengths: np.ndarray, tries: int = 64) -> np.ndarray | None:
+    """Waypoints of segments of ``lengths``, turning 20°–160° at each corner, inside the band (None: none found)."""
+    lo, hi = RANDOM_RADII
+    radius, angle = rng.uniform(lo + 1.0, hi - 1.0), rng.uniform(0.0, 2.0 * np.pi)
+    points = [radius * np.array([np.cos(angle), np.sin(angle)])]
+    heading = rng.uniform(0.0, 2.0 * np.pi, tries)  # the first segment: any direction
+    for length in lengths:
+        start = points[-1]
+        ends = start + length * np.stack([np.cos(heading), np.sin(heading)], axis=1)
+        d = ends - start
+        s = np.clip(-(d @ start) / (length * length), 0.0, 1.0)
+        near = np.linalg.norm(start + s[:, None] * d, axis=1)
+        far = np.linalg.norm(ends, axis=1)
+        ok = np.flatnonzero((near >= lo) & (far <= hi))
+        if not ok.size:
+            return None
+        points.append(ends[ok[0]])
+        turns = rng.choice([-1.0, 1.0], tries) * np.radians(rng.uniform(20.0, 160.0, tries))
+        heading = heading[ok[0]] + turns
+    return np.asarray(points)
+
+
 #: Suffix of a ``--path`` value that runs the path backwards (``square:reversed`` is the square clockwise).
 REVERSED = ":reversed"
 
 
 def path_from_option(text: str, duration: float, plant: PlantParams | None = None) -> Trajectory:
-    """The trajectory of a ``--path`` value: ``square``, ``circle`` or a CSV file name.
+    """The trajectory of a ``--path`` value: ``square``, ``circle``, ``random:SEED`` or a CSV file name.
 
     Each may be followed by ``:reversed``: the same path run backwards in the same time.
 
@@ -157,9 +229,14 @@ def path_from_option(text: str, duration: float, plant: PlantParams | None = Non
         return square_trajectory()
     if text == "circle":
         return circle_path(duration)
+    if text.startswith(RANDOM) and not Path(text).is_file():
+        seed = text[len(RANDOM):]
+        if not seed.isdigit():
+            raise ValueError(f"--path {text!r}: a random path is random:SEED with SEED an integer >= 0")
+        return random_polyline(int(seed), duration, plant=plant)
     if not Path(text).is_file():
-        raise ValueError(f"--path must be one of {BUILTIN_PATHS} or a CSV file with columns t,x,y (each optionally "
-                         f"followed by {REVERSED}); {text!r} is neither")
+        raise ValueError(f"--path must be one of {BUILTIN_PATHS}, random:SEED or a CSV file with columns t,x,y "
+                         f"(each optionally followed by {REVERSED}); {text!r} is neither")
     return load_path_csv(text, plant)
 
 

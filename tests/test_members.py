@@ -163,3 +163,44 @@ def test_an_ideal_loop_stage_goes_only_before_a_realistic_loop_and_auto_halves_t
         tune_spec(ideal_first="5")
     with pytest.raises(ValueError, match="--ideal-first takes auto or a number"):
         tune_spec(**loop, ideal_first="-1")
+
+
+def test_random_tasks_and_validation_tasks_are_drawn_apart_from_the_range_and_listed():
+    from tuning.members import build_members
+    from tuning.spec import tune_spec
+
+    spec = tune_spec(k_range="200:600", random_paths=3, validation=2, quick=True)
+    assert (spec.random_paths, spec.validation_tasks) == (3, 2)
+    members = build_members(spec)
+    table = members.table
+    train = [r for r in table if r["role"] == "train"]
+    validation = [r for r in table if r["role"] == "validation"]
+    assert len(validation) == 2 and fj.scenario_size(members.validation) == 2
+    random_train = [r for r in train if r["path"].startswith("random:")]
+    assert len(random_train) == 3 and fj.scenario_size(members.train) == len(train)
+    labels = {r["path"] for r in random_train} | {r["path"] for r in validation}
+    assert len(labels) == 5  # no task shared between train and validation
+    for r in random_train + validation:
+        assert 200.0 <= r["stiffness"][0] <= 600.0 and r["stiffness"][0] == r["stiffness"][1]
+    # The same spec draws the same tasks; another seed other ones.
+    assert build_members(spec).table == table
+    other = build_members(tune_spec(k_range="200:600", random_paths=3, validation=2, quick=True, seed=1)).table
+    assert {r["path"] for r in other if r["role"] != "train" or r["path"].startswith("random:")}.isdisjoint(labels)
+    # Quick runs have no guards; a full run guards every random task's path at the softest guard stiffness.
+    assert not [r for r in table if r["role"] == "guard"]
+    full = build_members(tune_spec(k_range="200:600", random_paths=2))
+    task_paths = [r["path"] for r in full.table if r["role"] == "train" and r["path"].startswith("random:")]
+    guards = [(r["path"], r["stiffness"]) for r in full.table if r["role"] == "guard"]
+    assert guards == [("square", [120.0, 120.0]), ("square", [840.0, 840.0])] + [(p, [120.0, 120.0])
+                                                                                  for p in task_paths]
+    assert fj.scenario_size(full.guards) == 4 and full.validation is None
+
+
+@pytest.mark.parametrize("options, message", [({"random_paths": -1}, "--random-paths"),
+                                              ({"validation": 1, "validate_every": 0}, "--validate-every"),
+                                              ({"patience": 2}, "--validation N")])
+def test_task_options_are_checked(options, message):
+    from tuning.spec import tune_spec
+
+    with pytest.raises(ValueError, match=message):
+        tune_spec(**options)

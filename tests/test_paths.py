@@ -124,3 +124,50 @@ def test_sweep_cli_on_the_circle_writes_no_overshoot_columns(tmp_path):
     data = json.loads((out / "sweep.json").read_text())
     assert data["path"] == "circle"
     assert data["gain_sets"]["paper DSAC"]["metrics"]["corner_overshoots"] == [[], []]
+
+
+def test_random_paths_stay_in_their_band_turn_between_20_and_160_degrees_and_repeat_by_seed():
+    from fjsac_jax.paths import RANDOM_MIN_SEGMENT, RANDOM_RADII, SQUARE_SPEED, path_from_option, random_polyline
+
+    lo, hi = RANDOM_RADII
+    turns, corner_counts = [], set()
+    for seed in range(40):
+        path = random_polyline(seed, 60.0)
+        wp, ts = np.asarray(path.waypoints), np.asarray(path.times)
+        assert ts[0] == 0.0 and abs(ts[-1] - 60.0) < 1e-9 and np.all(np.diff(ts) >= RANDOM_MIN_SEGMENT - 1e-9)
+        speeds = np.linalg.norm(np.diff(wp, axis=0), axis=1) / np.diff(ts)
+        np.testing.assert_allclose(speeds, SQUARE_SPEED, rtol=1e-12)
+        # Dense points along every segment (not the generator's closest-point formula) stay in the band.
+        s = np.linspace(0.0, 1.0, 401)[:, None, None]
+        radii = np.linalg.norm(wp[:-1] + s * np.diff(wp, axis=0), axis=-1)
+        assert radii.min() >= lo - 1e-9 and radii.max() <= hi + 1e-9, seed
+        d = np.diff(wp, axis=0)
+        cos = np.sum(d[:-1] * d[1:], axis=1) / np.linalg.norm(d[:-1], axis=1) / np.linalg.norm(d[1:], axis=1)
+        turns += np.degrees(np.arccos(np.clip(cos, -1, 1))).tolist()
+        corner_counts.add(wp.shape[0] - 2)
+        np.testing.assert_array_equal(np.asarray(path.corners), np.arange(1, wp.shape[0] - 1))
+    assert min(turns) >= 20.0 - 1e-9 and max(turns) <= 160.0 + 1e-9
+    assert min(turns) < 40.0 and max(turns) > 140.0  # shallow and sharp corners both occur
+    assert corner_counts == {3, 4, 5}  # 60 s: no side longer than 16 s on average, at most 5 corners
+    again = path_from_option("random:7", 60.0)
+    np.testing.assert_array_equal(np.asarray(again.waypoints), np.asarray(random_polyline(7).waypoints))
+    assert not np.array_equal(np.asarray(random_polyline(8).waypoints[0]), np.asarray(again.waypoints[0]))
+    back = path_from_option("random:7:reversed", 60.0)
+    np.testing.assert_array_equal(np.asarray(back.waypoints)[::-1], np.asarray(again.waypoints))
+
+
+@pytest.mark.parametrize("text", ["random:x", "random:-1", "random:", "random:1.5"])
+def test_a_random_path_needs_a_whole_seed(text):
+    from fjsac_jax.paths import path_from_option
+
+    with pytest.raises(ValueError, match="random:SEED"):
+        path_from_option(text, 60.0)
+
+
+def test_a_random_path_refuses_a_horizon_too_short_for_two_corners():
+    from fjsac_jax.paths import random_polyline
+
+    with pytest.raises(ValueError, match="at least 15 s"):
+        random_polyline(1, 10.0)
+    with pytest.raises(ValueError, match="integer >= 0"):
+        random_polyline(-3)

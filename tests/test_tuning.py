@@ -219,6 +219,50 @@ def test_ctrl_c_saves_state_and_resume_continues(tmp_path, short_objective):
     assert [h["loss"] for h in resumed.history[:3]] == [h["loss"] for h in res.history]
 
 
+@pytest.mark.xdist_group("short_objective")
+def test_validation_returns_its_best_checked_point_stops_without_improvement_and_resumes(tmp_path, short_objective):
+    from tuning.optimizer import Validation
+
+    obj = short_objective
+    theta0 = np.asarray(obj.parametrization.init())
+    # A validation loss that no step can improve on (the distance from the start): the start is returned,
+    # and two checks without improvement stop the run.
+    away = Validation(lambda theta: float(np.sum((np.asarray(theta) - theta0) ** 2)), patience=2)
+    res = run_tuning(obj, iterations=6, validation=away, validate_every=1, progress=False)
+    assert res.stopped_early and len(res.history) == 2
+    np.testing.assert_array_equal(res.best_theta, theta0)
+    assert [c["iteration"] for c in res.validation] == [0, 1, 2]
+    assert res.validation[0]["train_loss"] is None and res.validation[0]["validation_loss"] == 0.0
+
+    # A validation loss equal to the train loss selects what the train loss selects.
+    weights = LossWeights(*(np.asarray(w, theta0.dtype) for w in LossWeights()))
+
+    def same(theta):
+        return float(obj.loss_jit(np.asarray(theta, theta0.dtype), weights)[0])
+
+    plain = run_tuning(obj, iterations=4, progress=False)
+    checked = run_tuning(obj, iterations=4, validation=Validation(same), validate_every=1, progress=False)
+    np.testing.assert_array_equal(checked.best_theta, plain.best_theta)
+    assert not checked.stopped_early and checked.best_loss == plain.best_loss
+
+    def interrupt(row):
+        if row["iteration"] == 1:
+            raise KeyboardInterrupt
+
+    part = run_tuning(obj, iterations=4, validation=Validation(same), validate_every=1, checkpoint_dir=tmp_path,
+                      on_iteration=interrupt, progress=False)
+    assert part.interrupted
+    resumed = run_tuning(obj, iterations=4, validation=Validation(same), validate_every=1, checkpoint_dir=tmp_path,
+                         resume=True, progress=False)
+    assert resumed.validation == checked.validation
+    np.testing.assert_array_equal(resumed.best_theta, checked.best_theta)
+    (tmp_path / "plain").mkdir()
+    run_tuning(obj, iterations=2, checkpoint_dir=tmp_path / "plain", progress=False)
+    with pytest.raises(ValueError, match="without validation"):
+        run_tuning(obj, iterations=4, validation=Validation(same), checkpoint_dir=tmp_path / "plain", resume=True,
+                   progress=False)
+
+
 _SHARDED_OBJECTIVE = """
 import json, jax
 jax.config.update("jax_enable_x64", True)

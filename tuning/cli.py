@@ -92,6 +92,18 @@ def _add_member_options(p: argparse.ArgumentParser) -> None:
                    "the held-out check draws fresh keys")
     add_loop_options(p, seed=False)
     p.add_argument("--ideal-first", default="0", metavar="N|auto", help=IDEAL_FIRST_HELP)
+    p.add_argument("--random-paths", type=int, default=0, metavar="N",
+                   help="train also on N random tasks: random polylines of the square's family (random:SEED, "
+                   "2-5 corners of 20-160 degrees either way, at the square's speed) each at a stiffness drawn "
+                   "from --k-range (or a point of the --uncertain box); default 0")
+    p.add_argument("--validation", type=int, default=0, metavar="N",
+                   help="select the returned gains on N validation tasks drawn the same way from streams of their "
+                   "own (never a train or held-out task), checked every --validate-every steps; default 0: the "
+                   "best train loss is returned")
+    p.add_argument("--validate-every", type=int, default=5, metavar="STEPS",
+                   help="steps between validation checks (default 5)")
+    p.add_argument("--patience", type=int, default=0, metavar="CHECKS",
+                   help="stop after this many validation checks without improvement (default 0: never)")
 
 
 #: ``--ideal-first`` (docs/loop.md has the curriculum measured beside the one-stage tune).

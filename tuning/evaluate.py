@@ -330,6 +330,7 @@ def write_evaluation_markdown(path, evaluation: dict[str, Any], paper_gains: Gai
         lines += [f"**A curriculum:** {evaluation['ideal_first']} steps on the ideal loop first, from the paper's "
                   "gains; their result started the tune on this loop (`--ideal-first`; the first stage's files are "
                   "in `ideal_stage/`).", ""]
+    lines += _tasks_section(evaluation)
     reqs = held.get("requirements") or {}
     if reqs:
         verdict = "met on every path" if held["requirements_met"] else "**not met** on every path"
@@ -349,6 +350,53 @@ def write_evaluation_markdown(path, evaluation: dict[str, Any], paper_gains: Gai
               "## Gains", "", "| gain | paper | tuned | tuned / paper |", "|---|---|---|---|"]
     lines += _gain_rows(paper_gains, tuned_gains, controller)
     Path(path).write_text("\n".join(lines) + "\n")
+
+
+def _tasks_section(evaluation: dict[str, Any]) -> list[str]:
+    """Where the gains come from (train, validation) and where the test set's worst case sits."""
+    tasks = evaluation.get("tasks") or {}
+    held = evaluation["held_out"]["paths"]
+    lines = ["## Trained, selected and tested on", ""]
+    train = "the tuned paths at the train stiffness values (or plants of the box)"
+    if tasks.get("random_paths"):
+        train += (f", and {tasks['random_paths']} random tasks: random polylines of the square's family, each at a "
+                  "plant drawn from the same range (`run.json` lists them)")
+    lines.append(f"* **Train:** {train}.")
+    checks = tasks.get("validation") or []
+    if tasks.get("validation_tasks") and checks:
+        start = checks[0]["validation_loss"]
+        chosen = next((c for c in checks if c["iteration"] == tasks.get("selected_iteration")), None)
+        how = (f"the gains after step {chosen['iteration']} (validation loss {chosen['validation_loss']:.4g}, the "
+               f"start's {start:.4g})" if chosen else "none better than the start: the start is returned")
+        stop = "; the run stopped early (no improvement)" if tasks.get("stopped_early") else ""
+        lines.append(f"* **Validation:** {tasks['validation_tasks']} random tasks drawn from streams of their own, "
+                     f"checked every {tasks['validate_every']} steps; returned: {how}{stop}.")
+    else:
+        lines.append("* **Validation:** none (`--validation N`): the point of the lowest train loss is returned.")
+    lines.append("* **Test:** every path below at every held-out plant, none of them a train or validation task.")
+    worst = _test_worst(held)
+    if worst:
+        lines.append(f"* **The test set's worst case (tuned / paper):** {worst}.")
+    return lines + [""]
+
+
+def _test_worst(paths: list[dict[str, Any]]) -> str:
+    """The path and plant of the highest tuned/paper ratio of worst overshoot and of RMS model error."""
+    parts = []
+    for key, metric, name in (("worst_overshoot", "corner_overshoots", "worst corner overshoot"),
+                              ("model_error_rms", "model_error_rms", "RMS model-following error")):
+        ratios = [(entry["ratios"].get(key, float("nan")), entry) for entry in paths]
+        ratios = [(r, e) for r, e in ratios if np.isfinite(r) or r == np.inf]
+        if not ratios:
+            continue
+        ratio, entry = max(ratios, key=lambda item: item[0])
+        values = np.asarray(entry["tuned"]["metrics"][metric], float)
+        values = np.nanmax(values.reshape(len(entry["stiffness"]), -1), axis=1) if values.size else values
+        k = np.asarray(entry["stiffness"], float)[int(np.nanargmax(np.nan_to_num(values, nan=-np.inf, posinf=1e300)))]
+        k = np.ravel(k)
+        k_text = f"k = {k[0]:.0f}" if np.allclose(k, k[0]) else f"k1 = {k[0]:.0f}, k2 = {k[1]:.0f}"
+        parts.append(f"{name} {ratio:.3g}× on {entry['path']} (its worst plant {k_text} N·m/rad)")
+    return "; ".join(parts)
 
 
 def _worst_case_table(held: dict[str, Any], reqs: dict[str, Any]) -> list[str]:

@@ -17,7 +17,7 @@ import numpy as np
 from fjsac_jax.params import PlantParams, default_plant, plant_batch
 from fjsac_jax.paths import REVERSED, path_from_option
 from fjsac_jax.scenario import Scenario, concat_scenarios, scenario_grid, scenario_size
-from fjsac_jax.trajectory import Trajectory
+from fjsac_jax.trajectory import Trajectory, stack_trajectories
 
 from .evaluate import HeldOutSet, held_out_set
 
@@ -26,6 +26,10 @@ if TYPE_CHECKING:
 
 #: Guard members sit this far outside the train stiffness range (factors on its ends).
 GUARD_FACTORS = (0.6, 1.4)
+#: Streams of the task draws (seeded by the run's seed): random train tasks, validation tasks.
+TASK_STREAM, VALIDATION_STREAM = 400, 500
+#: Key streams of the tasks' noise on a noisy loop (``fjsac_jax.loop.member_keys``).
+TASK_KEY_STREAM, VALIDATION_KEY_STREAM, TASK_GUARD_KEY_STREAM = 150, 250, 260
 
 
 def train_stiffness(k_range: tuple[float, float], points: int) -> list[float]:
@@ -76,17 +80,40 @@ class Members:
     paths: dict[str, Trajectory]
     description: str
     table: list[dict[str, Any]]
+    validation: Scenario | None = None  # the validation tasks (selection and early stopping), or None
 
 
-def _rows(role: str, labels: list[str], plants: PlantParams) -> list[dict[str, Any]]:
+def _rows(role: str, labels: list[str], plants: PlantParams, paired: bool = False) -> list[dict[str, Any]]:
+    """One row per member: every label on every plant, or (``paired``) label i on plant i."""
     k = np.asarray(plants.stiffness)
-    rows = []
-    for path in labels:
-        for i in range(k.shape[0]):
-            rows.append({"role": role, "path": path, "stiffness": k[i].tolist(),
-                         "payload_mass": float(np.asarray(plants.payload_mass)[i]),
-                         "motor_inertias": np.asarray(plants.motor_inertias)[i].tolist()})
-    return rows
+    pairs = enumerate(labels) if paired else ((i, path) for path in labels for i in range(k.shape[0]))
+    return [{"role": role, "path": path, "stiffness": k[i].tolist(),
+             "payload_mass": float(np.asarray(plants.payload_mass)[i]),
+             "motor_inertias": np.asarray(plants.motor_inertias)[i].tolist()} for i, path in pairs]
+
+
+def draw_tasks(spec: TuneSpec, base: PlantParams, count: int, stream: int) -> tuple[list[str], PlantParams]:
+    """``count`` tasks of the run's distribution: a random path (``random:SEED``) and a plant each.
+
+    The plant's stiffness is log-uniform over the range (or the train values' span); with ``--uncertain``
+    every parameter is uniform over the box. ``stream`` keeps train and validation draws apart.
+    """
+    rng = np.random.default_rng([int(spec.seed), int(stream)])
+    labels = [f"random:{int(seed)}" for seed in rng.choice(10**6, size=count, replace=False)]
+    if spec.uncertain:
+        from .uncertainty import plants_at
+
+        box = {k: tuple(v) for k, v in spec.uncertain.items()}
+        points = np.stack([rng.uniform(lo, hi, count) for lo, hi in box.values()], axis=1)
+        return labels, plants_at(base, box, points)
+    lo, hi = spec.k_range or (min(spec.train_k), max(spec.train_k))
+    return labels, plant_batch(base, stiffness=np.exp(rng.uniform(np.log(lo), np.log(hi), count)).tolist())
+
+
+def task_scenario(labels: list[str], plants: PlantParams, duration: float, base: PlantParams) -> Scenario:
+    """Task i is path ``labels[i]`` on plant i."""
+    paths = stack_trajectories([path_from_option(label, duration, base) for label in labels])
+    return Scenario(plants, paths)
 
 
 def build_members(spec: TuneSpec, base: PlantParams | None = None) -> Members:
@@ -120,15 +147,69 @@ def build_members(spec: TuneSpec, base: PlantParams | None = None) -> Members:
     guards = scenario_grid(guard_plants, train_paths) if guard_plants is not None else None
     edge = spec.edge_sweep
     held = held_out_set(paths, tuned, eval_plants, base, tuple(edge))
+    table = _rows("train", tuned, train_plants) + ([] if guard_plants is None else _rows("guard", tuned, guard_plants))
+    tasks, validation = _tasks(spec, base, table)
+    task_guards = _task_guards(spec, tasks, table)
     loop = spec.loop
     if loop is not None:
         train, guards, held = _on_loop(loop, train, guards, held)
+        tasks, validation, task_guards = (_task_keys(loop, s, stream) for s, stream in (
+            (tasks, TASK_KEY_STREAM), (validation, VALIDATION_KEY_STREAM), (task_guards, TASK_GUARD_KEY_STREAM)))
         what += f", {loop['noise_samples']} noise key(s) per train member"
+    if tasks is not None:
+        train = concat_scenarios([train, tasks])
+        what += f", {spec.random_paths} random tasks (a random path at a drawn plant each)"
+    if task_guards is not None:
+        guards = task_guards if guards is None else concat_scenarios([guards, task_guards])
     n_guard = 0 if guards is None else scenario_size(guards)
     description = (f"{what}, on {len(tuned)} path{'s' if len(tuned) > 1 else ''} ({', '.join(tuned)}): "
                    f"{scenario_size(train)} train and {n_guard} guard members")
-    table = _rows("train", tuned, train_plants) + ([] if guard_plants is None else _rows("guard", tuned, guard_plants))
-    return Members(train, guards, held, paths, description, table)
+    if validation is not None:
+        description += f"; {spec.validation_tasks} validation tasks"
+    return Members(train, guards, held, paths, description, table, validation)
+
+
+def _tasks(spec: TuneSpec, base: PlantParams, table: list[dict[str, Any]]):
+    """The random train tasks and the validation tasks of ``spec`` (None where it asks for none)."""
+    out = []
+    for role, count, stream in (("train", spec.random_paths, TASK_STREAM),
+                                ("validation", spec.validation_tasks, VALIDATION_STREAM)):
+        if not count:
+            out.append(None)
+            continue
+        labels, plants = draw_tasks(spec, base, count, stream)
+        table.extend(_rows(role, labels, plants, paired=True))
+        out.append(task_scenario(labels, plants, spec.duration, base))
+    return out
+
+
+def _task_guards(spec: TuneSpec, tasks: Scenario | None, table: list[dict[str, Any]]) -> Scenario | None:
+    """Each random train task's path at the softest guard stiffness: the guards' margin on every task's path.
+
+    Softer joints are where gains go unstable first; without them a gain set may hold on the range on
+    every path yet lose its margin below the range on paths other than the tuned ones. None without
+    random tasks, guard stiffness values or with ``--uncertain`` (its guards are the box corners).
+    """
+    if tasks is None or not spec.guard_k or spec.uncertain:
+        return None
+    n = scenario_size(tasks)
+    soft = np.full(np.shape(tasks.plant.stiffness), min(spec.guard_k), dtype=float)
+    plants = tasks.plant._replace(stiffness=soft)
+    guards = tasks._replace(plant=plants)
+    labels = [r["path"] for r in table if r["role"] == "train" and r["path"].startswith("random:")][-n:]
+    table.extend(_rows("guard", labels, plants, paired=True))
+    return guards
+
+
+def _task_keys(loop: dict[str, Any], tasks: Scenario | None, stream: int) -> Scenario | None:
+    """The tasks on the run's loop, one noise key each from ``stream`` (fresh draws: no other member's)."""
+    if tasks is None:
+        return None
+    import fjsac_jax as fj
+    from fjsac_jax.loop import member_keys
+
+    settings = fj.loop_settings(**loop["settings"]) if loop["settings"] else fj.ideal_loop()
+    return fj.with_loop(tasks, settings, member_keys(loop["seed"], scenario_size(tasks), stream))
 
 
 def _on_loop(loop: dict[str, Any], train: Scenario, guards: Scenario | None, held):

@@ -67,6 +67,10 @@ class TuneResult:
         history: one dict per step (losses, terms of the best chain, gradient norm, time).
         theta: the point the run would evaluate next (best chain's, for a population).
         interrupted: the loop stopped on Ctrl-C (everything so far is saved).
+        validation: with validation tasks, one row per check (the step, the train loss of the best point
+            then, its validation loss); ``best_theta`` is then the checked point of the lowest
+            validation loss and ``best_loss`` its train loss.
+        stopped_early: the validation loss had not improved for ``patience`` checks.
     """
 
     best_theta: np.ndarray
@@ -74,6 +78,49 @@ class TuneResult:
     history: list[dict[str, Any]]
     theta: np.ndarray
     interrupted: bool = False
+    validation: list[dict[str, Any]] | None = None
+    stopped_early: bool = False
+
+
+class Validation:
+    """The validation tasks' verdict: which checked point is returned, and when to stop.
+
+    Every check scores the run's best point so far (lowest train loss) on the validation tasks; the
+    point of the lowest score is kept. ``patience`` checks without a lower score stop the run (0: never).
+    """
+
+    def __init__(self, score: Callable[[np.ndarray], float], patience: int = 0):
+        self.score, self.patience = score, int(patience)
+        self.best, self.theta, self.train_loss, self.since = math.inf, None, math.inf, 0
+        self.history: list[dict[str, Any]] = []
+
+    def check(self, iteration: int, theta: np.ndarray, train_loss: float) -> None:
+        """Score ``theta`` (the best point after ``iteration`` steps) unless it was the last one scored."""
+        if self.history and self.history[-1]["train_loss"] == train_loss:
+            value = self.history[-1]["validation_loss"]  # the same point: no new information
+        else:
+            value = float(self.score(np.asarray(theta)))
+        self.history.append({"iteration": int(iteration),
+                             "train_loss": float(train_loss) if math.isfinite(train_loss) else None,
+                             "validation_loss": value if math.isfinite(value) else None})
+        if math.isfinite(value) and value < self.best:
+            self.best, self.theta, self.train_loss, self.since = value, np.asarray(theta).copy(), float(train_loss), 0
+        else:
+            self.since += 1
+
+    def stop(self) -> bool:
+        """Whether ``patience`` checks in a row found no lower validation loss."""
+        return bool(self.patience) and self.since >= self.patience
+
+    def meta(self) -> dict[str, Any]:
+        """The checkpoint's record of the checks (the chosen point itself goes with the arrays)."""
+        return {"best": self.best, "train_loss": self.train_loss, "since": self.since, "history": self.history}
+
+    def restore(self, meta: dict[str, Any], theta) -> None:
+        """Continue from :meth:`meta` and the chosen point ``theta`` of a checkpoint."""
+        self.best, self.train_loss = float(meta["best"]), float(meta["train_loss"])
+        self.since, self.history = int(meta["since"]), list(meta["history"])
+        self.theta = None if theta is None else np.asarray(theta)
 
 
 def _host(tree):
@@ -122,6 +169,8 @@ def run_tuning(
     time_budget: float | None = None,
     on_iteration: Callable[[dict[str, Any]], None] | None = None,
     timed_schedule: bool = False,
+    validation: Validation | None = None,
+    validate_every: int = 5,
 ) -> TuneResult:
     """Minimise the objective from the parametrisation's starting θ.
 
@@ -141,7 +190,9 @@ def run_tuning(
     only a cap): how ``fjsac-compare`` gives every method the same budget.
     Every ``checkpoint_every`` steps (and on Ctrl-C) the state is saved and
     ``on_checkpoint`` is called with the best result so far; ``on_iteration``
-    receives each history row as it is made.
+    receives each history row as it is made. With a :class:`Validation`, the start and every
+    ``validate_every`` steps' best point are scored on its tasks; the best-scored point is returned and
+    the run stops when it asks to.
 
     Raises:
         ValueError: for a non-positive iteration count, learning rate or chain
@@ -151,13 +202,14 @@ def run_tuning(
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     lr = DEFAULT_LR[method] if lr is None else lr
-    if iterations < 1 or not lr > 0 or checkpoint_every < 1 or chains < 1:
-        raise ValueError("iterations, chains and checkpoint_every must be >= 1 and lr > 0")
+    if iterations < 1 or not lr > 0 or checkpoint_every < 1 or chains < 1 or validate_every < 1:
+        raise ValueError("iterations, chains, checkpoint_every and validate_every must be >= 1 and lr > 0")
     if timed_schedule and not (time_budget and time_budget > 0):
         raise ValueError("timed_schedule=True needs a time_budget > 0")
     loop = {"population": _PopulationLoop, "adam": _AdamLoop, "cmaes": _CMALoop}[method]
     runner = loop(objective, lr=lr, chains=chains if method == "population" else 1, seed=seed,
                   weights=weights, iterations=iterations, time_budget=time_budget if timed_schedule else None)
+    runner.validation = validation
     ckpt = Path(checkpoint_dir) / CHECKPOINT_NAME if checkpoint_dir is not None else None
     if resume:
         if ckpt is None:
@@ -172,19 +224,30 @@ def run_tuning(
             on_checkpoint(runner.result(interrupted))
 
     try:
+        if validation is not None:  # the start, or a check an interruption came before
+            last = validation.history[-1]["iteration"] if validation.history else None
+            if last is None or (runner.iteration % validate_every == 0 and last < runner.iteration):
+                validation.check(runner.iteration, runner.best_theta, runner.best_loss)
         while runner.iteration < iterations:
             t0 = time.perf_counter()
             row = runner.step()
             if on_iteration is not None:
                 on_iteration(row)
             it = runner.iteration
+            if validation is not None and it % validate_every == 0:
+                validation.check(it, runner.best_theta, runner.best_loss)
             bar.update(it, f"loss {row['loss']:.4f} best {runner.best_loss:.4f} {time.perf_counter() - t0:5.2f} s/step "
-                           f"invalid {runner.invalid}/{runner.evaluations}")
+                           f"invalid {runner.invalid}/{runner.evaluations}" + _validation_text(validation))
             if it % checkpoint_every == 0 or it == iterations:
                 checkpoint()
             if (time_budget is not None and runner.elapsed() > time_budget) or runner.converged():
                 break
+            if validation is not None and validation.stop():
+                runner.stopped_early = True
+                break
         runner.finish()
+        if validation is not None and validation.history[-1]["iteration"] != runner.iteration:
+            validation.check(runner.iteration, runner.best_theta, runner.best_loss)
         checkpoint()
     except KeyboardInterrupt:
         runner.drop_partial()
@@ -195,10 +258,19 @@ def run_tuning(
     return runner.result()
 
 
+def _validation_text(validation: Validation | None) -> str:
+    if validation is None or not validation.history:
+        return ""
+    last = validation.history[-1]["validation_loss"]
+    return f" validation {last:.4f} (best {validation.best:.4f})" if last is not None else " validation diverged"
+
+
 class _Loop:
-    """Shared bookkeeping: best point, history, timing, checkpoint metadata."""
+    """Shared bookkeeping: best point, history, timing, checkpoint metadata, the validation's choice."""
 
     name = ""
+    validation: Validation | None = None
+    stopped_early = False
 
     def __init__(self, objective: Objective, *, lr, chains, seed, weights, iterations, time_budget):
         self.objective, self.lr, self.chains, self.seed = objective, float(lr), int(chains), int(seed)
@@ -232,10 +304,35 @@ class _Loop:
             self.best_loss, self.best_theta = float(loss), np.asarray(theta).copy()
 
     def meta(self) -> dict[str, Any]:
-        return {"method": self.name, "chains": self.chains, "iteration": self.iteration, "best_loss": self.best_loss,
+        meta = {"method": self.name, "chains": self.chains, "iteration": self.iteration, "best_loss": self.best_loss,
                 "seed": self.seed, "lr": self.lr, "invalid": self.invalid, "evaluations": self.evaluations}
+        if self.validation is not None:
+            meta["validation"] = self.validation.meta()
+        return meta
+
+    def arrays(self, **arrays) -> dict[str, np.ndarray]:
+        """The checkpoint's arrays: the method's own, and the validation's chosen point."""
+        if self.validation is not None and self.validation.theta is not None:
+            arrays["validation_theta"] = self.validation.theta
+        return arrays
+
+    def selected(self, result: TuneResult) -> TuneResult:
+        """``result`` with the validation's choice as the returned point (unchanged without validation)."""
+        v = self.validation
+        result.stopped_early = self.stopped_early
+        if v is None:
+            return result
+        result.validation = list(v.history)
+        if v.theta is not None:
+            result.best_theta, result.best_loss = v.theta.copy(), v.train_loss
+        return result
 
     def restore_meta(self, meta, history, arrays) -> None:
+        if self.validation is not None:
+            if "validation" not in meta:
+                raise ValueError("the checkpoint was written without validation tasks; resume without them or "
+                                 "delete it to start again")
+            self.validation.restore(meta["validation"], arrays.get("validation_theta"))
         self.iteration, self.best_loss = int(meta["iteration"]), float(meta["best_loss"])
         self.invalid, self.evaluations = int(meta["invalid"]), int(meta["evaluations"])
         self.history = history[: self.iteration]
@@ -291,7 +388,7 @@ class _PopulationLoop(_Loop):
 
     def save(self, path: Path) -> None:
         s = self.state
-        save_checkpoint(path, {"thetas": s.thetas, "lrs": s.lrs, "stale": s.stale, "best_theta": self.best_theta},
+        save_checkpoint(path, self.arrays(thetas=s.thetas, lrs=s.lrs, stale=s.stale, best_theta=self.best_theta),
                         self.meta(), self.history, s.opt_state)
 
     def restore(self, path: Path) -> None:
@@ -311,8 +408,8 @@ class _PopulationLoop(_Loop):
         return self.chains, self.best_theta.shape[0]
 
     def result(self, interrupted: bool = False) -> TuneResult:
-        return TuneResult(self.best_theta.copy(), self.best_loss, self.history, self.state.thetas[0].copy(),
-                          interrupted)
+        return self.selected(TuneResult(self.best_theta.copy(), self.best_loss, self.history,
+                                        self.state.thetas[0].copy(), interrupted))
 
 
 class _AdamLoop(_Loop):
@@ -370,8 +467,8 @@ class _AdamLoop(_Loop):
             self.offer(float(loss), self.theta)
 
     def save(self, path: Path) -> None:
-        save_checkpoint(path, {"theta": self.theta, "good_theta": self.good_theta, "best_theta": self.best_theta,
-                               "scale": np.asarray(self.scale)}, self.meta(), self.history, self.opt_state)
+        save_checkpoint(path, self.arrays(theta=self.theta, good_theta=self.good_theta, best_theta=self.best_theta,
+                                          scale=np.asarray(self.scale)), self.meta(), self.history, self.opt_state)
 
     def restore(self, path: Path) -> None:
         arrays, meta, history, opt = load_checkpoint(path, self.opt_state, {"method": self.name})
@@ -387,7 +484,8 @@ class _AdamLoop(_Loop):
                              "again") from None
 
     def result(self, interrupted: bool = False) -> TuneResult:
-        return TuneResult(self.best_theta.copy(), self.best_loss, self.history, self.theta.copy(), interrupted)
+        return self.selected(TuneResult(self.best_theta.copy(), self.best_loss, self.history, self.theta.copy(),
+                                        interrupted))
 
 
 class _CMALoop(_Loop):
@@ -448,7 +546,7 @@ class _CMALoop(_Loop):
         dims = self.best_theta.shape[0]
         asked = np.asarray(self.asked) if self.asked else np.zeros((0, 0, dims))
         told = np.asarray(self.told) if self.told else np.zeros((0, 0))
-        save_checkpoint(path, {"asked": asked, "told": told, "best_theta": self.best_theta}, self.meta(),
+        save_checkpoint(path, self.arrays(asked=asked, told=told, best_theta=self.best_theta), self.meta(),
                         self.history, ())
 
     def restore(self, path: Path) -> None:
@@ -472,8 +570,8 @@ class _CMALoop(_Loop):
                              "again") from None
 
     def result(self, interrupted: bool = False) -> TuneResult:
-        return TuneResult(self.best_theta.copy(), self.best_loss, self.history,
-                          np.asarray(self.es.mean, float).copy(), interrupted)
+        return self.selected(TuneResult(self.best_theta.copy(), self.best_loss, self.history,
+                                        np.asarray(self.es.mean, float).copy(), interrupted))
 
 
 def batched_loss(objective: Objective) -> Callable:

@@ -191,7 +191,7 @@ def _optimise(spec: TuneSpec, s: TuneSetup, objective, out: Path, resume: bool, 
 
     def write_progress(result: TuneResult) -> None:
         write_json_atomic(out / "history.json", {"history": result.history, "best_loss": result.best_loss,
-                                                 "free_entries": s.param.names})
+                                                 "free_entries": s.param.names, "validation": result.validation})
         fj.save_gains(out / "gains.json", s.param.to_gains(jax.numpy.asarray(result.best_theta)), spec.controller)
 
     first_step: list[float] = []
@@ -205,10 +205,33 @@ def _optimise(spec: TuneSpec, s: TuneSetup, objective, out: Path, resume: bool, 
                         method=spec.method, chains=spec.chains, seed=spec.seed,
                         checkpoint_dir=out, checkpoint_every=spec.checkpoint_every, resume=resume,
                         on_checkpoint=write_progress, time_budget=spec.time_budget,
-                        on_iteration=on_iteration)
+                        on_iteration=on_iteration, validation=_validation(spec, s),
+                        validate_every=spec.validate_every)
     if result.interrupted:
         raise KeyboardInterrupt
     return result, first_step
+
+
+def _validation(spec: TuneSpec, s: TuneSetup):
+    """The :class:`~tuning.optimizer.Validation` of the run's validation tasks (None without them).
+
+    Their loss is the train loss's formula (each member normalised by the start's terms on it, the same
+    weights, aggregate and penalties), so the start scores the sum of the performance weights on them as
+    on the train members, and a lower score is better on tasks never trained on.
+    """
+    if s.members.validation is None:
+        return None
+    from .objective import make_objective
+    from .optimizer import Validation
+
+    try:
+        objective = make_objective(s.param, s.members.validation, s.config, aggregate_method=spec.aggregate,
+                                   temperature=spec.softmax_temperature, alpha=spec.cvar_alpha)
+    except ValueError as exc:
+        raise ValueError(f"validation tasks: {exc}".replace("a train or guard member", "a validation task")) from None
+    dtype = np.asarray(s.param.init()).dtype
+    weights = LossWeights(*(np.asarray(w, dtype) for w in LossWeights(**spec.weights)))
+    return Validation(lambda theta: float(objective.loss_jit(np.asarray(theta, dtype), weights)[0]), spec.patience)
 
 
 def _check(spec: TuneSpec, s: TuneSetup, tuned, result, tune_seconds: float, out: Path) -> dict[str, Any]:
@@ -270,7 +293,21 @@ def _evaluation(spec: TuneSpec, held: dict[str, Any], tune_seconds: float, resul
         "paper": first["paper"], "tuned": first["tuned"], "ratios": first["ratios"],
         "held_out": held, "tune_seconds": tune_seconds, "iterations_done": len(result.history),
         "loop": _loop_summary(spec),
+        "tasks": _task_summary(spec, result),
     }
+
+
+def _task_summary(spec: TuneSpec, result) -> dict[str, Any]:
+    """What the gains were trained on, selected on and tested on (``evaluation.json``'s ``tasks``)."""
+    chosen = None
+    if result.validation:
+        best = min((r for r in result.validation if r["validation_loss"] is not None),
+                   key=lambda r: r["validation_loss"], default=None)
+        chosen = None if best is None else best["iteration"]
+    return {"random_paths": spec.random_paths, "validation_tasks": spec.validation_tasks,
+            "validate_every": spec.validate_every, "patience": spec.patience,
+            "validation": result.validation, "selected_iteration": chosen,
+            "stopped_early": bool(result.stopped_early)}
 
 
 def _loop_summary(spec: TuneSpec) -> dict[str, Any] | None:

@@ -51,7 +51,8 @@ DT = SimConfig().dt
 #: Key streams of a noisy loop's draws (see fjsac_jax.loop.member_keys): train sample s, guards, held-out.
 TRAIN_KEY_STREAM, GUARD_KEY_STREAM, HELD_OUT_KEY_STREAM = 100, 200, 300
 #: Fields a ``run.json`` of an older version may lack, with the value they then had.
-_ADDED_FIELDS = {"time_budget": None, "require": {}, "tie": [], "kv_floor": None, "plant": None, "ideal_first": 0}
+_ADDED_FIELDS = {"time_budget": None, "require": {}, "tie": [], "kv_floor": None, "plant": None, "ideal_first": 0,
+                 "random_paths": 0, "validation_tasks": 0, "validate_every": 5, "patience": 0}
 #: Fields every ``run.json`` has.
 _REQUIRED_FIELDS = ("controller", "train_k", "eval_k", "iterations", "weights", "paths", "eval_paths", "method")
 
@@ -90,6 +91,11 @@ class TuneSpec:
         loop: the realistic loop (settings, control period, delay, noise keys), None: the ideal loop.
         ideal_first: on a realistic loop, the steps of a first stage on the ideal loop whose gains
             start the tune on the stated loop (a curriculum; 0: none).
+        random_paths: train tasks besides the grid: random polylines of the square's family, each at a
+            plant drawn from the range (or the box), with its own noise keys on a noisy loop.
+        validation_tasks: tasks drawn the same way from streams of their own, on which the returned
+            gains are selected (0: the best train loss is returned); validate_every: steps between
+            checks; patience: checks without improvement before the run stops (0: never).
     """
 
     controller: str
@@ -131,6 +137,10 @@ class TuneSpec:
     samples: dict[str, Any] | None = None
     loop: dict[str, Any] | None = None
     ideal_first: int = 0
+    random_paths: int = 0
+    validation_tasks: int = 0
+    validate_every: int = 5
+    patience: int = 0
 
     def to_json(self) -> dict[str, Any]:
         """The JSON-ready settings (``run.json``'s ``settings``)."""
@@ -250,6 +260,7 @@ def spec_from_args(args: argparse.Namespace) -> TuneSpec:
     settings.update(_uncertain_members(args))
     settings["loop"] = _loop_settings(args)
     settings["ideal_first"] = _ideal_first(args, settings)
+    settings.update(_tasks(args, quick))
     _check_budget(settings)
     return TuneSpec(**settings)
 
@@ -276,6 +287,19 @@ def _ideal_first(args: argparse.Namespace, settings: dict[str, Any]) -> int:
     if steps and settings["loop"] is None:
         raise ValueError("--ideal-first is a stage before a realistic loop: give the loop flags (--control-rate, ...)")
     return steps
+
+
+def _tasks(args: argparse.Namespace, quick: bool) -> dict[str, int]:
+    """``--random-paths``, ``--validation``, ``--validate-every``, ``--patience``, checked."""
+    out = {"random_paths": getattr(args, "random_paths", 0), "validation_tasks": getattr(args, "validation", 0),
+           "validate_every": getattr(args, "validate_every", 5), "patience": getattr(args, "patience", 0)}
+    for name, flag, least in (("random_paths", "--random-paths", 0), ("validation_tasks", "--validation", 0),
+                              ("validate_every", "--validate-every", 1), ("patience", "--patience", 0)):
+        if isinstance(out[name], bool) or not isinstance(out[name], int) or out[name] < least:
+            raise ValueError(f"{flag} must be an integer >= {least}, got {out[name]!r}")
+    if out["patience"] and not out["validation_tasks"]:
+        raise ValueError("--patience stops on the validation tasks: give --validation N as well")
+    return out
 
 
 def _stiffness_members(args: argparse.Namespace) -> dict[str, Any]:

@@ -128,15 +128,16 @@ def plant_from_option(path: str | None) -> PlantParams:
     return load_plant(path) if path else default_plant()
 
 
-_PATH_HELP = ("the paper's square (counter-clockwise), a circle of radius 6 m at the square's speed, or a CSV file "
-              "with a header t,x,y (waypoints joined by straight segments, times from 0 strictly increasing, inside "
-              f"the arm's reach); append {REVERSED} to run any of them backwards (square{REVERSED} is the square "
-              "clockwise)")
+_PATH_HELP = ("the paper's square (counter-clockwise), a circle of radius 6 m at the square's speed, random:SEED (a "
+              "random polyline of the square's family: 3-5 corners of 20-160 degrees over 60 s, at the square's "
+              "speed, 4-10.5 m from the base), or a CSV file with a header t,x,y (waypoints joined by straight "
+              "segments, times from 0 strictly increasing, inside the arm's reach); append "
+              f"{REVERSED} to run any of them backwards (square{REVERSED} is the square clockwise)")
 
 
 def add_path_option(parser, *, multiple: bool = False, default: str | list[str] = "square") -> None:
     """``--path square|circle|FILE.csv[:reversed]`` for a command-line tool (repeatable with ``multiple``)."""
-    metavar = f"square|circle|FILE.csv[{REVERSED}]"
+    metavar = f"square|circle|random:SEED|FILE.csv[{REVERSED}]"
     if multiple:
         parser.add_argument("--path", action="append", default=None, metavar=metavar,
                             help=f"desired path to tune on, repeatable (several paths are tuned for at once; "
