@@ -27,18 +27,21 @@ def test_default_run_trains_on_the_ends_of_the_stated_range():
     settings = spec_from_args(tune.build_parser().parse_args(["--k-range", "100:400"]))
     assert settings.train_k[0] == 100.0 and settings.train_k[-1] == pytest.approx(400.0)
     assert min(settings.eval_k) > 100.0 and max(settings.eval_k) < 400.0
-    assert settings.guard_k == pytest.approx([60.0, 560.0])
+    assert settings.guard_k == pytest.approx([80.0, 560.0])  # 0.8x and 1.4x the ends
     for bad in ("400:100", "x:3", "100", "0:5"):
         with pytest.raises(ValueError, match="--k-range"):
             spec_from_args(tune.build_parser().parse_args(["--k-range", bad]))
 
 
-def test_held_out_paths_are_the_tuned_ones_reversed_then_the_square_and_the_circle_both_ways():
-    assert default_held_out_paths(["square"]) == ["square:reversed", "circle", "circle:reversed"]
-    assert default_held_out_paths(["square", "square:reversed"]) == ["circle", "circle:reversed"]
-    assert default_held_out_paths(["circle"]) == ["circle:reversed", "square", "square:reversed"]
+def test_held_out_paths_are_the_tuned_ones_reversed_then_the_square_the_circle_and_two_random_paths():
+    rand = ["random:900001", "random:900002"]
+    assert default_held_out_paths(["square"]) == ["square:reversed", "circle", "circle:reversed", *rand]
+    assert default_held_out_paths(["square", "square:reversed"]) == ["circle", "circle:reversed", *rand]
+    assert default_held_out_paths(["circle"]) == ["circle:reversed", "square", "square:reversed", *rand]
     assert default_held_out_paths(["my.csv"]) == ["my.csv:reversed", "square", "square:reversed", "circle",
-                                                  "circle:reversed"]
+                                                  "circle:reversed", *rand]
+    assert default_held_out_paths(["random:900001"]) == ["random:900001:reversed", "square", "square:reversed",
+                                                         "circle", "circle:reversed", "random:900002"]
 
 
 def test_latin_hypercube_on_the_faces_keeps_one_point_per_stratum_and_touches_every_face():
@@ -105,7 +108,7 @@ def test_compilation_cache_folder_is_created_moved_or_turned_off(tmp_path, monke
         jax.config.update("jax_compilation_cache_dir", before)
 
 
-def test_default_tuning_keeps_the_joint_damping_floor_of_each_controller():
+def test_the_k_v_floor_is_off_on_a_stiffness_range_and_on_over_an_uncertain_box():
     parse = tune.build_parser().parse_args
     base = fj.default_plant()
 
@@ -115,12 +118,22 @@ def test_default_tuning_keeps_the_joint_damping_floor_of_each_controller():
         lo, _ = param.theta_bounds()
         return float(np.exp(lo[param.names.index("k_v[0,1]")]))
 
-    assert kv_lower([]) == pytest.approx(15.0)  # K_v / J_m >= 150 1/s on 0.1 kg·m² motors
+    assert kv_lower([]) == pytest.approx(120.0 / 20)  # only the span: the random tasks guard other paths
+    assert kv_lower(["--kv-floor", "auto"]) == pytest.approx(15.0)  # K_v / J_m >= 150 1/s on 0.1 kg·m² motors
     assert kv_lower([], "DMSAC") == pytest.approx(8.0)
-    assert kv_lower(["--kv-floor", "none"]) == pytest.approx(120.0 / 20)  # only the span
+    assert kv_lower(["--uncertain", "k1=200:500"]) == pytest.approx(15.0)  # a box keeps the floor
     assert kv_lower(["--kv-floor", "40"]) == pytest.approx(40.0)
     with pytest.raises(ValueError, match="--kv-floor"):
         spec_from_args(parse(["--kv-floor", "-3"]))
+    default = spec_from_args(parse([]))
+    assert default.random_paths == 4 and default.validation_tasks == 0 and default.guard_k == [120.0, 1260.0]
+    assert spec_from_args(parse(["--uncertain", "k1=200:500"])).random_paths == 0
+    realistic = spec_from_args(parse(["--control-rate", "500"]))
+    assert realistic.random_paths == 0 and realistic.kv_floor == "auto"  # no tasks: the floor guards
+    assert spec_from_args(parse(["--random-paths", "0"])).kv_floor == "auto"
+    dmsac = spec_from_args(parse(["--controller", "DMSAC"]))
+    assert dmsac.random_paths == 0 and dmsac.kv_floor == "auto"  # DMSAC keeps its floor
+    assert spec_from_args(parse(["--control-rate", "500", "--random-paths", "2"])).kv_floor is None
 
 
 def test_a_tune_spec_survives_its_json_round_trip_and_matches_the_flags():
@@ -188,10 +201,10 @@ def test_random_tasks_and_validation_tasks_are_drawn_apart_from_the_range_and_li
     assert {r["path"] for r in other if r["role"] != "train" or r["path"].startswith("random:")}.isdisjoint(labels)
     # Quick runs have no guards; a full run guards every random task's path at the softest guard stiffness.
     assert not [r for r in table if r["role"] == "guard"]
-    full = build_members(tune_spec(k_range="200:600", random_paths=2))
+    full = build_members(tune_spec(k_range="200:600", random_paths=2, eval_path=["none"]))
     task_paths = [r["path"] for r in full.table if r["role"] == "train" and r["path"].startswith("random:")]
     guards = [(r["path"], r["stiffness"]) for r in full.table if r["role"] == "guard"]
-    assert guards == [("square", [120.0, 120.0]), ("square", [840.0, 840.0])] + [(p, [120.0, 120.0])
+    assert guards == [("square", [160.0, 160.0]), ("square", [840.0, 840.0])] + [(p, [160.0, 160.0])
                                                                                   for p in task_paths]
     assert fj.scenario_size(full.guards) == 4 and full.validation is None
 

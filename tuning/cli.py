@@ -28,6 +28,7 @@ from .spec import (
     DEFAULT_K_RANGE,
     DEFAULT_METHOD,
     DEFAULT_PATHS,
+    DEFAULT_RANDOM_PATHS,
     DEFAULT_TIE,
     DEFAULT_TRAIN_POINTS,
     UNCERTAIN_OVERSHOOT_WEIGHT,
@@ -65,8 +66,9 @@ def _add_member_options(p: argparse.ArgumentParser) -> None:
     add_path_option(p, multiple=True, default=DEFAULT_PATHS)
     add_plant_option(p)
     p.add_argument("--eval-path", action="append", default=None, metavar="PATH",
-                   help="held-out path to check the gains on (repeatable; default: each tuned path reversed, and "
-                   "the circle both ways); 'none' checks the tuned paths only")
+                   help="held-out path to check the gains on (repeatable; default: each tuned path reversed, the "
+                   "square and the circle both ways, random:900001 and random:900002); 'none' checks the tuned "
+                   "paths only")
     p.add_argument("--guard-k", default="auto",
                    help=f"constraint-only guard stiffness values (peak torque, divergence): 'auto' = "
                    f"{GUARD_FACTORS[0]:g}*min and {GUARD_FACTORS[1]:g}*max of the train values (a stability "
@@ -92,10 +94,12 @@ def _add_member_options(p: argparse.ArgumentParser) -> None:
                    "the held-out check draws fresh keys")
     add_loop_options(p, seed=False)
     p.add_argument("--ideal-first", default="0", metavar="N|auto", help=IDEAL_FIRST_HELP)
-    p.add_argument("--random-paths", type=int, default=0, metavar="N",
+    p.add_argument("--random-paths", type=int, default=None, metavar="N",
                    help="train also on N random tasks: random polylines of the square's family (random:SEED, "
-                   "2-5 corners of 20-160 degrees either way, at the square's speed) each at a stiffness drawn "
-                   "from --k-range (or a point of the --uncertain box); default 0")
+                   "3-5 corners of 20-160 degrees either way over 60 s, at the square's speed) each at a stiffness "
+                   "drawn from --k-range, with a guard copy at the softer guard stiffness (with --uncertain: a point "
+                   f"of the box); default {DEFAULT_RANDOM_PATHS['DSAC']} for DSAC over a stiffness range on the ideal "
+                   "loop, else 0")
     p.add_argument("--validation", type=int, default=0, metavar="N",
                    help="select the returned gains on N validation tasks drawn the same way from streams of their "
                    "own (never a train or held-out task), checked every --validate-every steps; default 0: the "
@@ -152,11 +156,11 @@ def _add_method_options(p: argparse.ArgumentParser) -> None:
                    f"joints' K_v ('joints'); default: {' '.join(DEFAULT_TIE) or 'none'}; --tie with no value "
                    "ties nothing")
     p.add_argument("--span", type=float, default=20.0, help="bounds [start/span, start*span] per gain")
-    p.add_argument("--kv-floor", default="auto", metavar="auto|none|K",
+    p.add_argument("--kv-floor", default=None, metavar="auto|none|K",
                    help="lowest joint damping K_v the tuner may reach [N·m·s/rad]: 'auto' keeps the motor-damping "
-                   "rate K_v/J_m >= 150 1/s for DSAC, 80 1/s for DMSAC (K_v >= 15 and 8 on the SPEC arm; lower K_v "
-                   "tracks the tuned path better but loses stability on other paths), 'none' leaves only --span, "
-                   "or a value")
+                   "rate K_v/J_m >= 150 1/s for DSAC, 80 1/s for DMSAC (K_v >= 15 and 8 on the SPEC arm), 'none' "
+                   "leaves only --span, or a value; default: none with random tasks (--random-paths: they keep the "
+                   "gains stable on other paths), else auto")
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:

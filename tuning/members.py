@@ -24,8 +24,13 @@ from .evaluate import HeldOutSet, held_out_set
 if TYPE_CHECKING:
     from .spec import TuneSpec
 
-#: Guard members sit this far outside the train stiffness range (factors on its ends).
-GUARD_FACTORS = (0.6, 1.4)
+#: Guard members sit this far outside the train stiffness range (factors on its ends); the softer one
+#: also guards every random task's path (see ``docs/tuning.md``, training over tasks).
+GUARD_FACTORS = (0.8, 1.4)
+#: Random paths of the default held-out check (no task draw takes their seeds).
+TEST_RANDOM_PATHS = ("random:900001", "random:900002")
+#: Seeds of the held-out check's random paths, which a task never takes.
+_TEST_SEEDS = {int(p.split(":")[1]) for p in TEST_RANDOM_PATHS}
 #: Streams of the task draws (seeded by the run's seed): random train tasks, validation tasks.
 TASK_STREAM, VALIDATION_STREAM = 400, 500
 #: Key streams of the tasks' noise on a noisy loop (``fjsac_jax.loop.member_keys``).
@@ -47,14 +52,16 @@ def held_out_stiffness(k_range: tuple[float, float], points: int) -> list[float]
     return np.exp(lo + (hi - lo) * (np.arange(points) + 0.5) / points).tolist()
 
 
-#: Paths every tuning run is checked on unless tuned on them: the paper's square and the circle, both ways.
-STANDARD_PATHS = ("square", "square:reversed", "circle", "circle:reversed")
+#: Paths every tuning run is checked on unless tuned on them: the paper's square and the circle, both ways,
+#: and two random polylines of the family the default trains on.
+STANDARD_PATHS = ("square", "square:reversed", "circle", "circle:reversed", *TEST_RANDOM_PATHS)
 
 
 def default_held_out_paths(tuned: list[str]) -> list[str]:
     """Paths a gain set is checked on besides the tuned ones.
 
-    Each tuned path reversed, then the square and the circle both ways (:data:`STANDARD_PATHS`).
+    Each tuned path reversed, then the square and the circle both ways and two random polylines
+    (:data:`STANDARD_PATHS`).
     """
     out = [path[: -len(REVERSED)] if path.endswith(REVERSED) else path + REVERSED for path in tuned]
     seen = set(tuned)
@@ -99,7 +106,8 @@ def draw_tasks(spec: TuneSpec, base: PlantParams, count: int, stream: int) -> tu
     every parameter is uniform over the box. ``stream`` keeps train and validation draws apart.
     """
     rng = np.random.default_rng([int(spec.seed), int(stream)])
-    labels = [f"random:{int(seed)}" for seed in rng.choice(10**6, size=count, replace=False)]
+    seeds = [int(seed) for seed in rng.choice(10**6, size=count, replace=False)]
+    labels = [f"random:{seed - 100000 if seed in _TEST_SEEDS else seed}" for seed in seeds]
     if spec.uncertain:
         from .uncertainty import plants_at
 

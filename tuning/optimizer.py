@@ -199,16 +199,10 @@ def run_tuning(
             count, an unknown method, or a missing or unreadable checkpoint with
             ``resume=True``.
     """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
-    lr = DEFAULT_LR[method] if lr is None else lr
-    if iterations < 1 or not lr > 0 or checkpoint_every < 1 or chains < 1 or validate_every < 1:
-        raise ValueError("iterations, chains, checkpoint_every and validate_every must be >= 1 and lr > 0")
-    if timed_schedule and not (time_budget and time_budget > 0):
-        raise ValueError("timed_schedule=True needs a time_budget > 0")
-    loop = {"population": _PopulationLoop, "adam": _AdamLoop, "cmaes": _CMALoop}[method]
-    runner = loop(objective, lr=lr, chains=chains if method == "population" else 1, seed=seed,
-                  weights=weights, iterations=iterations, time_budget=time_budget if timed_schedule else None)
+    if checkpoint_every < 1 or validate_every < 1:
+        raise ValueError("checkpoint_every and validate_every must be >= 1")
+    runner = _make_runner(objective, method, lr, chains, seed, weights, iterations,
+                          time_budget if timed_schedule else None, timed_schedule)
     runner.validation = validation
     ckpt = Path(checkpoint_dir) / CHECKPOINT_NAME if checkpoint_dir is not None else None
     if resume:
@@ -224,30 +218,22 @@ def run_tuning(
             on_checkpoint(runner.result(interrupted))
 
     try:
-        if validation is not None:  # the start, or a check an interruption came before
-            last = validation.history[-1]["iteration"] if validation.history else None
-            if last is None or (runner.iteration % validate_every == 0 and last < runner.iteration):
-                validation.check(runner.iteration, runner.best_theta, runner.best_loss)
+        runner.validate(validate_every)  # the start, or a check an interruption came before
         while runner.iteration < iterations:
             t0 = time.perf_counter()
             row = runner.step()
             if on_iteration is not None:
                 on_iteration(row)
             it = runner.iteration
-            if validation is not None and it % validate_every == 0:
-                validation.check(it, runner.best_theta, runner.best_loss)
+            runner.validate(validate_every)
             bar.update(it, f"loss {row['loss']:.4f} best {runner.best_loss:.4f} {time.perf_counter() - t0:5.2f} s/step "
                            f"invalid {runner.invalid}/{runner.evaluations}" + _validation_text(validation))
             if it % checkpoint_every == 0 or it == iterations:
                 checkpoint()
-            if (time_budget is not None and runner.elapsed() > time_budget) or runner.converged():
-                break
-            if validation is not None and validation.stop():
-                runner.stopped_early = True
+            if (time_budget is not None and runner.elapsed() > time_budget) or runner.converged() or runner.stop():
                 break
         runner.finish()
-        if validation is not None and validation.history[-1]["iteration"] != runner.iteration:
-            validation.check(runner.iteration, runner.best_theta, runner.best_loss)
+        runner.validate(validate_every, final=True)
         checkpoint()
     except KeyboardInterrupt:
         runner.drop_partial()
@@ -256,6 +242,21 @@ def run_tuning(
         return runner.result(interrupted=True)
     bar.close()
     return runner.result()
+
+
+def _make_runner(objective: Objective, method: str, lr: float | None, chains: int, seed: int, weights: LossWeights,
+                 iterations: int, schedule_budget: float | None, timed_schedule: bool) -> _Loop:
+    """The method's loop, its arguments checked."""
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    lr = DEFAULT_LR[method] if lr is None else lr
+    if iterations < 1 or not lr > 0 or chains < 1:
+        raise ValueError("iterations and chains must be >= 1 and lr > 0")
+    if timed_schedule and not (schedule_budget and schedule_budget > 0):
+        raise ValueError("timed_schedule=True needs a time_budget > 0")
+    loop = {"population": _PopulationLoop, "adam": _AdamLoop, "cmaes": _CMALoop}[method]
+    return loop(objective, lr=lr, chains=chains if method == "population" else 1, seed=seed,
+                weights=weights, iterations=iterations, time_budget=schedule_budget)
 
 
 def _validation_text(validation: Validation | None) -> str:
@@ -309,6 +310,20 @@ class _Loop:
         if self.validation is not None:
             meta["validation"] = self.validation.meta()
         return meta
+
+    def validate(self, every: int, final: bool = False) -> None:
+        """Score the best point on the validation tasks at the start, every ``every`` steps and at the end."""
+        v = self.validation
+        last = v.history[-1]["iteration"] if v is not None and v.history else None
+        if v is None or last == self.iteration:
+            return
+        if last is None or final or self.iteration % every == 0:
+            v.check(self.iteration, self.best_theta, self.best_loss)
+
+    def stop(self) -> bool:
+        """Whether the validation tasks stop the run (recorded as stopped early)."""
+        self.stopped_early = self.validation is not None and self.validation.stop()
+        return self.stopped_early
 
     def arrays(self, **arrays) -> dict[str, np.ndarray]:
         """The checkpoint's arrays: the method's own, and the validation's chosen point."""

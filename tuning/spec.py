@@ -41,6 +41,10 @@ DEFAULT_TIE = ["axes", "joints"]
 DEFAULT_METHOD = {"DSAC": "population", "DMSAC": "population"}
 #: Default optimiser steps per method (CMA-ES: generations).
 DEFAULT_ITERATIONS = {"population": 60, "adam": 120, "cmaes": 150}
+#: Random train tasks of a stiffness-range tune on the ideal loop unless ``--random-paths`` says otherwise
+#: (``docs/tuning.md``): for DSAC they keep the gains stable on other paths, the job the K_v floor did
+#: before, and track better; DMSAC diverged on random paths without its floor, so it keeps the floor.
+DEFAULT_RANDOM_PATHS = {"DSAC": 4, "DMSAC": 0}
 #: With ``--uncertain``, the overshoot weight unless ``--loss`` sets it: over a box that
 #: includes the payload the worst overshoot (at the heaviest corners) is the binding goal
 #: (see ``docs/tuner_research.md``).
@@ -247,7 +251,7 @@ def spec_from_args(args: argparse.Namespace) -> TuneSpec:
         "tune": args.tune,
         "freeze": args.freeze,
         "tie": list(DEFAULT_TIE if args.tie is None else args.tie),
-        "kv_floor": _kv_floor(args.kv_floor),
+        "kv_floor": None,  # below: off where random tasks guard the other paths
         "span": args.span,
         "save_every": args.save_every,
         "duration": 20.0 if quick and args.duration == 60.0 else args.duration,
@@ -260,7 +264,8 @@ def spec_from_args(args: argparse.Namespace) -> TuneSpec:
     settings.update(_uncertain_members(args))
     settings["loop"] = _loop_settings(args)
     settings["ideal_first"] = _ideal_first(args, settings)
-    settings.update(_tasks(args, quick))
+    settings.update(_tasks(args, quick, settings["loop"]))
+    settings["kv_floor"] = _kv_floor(args.kv_floor or ("none" if settings["random_paths"] else "auto"))
     _check_budget(settings)
     return TuneSpec(**settings)
 
@@ -289,9 +294,18 @@ def _ideal_first(args: argparse.Namespace, settings: dict[str, Any]) -> int:
     return steps
 
 
-def _tasks(args: argparse.Namespace, quick: bool) -> dict[str, int]:
-    """``--random-paths``, ``--validation``, ``--validate-every``, ``--patience``, checked."""
-    out = {"random_paths": getattr(args, "random_paths", 0), "validation_tasks": getattr(args, "validation", 0),
+def _tasks(args: argparse.Namespace, quick: bool, loop: dict[str, Any] | None) -> dict[str, int]:
+    """``--random-paths``, ``--validation``, ``--validate-every``, ``--patience``, checked.
+
+    The random tasks are on by default where they were measured to win within the time of a default
+    run: DSAC over a stiffness range on the ideal loop (``docs/tuning.md``). An ``--uncertain`` box keeps
+    its Latin hypercube alone, and on a realistic loop every task runs the loop (about twice the time).
+    """
+    random = getattr(args, "random_paths", None)
+    if random is None:
+        plain = not (quick or args.uncertain or args.uncertain_from or loop is not None)
+        random = DEFAULT_RANDOM_PATHS[args.controller] if plain else 0
+    out = {"random_paths": random, "validation_tasks": getattr(args, "validation", 0),
            "validate_every": getattr(args, "validate_every", 5), "patience": getattr(args, "patience", 0)}
     for name, flag, least in (("random_paths", "--random-paths", 0), ("validation_tasks", "--validation", 0),
                               ("validate_every", "--validate-every", 1), ("patience", "--patience", 0)):

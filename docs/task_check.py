@@ -1,0 +1,63 @@
+"""Gain sets on 24 random paths none of them was tuned or checked on, at 5 stiffness values each.
+
+``python docs/task_check.py paper results/tune/gains.json [more gains files]`` runs every gain set (DSAC)
+on ``random:800000`` … ``random:800023`` at k = 150, 230, 370, 580 and 900 N·m/rad (60 s, the ideal
+loop), prints the divergences and each set's worst and median ratio to the paper's gains over the paths
+(the worst corner overshoot and RMS model-following error over the stiffness values of a path), and
+writes ``docs/task_check.json``. ``paper`` stands for the paper's DSAC gains.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+import fjsac_jax as fj  # noqa: E402
+
+PATHS = [f"random:{800000 + i}" for i in range(24)]
+STIFFNESS = [150.0, 230.0, 370.0, 580.0, 900.0]
+
+
+def worst_per_path(gains, controller: str) -> dict[str, np.ndarray]:
+    """Per path: which runs diverged, and the worst overshoot and RMS error over the stiffness values."""
+    base = fj.default_plant()
+    members = fj.scenario_grid(fj.plant_batch(stiffness=STIFFNESS), [fj.path_from_option(p, 60.0, base)
+                                                                      for p in PATHS])
+    m = fj.sweep(members, gains, fj.SimConfig(duration=60.0, controller=controller)).metrics
+    shape = (len(PATHS), len(STIFFNESS))
+    diverged = np.asarray(m.diverged).astype(bool).reshape(shape)
+    rms = np.where(diverged, np.inf, np.asarray(m.model_error_rms).reshape(shape))
+    over = np.where(diverged, np.inf, np.nanmax(np.asarray(m.corner_overshoots), axis=1).reshape(shape))
+    return {"diverged": diverged, "rms": rms.max(axis=1), "overshoot": over.max(axis=1)}
+
+
+def main(argv: list[str]) -> int:
+    """Run the check for ``paper`` and the gains files named in ``argv``."""
+    if not argv or argv[0] != "paper":
+        print("usage: python docs/task_check.py paper GAINS.json [GAINS.json ...]", file=sys.stderr)
+        return 2
+    paper = worst_per_path(fj.paper_gains("DSAC"), "DSAC")
+    out = {"paths": PATHS, "stiffness": STIFFNESS, "versions": {"jax": jax.__version__}, "gains": {}}
+    for name in argv[1:]:
+        gains, controller = fj.load_gains(name)
+        run = worst_per_path(gains, controller)
+        ratios = {key: run[key] / paper[key] for key in ("overshoot", "rms")}
+        row = {"diverged": int(run["diverged"].sum()), "runs": int(run["diverged"].size),
+               **{f"{key}_worst": float(np.nanmax(r)) for key, r in ratios.items()},
+               **{f"{key}_median": float(np.nanmedian(r)) for key, r in ratios.items()}}
+        out["gains"][name] = row
+        print(f"{name}: diverged {row['diverged']} of {row['runs']}; worst/median ratio to the paper: overshoot "
+              f"{row['overshoot_worst']:.3f}/{row['overshoot_median']:.3f}, RMS {row['rms_worst']:.3f}/"
+              f"{row['rms_median']:.3f}")
+    (Path(__file__).parent / "task_check.json").write_text(json.dumps(out, indent=1) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main(sys.argv[1:]))
