@@ -93,6 +93,7 @@ def test_quick_uncertain_run_on_the_circle_records_samples_and_writes_markdown(t
     assert set(circle["checks"]) == {"model_error", "torque", "no_divergence"}  # no corners: no overshoot check
     assert ev["held_out"]["paths"][1]["path"] == "circle:reversed"
     md = (out / "evaluation.md").read_text()
+    assert "the tuned paths at the box's train plants." in md and "**Validation:** none" in md
     assert "worst corner overshoot" not in md  # neither path has a corner
     assert "| gamma_pe[0] |" in md and "fresh seeded uniform sample" in md
     assert "Your requirements: RMS model-following error ≤ 0.5× the paper gains'" in md

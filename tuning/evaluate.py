@@ -357,10 +357,12 @@ def _tasks_section(evaluation: dict[str, Any]) -> list[str]:
     tasks = evaluation.get("tasks") or {}
     held = evaluation["held_out"]["paths"]
     lines = ["## Trained, selected and tested on", ""]
-    train = "the tuned paths at the train stiffness values (or plants of the box)"
-    if tasks.get("random_paths"):
-        train += (f", and {tasks['random_paths']} random tasks: random polylines of the square's family, each at a "
-                  "plant drawn from the same range (`run.json` lists them)")
+    box = bool(evaluation.get("uncertain"))
+    train = "the tuned paths at the box's train plants" if box else "the tuned paths at the train stiffness values"
+    n = tasks.get("random_paths") or 0
+    if n:
+        train += (f", and {n} random task{'s' if n > 1 else ''}: random polylines of the square's family, each at a "
+                  f"plant drawn from the {'box' if box else 'range'} (`run.json` lists them)")
     lines.append(f"* **Train:** {train}.")
     checks = tasks.get("validation") or []
     if tasks.get("validation_tasks") and checks:
@@ -369,7 +371,8 @@ def _tasks_section(evaluation: dict[str, Any]) -> list[str]:
         how = (f"the gains after step {chosen['iteration']} (validation loss {chosen['validation_loss']:.4g}, the "
                f"start's {start:.4g})" if chosen else "none better than the start: the start is returned")
         stop = "; the run stopped early (no improvement)" if tasks.get("stopped_early") else ""
-        lines.append(f"* **Validation:** {tasks['validation_tasks']} random tasks drawn from streams of their own, "
+        v = tasks["validation_tasks"]
+        lines.append(f"* **Validation:** {v} random task{'s' if v > 1 else ''} drawn from streams of their own, "
                      f"checked every {tasks['validate_every']} steps; returned: {how}{stop}.")
     else:
         lines.append("* **Validation:** none (`--validation N`): the point of the lowest train loss is returned.")
