@@ -141,8 +141,9 @@ def load_path_csv(path: str | Path, plant: PlantParams | None = None) -> Traject
 
 #: Prefix of a ``--path`` value naming a random polyline by its seed (``random:7``).
 RANDOM = "random:"
-#: Random polylines stay in this band of radii about the base [m] (the square's sides run at 6.3–8.9 m,
-#: the circle at 6 m; the arm reaches 12.6 m, and |sin q2| ≥ 0.2 holds from 1.3 to 12.5 m).
+#: Random polylines stay in this band of radii about the base [m] on the SPEC arm (the square's sides run
+#: at 6.3–8.9 m, the circle at 6 m; the arm reaches 12.6 m, |sin q2| ≥ 0.2 from 1.3 to 12.5 m); it scales
+#: with another arm's reach l1 + l2.
 RANDOM_RADII = (4.0, 10.5)
 #: Corners of a random polyline: at most this many, at least enough that no side is longer than
 #: :data:`RANDOM_LONGEST_SEGMENT` on average; each a turn of 20°–160° either way.
@@ -153,14 +154,15 @@ RANDOM_LONGEST_SEGMENT = 16.0
 RANDOM_MIN_SEGMENT = 5.0
 
 
-def random_polyline(seed: int, duration: float = 60.0, speed: float = SQUARE_SPEED,
+def random_polyline(seed: int, duration: float = 60.0, speed: float | None = None,
                     plant: PlantParams | None = None) -> Trajectory:
     """A random polyline of the square's family: ``duration`` seconds at ``speed``, drawn from ``seed``.
 
     It starts at rest at a random point of the band :data:`RANDOM_RADII` and turns by 20°–160°, left or
     right (sharp and shallow corners, both directions), at random times: 3–5 corners over 60 s, no
     segment shorter than :data:`RANDOM_MIN_SEGMENT`, every point in the band. The same seed gives the
-    same path.
+    same path. On an arm of another reach ``l1 + l2`` the band and the default speed (the square's)
+    scale with it, as the paper's square would: the same seed, the same shape.
 
     Raises:
         ValueError: for a seed that is not an integer >= 0, or a duration under 15 s (two corners).
@@ -173,11 +175,13 @@ def random_polyline(seed: int, duration: float = 60.0, speed: float = SQUARE_SPE
     fewest = max(2, math.ceil(duration / RANDOM_LONGEST_SEGMENT) - 1)
     most = min(max(fewest, RANDOM_MAX_CORNERS), int(duration // RANDOM_MIN_SEGMENT) - 1)
     corners = int(rng.integers(min(fewest, most), most + 1))
+    scale = float(np.sum(np.asarray((plant if plant is not None else default_plant()).link_lengths))) / 12.6
+    unit_speed = SQUARE_SPEED if speed is None else float(speed) / scale  # drawn on the SPEC arm's scale
     waypoints = None
     while waypoints is None:
         times = _segment_times(rng, corners + 1, duration)
-        waypoints = _random_walk(rng, speed * np.diff(times))
-    trajectory = polyline_trajectory(waypoints, times, corners="all")
+        waypoints = _random_walk(rng, unit_speed * np.diff(times))
+    trajectory = polyline_trajectory(scale * waypoints, times, corners="all")
     check_reach(trajectory, plant, source=f"random path {seed}")
     return trajectory
 

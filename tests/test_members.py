@@ -109,6 +109,8 @@ def test_compilation_cache_folder_is_created_moved_or_turned_off(tmp_path, monke
 
 
 def test_the_k_v_floor_is_off_on_a_stiffness_range_and_on_over_an_uncertain_box():
+    from tuning.members import build_members
+
     parse = tune.build_parser().parse_args
     base = fj.default_plant()
 
@@ -128,6 +130,10 @@ def test_the_k_v_floor_is_off_on_a_stiffness_range_and_on_over_an_uncertain_box(
     default = spec_from_args(parse([]))
     assert default.random_paths == 4 and default.validation_tasks == 0 and default.guard_k == [120.0, 1260.0]
     assert spec_from_args(parse(["--uncertain", "k1=200:500"])).random_paths == 0
+    short = spec_from_args(parse(["--duration", "10"]))  # no random path fits in 10 s: none trained or checked on
+    assert short.random_paths == 0 and not [p for p in short.eval_paths if p.startswith("random:")]
+    with pytest.raises(ValueError, match="at least 15 s"):
+        build_members(spec_from_args(parse(["--duration", "10", "--random-paths", "1"])))
     realistic = spec_from_args(parse(["--control-rate", "500"]))
     assert realistic.random_paths == 0 and realistic.kv_floor == "auto"  # no tasks: the floor guards
     assert spec_from_args(parse(["--random-paths", "0"])).kv_floor == "auto"

@@ -154,6 +154,11 @@ def test_random_paths_stay_in_their_band_turn_between_20_and_160_degrees_and_rep
     assert not np.array_equal(np.asarray(random_polyline(8).waypoints[0]), np.asarray(again.waypoints[0]))
     back = path_from_option("random:7:reversed", 60.0)
     np.testing.assert_array_equal(np.asarray(back.waypoints)[::-1], np.asarray(again.waypoints))
+    # On an arm of 0.9 m reach the same seed draws the same shape, 0.9 / 12.6 the size, at the scaled speed.
+    small = fj.default_plant()._replace(link_lengths=np.array([0.5, 0.4]))
+    scaled = path_from_option("random:7", 60.0, small)
+    np.testing.assert_allclose(np.asarray(scaled.waypoints), np.asarray(again.waypoints) * 0.9 / 12.6, rtol=1e-12)
+    np.testing.assert_array_equal(np.asarray(scaled.times), np.asarray(again.times))
 
 
 @pytest.mark.parametrize("text", ["random:x", "random:-1", "random:", "random:1.5"])

@@ -18,6 +18,7 @@ import numpy as np
 
 from fjsac_jax.commands.flags import parse_k_list, parse_k_range, plant_from_option
 from fjsac_jax.config import SimConfig
+from fjsac_jax.paths import RANDOM, RANDOM_MIN_SEGMENT
 from fjsac_jax.stability import sampling_limit
 
 from .members import GUARD_FACTORS, default_held_out_paths, held_out_stiffness, train_stiffness
@@ -50,6 +51,8 @@ DEFAULT_RANDOM_PATHS = {"DSAC": 4, "DMSAC": 0}
 #: (see ``docs/tuner_research.md``).
 UNCERTAIN_OVERSHOOT_WEIGHT = 2.0
 
+#: The shortest horizon a random path fits in (two corners) [s].
+RANDOM_SHORTEST = 3 * RANDOM_MIN_SEGMENT
 #: The integration step of every tune (SPEC §6; fjsac-tune has no --dt).
 DT = SimConfig().dt
 #: Key streams of a noisy loop's draws (see fjsac_jax.loop.member_keys): train sample s, guards, held-out.
@@ -303,7 +306,8 @@ def _tasks(args: argparse.Namespace, quick: bool, loop: dict[str, Any] | None) -
     """
     random = getattr(args, "random_paths", None)
     if random is None:
-        plain = not (quick or args.uncertain or args.uncertain_from or loop is not None)
+        plain = not (quick or args.uncertain or args.uncertain_from or loop is not None
+                     or args.duration < RANDOM_SHORTEST)
         random = DEFAULT_RANDOM_PATHS[args.controller] if plain else 0
     out = {"random_paths": random, "validation_tasks": getattr(args, "validation", 0),
            "validate_every": getattr(args, "validate_every", 5), "patience": getattr(args, "patience", 0)}
@@ -336,6 +340,8 @@ def _paths(args: argparse.Namespace) -> dict[str, list[str]]:
     if len(set(paths)) != len(paths):
         raise ValueError(f"--path names a path twice: {paths}")
     eval_paths = args.eval_path if args.eval_path is not None else default_held_out_paths(paths)
+    if args.eval_path is None and args.duration < RANDOM_SHORTEST:  # too short a horizon for a random path
+        eval_paths = [p for p in eval_paths if not p.startswith(RANDOM)]
     eval_paths = [] if eval_paths == ["none"] else [p for p in eval_paths if p not in paths]
     if args.quick and args.eval_path is None:
         eval_paths = eval_paths[:1]
