@@ -130,9 +130,9 @@ def plant_from_option(path: str | None) -> PlantParams:
 
 _PATH_HELP = ("the paper's square (counter-clockwise), a circle of radius 6 m at the square's speed, random:SEED (a "
               "random polyline of the square's family: 3-5 corners of 20-160 degrees over 60 s, at the square's "
-              "speed, 4-10.5 m from the base, scaled to another arm's reach), or a CSV file with a header t,x,y (waypoints joined by straight "
-              "segments, times from 0 strictly increasing, inside the arm's reach); append "
-              f"{REVERSED} to run any of them backwards (square{REVERSED} is the square clockwise)")
+              "speed, 4-10.5 m from the base, scaled to another arm's reach), or a CSV file with a header t,x,y "
+              "(waypoints joined by straight segments, times from 0 strictly increasing, inside the arm's reach); "
+              f"append {REVERSED} to run any of them backwards (square{REVERSED} is the square clockwise)")
 
 
 def add_path_option(parser, *, multiple: bool = False, default: str | list[str] = "square") -> None:
