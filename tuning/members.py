@@ -107,7 +107,7 @@ def draw_tasks(spec: TuneSpec, base: PlantParams, count: int, stream: int) -> tu
     """
     rng = np.random.default_rng([int(spec.seed), int(stream)])
     seeds = [int(seed) for seed in rng.choice(10**6, size=count, replace=False)]
-    labels = [f"random:{seed - 100000 if seed in _TEST_SEEDS else seed}" for seed in seeds]
+    labels = [f"random:{seed + 50000 if seed in _TEST_SEEDS else seed}" for seed in seeds]
     if spec.uncertain:
         from .uncertainty import plants_at
 
