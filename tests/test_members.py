@@ -27,7 +27,11 @@ def test_default_run_trains_on_the_ends_of_the_stated_range():
     settings = spec_from_args(tune.build_parser().parse_args(["--k-range", "100:400"]))
     assert settings.train_k[0] == 100.0 and settings.train_k[-1] == pytest.approx(400.0)
     assert min(settings.eval_k) > 100.0 and max(settings.eval_k) < 400.0
-    assert settings.guard_k == pytest.approx([80.0, 560.0])  # 0.8x and 1.4x the ends
+    assert settings.guard_k == pytest.approx([80.0, 560.0])  # with the random tasks: 0.8x and 1.4x the ends
+    alone = spec_from_args(tune.build_parser().parse_args(["--k-range", "100:400", "--random-paths", "0"]))
+    assert alone.guard_k == pytest.approx([60.0, 560.0])  # without them: 0.6x (the K_v floor guards)
+    dmsac = spec_from_args(tune.build_parser().parse_args(["--k-range", "100:400", "--controller", "DMSAC"]))
+    assert dmsac.guard_k == pytest.approx([60.0, 560.0])
     for bad in ("400:100", "x:3", "100", "0:5"):
         with pytest.raises(ValueError, match="--k-range"):
             spec_from_args(tune.build_parser().parse_args(["--k-range", bad]))

@@ -20,7 +20,7 @@ from fjsac_jax.commands.flags import add_loop_options, add_path_option, add_plan
 from fjsac_jax.compilation import use_compilation_cache
 from fjsac_jax.devices import use_cpu_cores
 
-from .members import GUARD_FACTORS
+from .members import GUARD_FACTORS, TASK_GUARD_FACTORS
 from .optimizer import METHODS
 from .run import check_resumable, read_spec, tune
 from .spec import (
@@ -72,7 +72,8 @@ def _add_member_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--guard-k", default="auto",
                    help=f"constraint-only guard stiffness values (peak torque, divergence): 'auto' = "
                    f"{GUARD_FACTORS[0]:g}*min and {GUARD_FACTORS[1]:g}*max of the train values (a stability "
-                   "margin around the range), 'none', or a list")
+                   f"margin around the range; {TASK_GUARD_FACTORS[0]:g}*min with random tasks, on their paths too), "
+                   "'none', or a list")
     p.add_argument("--uncertain", nargs="+", default=None, metavar="NAME=LO:HI",
                    help="tune robustly over several parameters at once instead of stiffness alone, e.g. "
                    "k1=150:900 k2=150:900 payload=0:2 motor_inertia=0.8:1.2 (names: k, k1, k2, payload [kg], "

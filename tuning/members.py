@@ -24,9 +24,11 @@ from .evaluate import HeldOutSet, held_out_set
 if TYPE_CHECKING:
     from .spec import TuneSpec
 
-#: Guard members sit this far outside the train stiffness range (factors on its ends); the softer one
-#: also guards every random task's path (see ``docs/tuning.md``, training over tasks).
-GUARD_FACTORS = (0.8, 1.4)
+#: Guard members sit this far outside the train stiffness range (factors on its ends).
+GUARD_FACTORS = (0.6, 1.4)
+#: The same with random tasks, whose paths the softer one guards too: closer to the range, since without
+#: the K_v floor a guard at 0.6x cost most of the tasks' gain (``docs/tuning.md``, training over tasks).
+TASK_GUARD_FACTORS = (0.8, 1.4)
 #: Random paths of the default held-out check (no task draw takes their seeds).
 TEST_RANDOM_PATHS = ("random:900001", "random:900002")
 #: Seeds of the held-out check's random paths, which a task never takes.

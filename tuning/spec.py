@@ -21,7 +21,7 @@ from fjsac_jax.config import SimConfig
 from fjsac_jax.paths import RANDOM, RANDOM_MIN_SEGMENT
 from fjsac_jax.stability import sampling_limit
 
-from .members import GUARD_FACTORS, default_held_out_paths, held_out_stiffness, train_stiffness
+from .members import GUARD_FACTORS, TASK_GUARD_FACTORS, default_held_out_paths, held_out_stiffness, train_stiffness
 from .optimizer import DEFAULT_LR
 
 #: The stiffness range tuned for unless ``--k-range`` says otherwise [N·m/rad].
@@ -269,6 +269,8 @@ def spec_from_args(args: argparse.Namespace) -> TuneSpec:
     settings["ideal_first"] = _ideal_first(args, settings)
     settings.update(_tasks(args, quick, settings["loop"]))
     settings["kv_floor"] = _kv_floor(args.kv_floor or ("none" if settings["random_paths"] else "auto"))
+    if settings["random_paths"] and settings["train_k"] and args.guard_k == "auto":
+        settings["guard_k"] = _guard_k("auto", settings["train_k"], quick, TASK_GUARD_FACTORS)
     _check_budget(settings)
     return TuneSpec(**settings)
 
@@ -437,9 +439,9 @@ def _kv_floor(text: str) -> str | float | None:
     return value
 
 
-def _guard_k(text: str, train: list[float], quick: bool) -> list[float]:
+def _guard_k(text: str, train: list[float], quick: bool, factors: tuple[float, float] = GUARD_FACTORS) -> list[float]:
     if text == "none":
         return []
     if text != "auto":
         return parse_k_list(text)
-    return [] if quick else [GUARD_FACTORS[0] * min(train), GUARD_FACTORS[1] * max(train)]
+    return [] if quick else [factors[0] * min(train), factors[1] * max(train)]
