@@ -152,6 +152,8 @@ RANDOM_MAX_CORNERS = 5
 RANDOM_LONGEST_SEGMENT = 16.0
 #: No segment of a random polyline is shorter than this in time [s] (the corners' transients settle).
 RANDOM_MIN_SEGMENT = 5.0
+#: The shortest horizon a random polyline fits in (two corners) [s].
+RANDOM_SHORTEST = 3 * RANDOM_MIN_SEGMENT
 
 
 def random_polyline(seed: int, duration: float = 60.0, speed: float | None = None,
@@ -169,8 +171,8 @@ def random_polyline(seed: int, duration: float = 60.0, speed: float | None = Non
     """
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"a random path's seed must be an integer >= 0, got {seed!r}")
-    if not duration >= 3 * RANDOM_MIN_SEGMENT:
-        raise ValueError(f"a random path needs a duration of at least {3 * RANDOM_MIN_SEGMENT:g} s, got {duration!r}")
+    if not duration >= RANDOM_SHORTEST:
+        raise ValueError(f"a random path needs a duration of at least {RANDOM_SHORTEST:g} s, got {duration!r}")
     rng = np.random.default_rng([int(seed), 0x9A7])
     fewest = max(2, math.ceil(duration / RANDOM_LONGEST_SEGMENT) - 1)
     most = min(max(fewest, RANDOM_MAX_CORNERS), int(duration // RANDOM_MIN_SEGMENT) - 1)

@@ -158,8 +158,8 @@ def build_members(spec: TuneSpec, base: PlantParams | None = None) -> Members:
     edge = spec.edge_sweep
     held = held_out_set(paths, tuned, eval_plants, base, tuple(edge))
     table = _rows("train", tuned, train_plants) + ([] if guard_plants is None else _rows("guard", tuned, guard_plants))
-    tasks, validation = _tasks(spec, base, table)
-    task_guards = _task_guards(spec, tasks, table)
+    (tasks, task_labels), (validation, _) = _tasks(spec, base, table)
+    task_guards = _task_guards(spec, tasks, task_labels, table)
     loop = spec.loop
     if loop is not None:
         train, guards, held = _on_loop(loop, train, guards, held)
@@ -180,20 +180,21 @@ def build_members(spec: TuneSpec, base: PlantParams | None = None) -> Members:
 
 
 def _tasks(spec: TuneSpec, base: PlantParams, table: list[dict[str, Any]]):
-    """The random train tasks and the validation tasks of ``spec`` (None where it asks for none)."""
+    """``(scenario, labels)`` of the random train tasks and of the validation tasks (None, [] where none)."""
     out = []
     for role, count, stream in (("train", spec.random_paths, TASK_STREAM),
                                 ("validation", spec.validation_tasks, VALIDATION_STREAM)):
         if not count:
-            out.append(None)
+            out.append((None, []))
             continue
         labels, plants = draw_tasks(spec, base, count, stream)
         table.extend(_rows(role, labels, plants, paired=True))
-        out.append(task_scenario(labels, plants, spec.duration, base))
+        out.append((task_scenario(labels, plants, spec.duration, base), labels))
     return out
 
 
-def _task_guards(spec: TuneSpec, tasks: Scenario | None, table: list[dict[str, Any]]) -> Scenario | None:
+def _task_guards(spec: TuneSpec, tasks: Scenario | None, labels: list[str],
+                 table: list[dict[str, Any]]) -> Scenario | None:
     """Each random train task's path at the softest guard stiffness: the guards' margin on every task's path.
 
     Softer joints are where gains go unstable first; without them a gain set may hold on the range on
@@ -202,11 +203,9 @@ def _task_guards(spec: TuneSpec, tasks: Scenario | None, table: list[dict[str, A
     """
     if tasks is None or not spec.guard_k or spec.uncertain:
         return None
-    n = scenario_size(tasks)
     soft = np.full(np.shape(tasks.plant.stiffness), min(spec.guard_k), dtype=float)
     plants = tasks.plant._replace(stiffness=soft)
     guards = tasks._replace(plant=plants)
-    labels = [r["path"] for r in table if r["role"] == "train" and r["path"].startswith("random:")][-n:]
     table.extend(_rows("guard", labels, plants, paired=True))
     return guards
 

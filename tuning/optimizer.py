@@ -93,13 +93,16 @@ class Validation:
         self.score, self.patience = score, int(patience)
         self.best, self.theta, self.train_loss, self.since = math.inf, None, math.inf, 0
         self.history: list[dict[str, Any]] = []
+        self._last: tuple[np.ndarray, float] | None = None  # the point scored last, and its score
 
     def check(self, iteration: int, theta: np.ndarray, train_loss: float) -> None:
         """Score ``theta`` (the best point after ``iteration`` steps) unless it was the last one scored."""
-        if self.history and self.history[-1]["train_loss"] == train_loss:
-            value = self.history[-1]["validation_loss"]  # the same point: no new information
+        theta = np.asarray(theta)
+        if self._last is not None and np.array_equal(self._last[0], theta):
+            value = self._last[1]  # the same point: no new information
         else:
-            value = float(self.score(np.asarray(theta)))
+            value = float(self.score(theta))
+            self._last = (theta.copy(), value)
         self.history.append({"iteration": int(iteration),
                              "train_loss": float(train_loss) if math.isfinite(train_loss) else None,
                              "validation_loss": value if math.isfinite(value) else None})

@@ -18,7 +18,7 @@ import numpy as np
 
 from fjsac_jax.commands.flags import parse_k_list, parse_k_range, plant_from_option
 from fjsac_jax.config import SimConfig
-from fjsac_jax.paths import RANDOM, RANDOM_MIN_SEGMENT
+from fjsac_jax.paths import RANDOM, RANDOM_SHORTEST
 from fjsac_jax.stability import sampling_limit
 
 from .members import GUARD_FACTORS, TASK_GUARD_FACTORS, default_held_out_paths, held_out_stiffness, train_stiffness
@@ -51,8 +51,6 @@ DEFAULT_RANDOM_PATHS = {"DSAC": 4, "DMSAC": 0}
 #: (see ``docs/tuner_research.md``).
 UNCERTAIN_OVERSHOOT_WEIGHT = 2.0
 
-#: The shortest horizon a random path fits in (two corners) [s].
-RANDOM_SHORTEST = 3 * RANDOM_MIN_SEGMENT
 #: The integration step of every tune (SPEC §6; fjsac-tune has no --dt).
 DT = SimConfig().dt
 #: Key streams of a noisy loop's draws (see fjsac_jax.loop.member_keys): train sample s, guards, held-out.
