@@ -123,6 +123,7 @@ def theta_to_plant(theta: np.ndarray, fit_beta: bool):
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """Fit, analyse and write ``calibration.json`` / ``calibration.md`` / ``calibration.png``."""
     import jax
+    import jax.numpy as jnp
 
     from fjsac_jax.files import write_json_atomic
 
@@ -138,13 +139,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         args.beta = min(max(args.beta, 0.02), 0.98)
     t0 = time.perf_counter()
     residuals = make_residuals(duration, args.window, args.fit_beta)
-    theta0, step, loss, opt_state = _optimiser(residuals, args)
-    loss_jit = jax.jit(loss)  # one compilation for the final value and the profiles
+    evaluate = _residuals_and_jacobian(residuals)
+    theta0, step, opt_state = _optimiser(evaluate, args)
+    loss_jit = jax.jit(lambda theta: jnp.sum(residuals(theta) ** 2))  # the final value and the profiles
     theta_best, history = _descend(step, loss_jit, theta0, opt_state, iterations, args.fit_beta)
     log("curvature (Gauss-Newton) and profiles")
     n_par = 5 if args.fit_beta else 4
     names = PARAM_NAMES + (["beta_logit"] if args.fit_beta else [])
-    jac, eigval, eigvec, factors, profile = _curvature(residuals, loss_jit, theta_best, n_par, names)
+    jac, eigval, eigvec, factors, profile = _curvature(evaluate, loss_jit, theta_best, n_par, names)
     target = _targets(duration)
     fitted = exact_overshoots(theta_best, duration, args.window, args.fit_beta)
     default = exact_overshoots(np.asarray(theta0), duration, args.window, args.fit_beta)
@@ -176,8 +178,29 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     return result
 
 
-def _optimiser(residuals, args: argparse.Namespace):
-    """The start, the clipped Adam step within the bounds, the loss and the optimiser's state."""
+def _residuals_and_jacobian(residuals):
+    """``theta -> (residuals, Jacobian)``: one compiled program for the Adam steps and the curvature.
+
+    Forward mode: five parameters are five tangents through the closed loop, about what one
+    reverse-mode gradient costs, and the Gauss–Newton gradient ``2 Jᵀ r`` is the loss's gradient.
+    """
+    import jax
+
+    def with_value(theta):
+        r = residuals(theta)
+        return r, r
+
+    jacobian = jax.jit(jax.jacfwd(with_value, has_aux=True))
+
+    def evaluate(theta):
+        jac, r = jacobian(theta)
+        return r, jac
+
+    return evaluate
+
+
+def _optimiser(evaluate, args: argparse.Namespace):
+    """The start, the clipped Adam step within the bounds (``(theta, state) -> (theta, state, loss)``), its state."""
     import jax
     import jax.numpy as jnp
     import optax
@@ -188,20 +211,18 @@ def _optimiser(residuals, args: argparse.Namespace):
     lower = jnp.array([np.log(0.05), np.log(0.05), np.log(0.07), np.log(0.07), -6.0 if args.fit_beta else beta0])
     upper = jnp.array([np.log(50.0), np.log(50.0), np.log(10.0), np.log(10.0), 6.0 if args.fit_beta else beta0])
     free = jnp.array([1.0, 1.0, 1.0, 1.0, 1.0 if args.fit_beta else 0.0])
-
-    def loss(theta):
-        r = residuals(theta)
-        return jnp.sum(r**2)
-
     tx = optax.chain(optax.clip_by_global_norm(1.0), optax.adam(args.lr))
 
     @jax.jit
-    def step(theta, state):
-        value, grad = jax.value_and_grad(loss)(theta)
+    def update(theta, state, r, jac):
+        grad = 2.0 * jac.T @ r  # the gradient of Σ r²
         updates, state = tx.update(grad * free, state, theta)
-        return jnp.clip(theta + updates, lower, upper), state, value
+        return jnp.clip(theta + updates, lower, upper), state, jnp.sum(r**2)
 
-    return theta0, step, loss, tx.init(theta0)
+    def step(theta, state):
+        return update(theta, state, *evaluate(theta))
+
+    return theta0, step, tx.init(theta0)
 
 
 def _descend(step, loss_jit, theta0, state, iterations: int, fit_beta: bool):
@@ -224,16 +245,18 @@ def _descend(step, loss_jit, theta0, state, iterations: int, fit_beta: bool):
     return best[1], history
 
 
-def _curvature(residuals, loss_jit, theta_best, n_par: int, names: list[str]):
+def _curvature(evaluate, loss_jit, theta_best, n_par: int, names: list[str]):
     """The Gauss–Newton curvature of the residuals at the fit and the loss along each mass and inertia."""
-    import jax
     import jax.numpy as jnp
 
-    jac = np.asarray(jax.jit(jax.jacfwd(residuals))(jnp.asarray(theta_best)))  # one program, not op by op
+    theta_best = jnp.asarray(theta_best)
+    r, jac = evaluate(theta_best)
+    jac = np.asarray(jac)
     jtj = jac[:, :n_par].T @ jac[:, :n_par]
     eigval, eigvec = np.linalg.eigh(jtj)
     factors = [0.5, 0.7, 1.0, 1.4, 2.0]
-    profile = {name: [float(loss_jit(jnp.asarray(theta_best).at[j].add(np.log(f)))) for f in factors]
+    at_fit = float(np.sum(np.asarray(r) ** 2))  # factor 1 of every profile
+    profile = {name: [at_fit if f == 1.0 else float(loss_jit(theta_best.at[j].add(np.log(f)))) for f in factors]
                for j, name in enumerate(names[:4])}
     return jac, eigval, eigvec, factors, profile
 

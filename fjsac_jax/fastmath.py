@@ -42,9 +42,8 @@ def _sincos64(x):
     s = r * _horner(_SIN, r2)
     c = _horner(_COS, r2)
     quadrant = n.astype(jnp.int32) & 3
-    sin = jnp.where(quadrant == 0, s, jnp.where(quadrant == 1, c, jnp.where(quadrant == 2, -s, -c)))
-    cos = jnp.where(quadrant == 0, c, jnp.where(quadrant == 1, -s, jnp.where(quadrant == 2, -c, s)))
-    return sin, cos
+    # One select primitive each (not nested jnp.where calls, each its own traced function).
+    return jax.lax.select_n(quadrant, s, c, -s, -c), jax.lax.select_n(quadrant, c, -s, -c, s)
 
 
 @jax.custom_jvp

@@ -219,9 +219,29 @@ def test_random_tasks_and_validation_tasks_are_drawn_apart_from_the_range_and_li
     assert fj.scenario_size(full.guards) == 4 and full.validation is None
 
 
+def test_random_guards_are_constraint_members_on_paths_no_train_task_takes():
+    from tuning.members import build_members
+    from tuning.spec import tune_spec
+
+    spec = tune_spec(k_range="200:600", random_paths=2, random_guards=3, eval_path=["none"])
+    members = build_members(spec)
+    train = {r["path"] for r in members.table if r["role"] == "train"}
+    guards = [r for r in members.table if r["role"] == "guard"]
+    extra = [r for r in guards if r["path"].startswith("random:") and r["path"] not in train]
+    assert len(extra) == 3 and {r["path"] for r in extra}.isdisjoint(train)
+    assert all(r["stiffness"] == [160.0, 160.0] for r in extra)  # the softest guard stiffness
+    assert fj.scenario_size(members.guards) == len(guards) == 2 + 2 + 3  # square ends, task guards, random guards
+    assert fj.scenario_size(members.train) == 4 + 2  # none of them trains
+    assert build_members(spec).table == members.table  # drawn from the seed
+    with pytest.raises(ValueError, match="guard"):
+        build_members(tune_spec(k_range="200:600", random_guards=1, guard_k="none", eval_path=["none"]))
+
+
 @pytest.mark.parametrize("options, message", [({"random_paths": -1}, "--random-paths"),
                                               ({"validation": 1, "validate_every": 0}, "--validate-every"),
-                                              ({"patience": 2}, "--validation N")])
+                                              ({"patience": 2}, "--validation N"),
+                                              ({"random_guards": -2}, "--random-guards"),
+                                              ({"random_guards": 1, "uncertain": ["k1=150:900"]}, "--uncertain")])
 def test_task_options_are_checked(options, message):
     from tuning.spec import tune_spec
 

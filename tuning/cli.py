@@ -43,6 +43,7 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``fjsac-tune``."""
     p = command_parser("fjsac-tune", help_text(__doc__), out="results/tune")
     _add_member_options(p)
+    _add_task_options(p)
     _add_loss_options(p)
     _add_method_options(p)
     _add_run_options(p)
@@ -95,12 +96,20 @@ def _add_member_options(p: argparse.ArgumentParser) -> None:
                    "the held-out check draws fresh keys")
     add_loop_options(p, seed=False)
     p.add_argument("--ideal-first", default="0", metavar="N|auto", help=IDEAL_FIRST_HELP)
+
+
+def _add_task_options(p: argparse.ArgumentParser) -> None:
+    """Random tasks besides the grid: train tasks, constraint-only guards, validation tasks."""
     p.add_argument("--random-paths", type=int, default=None, metavar="N",
                    help="train also on N random tasks: random polylines of the square's family (random:SEED, "
                    "3-5 corners of 20-160 degrees either way over 60 s, at the square's speed) each at a stiffness "
                    "drawn from --k-range, with a guard copy at the softer guard stiffness (with --uncertain: a point "
                    f"of the box); default {DEFAULT_RANDOM_PATHS['DSAC']} for DSAC over a stiffness range on the ideal "
                    "loop, else 0")
+    p.add_argument("--random-guards", type=int, default=0, metavar="N",
+                   help="N random paths (drawn as --random-paths draws them) at the softest guard stiffness that "
+                   "enter only the constraints (divergence, peak torque): a margin on other corners without "
+                   "training on them (default 0)")
     p.add_argument("--validation", type=int, default=0, metavar="N",
                    help="select the returned gains on N validation tasks drawn the same way from streams of their "
                    "own (never a train or held-out task), checked every --validate-every steps; default 0: the "
@@ -111,10 +120,12 @@ def _add_member_options(p: argparse.ArgumentParser) -> None:
                    help="stop after this many validation checks without improvement (default 0: never)")
 
 
+
 #: ``--ideal-first`` (docs/loop.md has the curriculum measured beside the one-stage tune).
 IDEAL_FIRST_HELP = ("on a realistic loop, tune N steps on the ideal loop first and start the tune on the stated loop "
                     "from those gains (a curriculum); auto: unless --init-gains, half the method's steps on each "
-                    "(population: 30 + 30); default 0: none")
+                    "(population: 30 + 30); default 0: none (the curriculum tracked better on the square and "
+                    "diverged on a random test path: docs/loop.md)")
 
 
 def _add_loss_options(p: argparse.ArgumentParser) -> None:

@@ -33,10 +33,10 @@ TASK_GUARD_FACTORS = (0.8, 1.4)
 TEST_RANDOM_PATHS = ("random:900001", "random:900002")
 #: Seeds of the held-out check's random paths, which a task never takes.
 _TEST_SEEDS = {int(p.split(":")[1]) for p in TEST_RANDOM_PATHS}
-#: Streams of the task draws (seeded by the run's seed): random train tasks, validation tasks.
-TASK_STREAM, VALIDATION_STREAM = 400, 500
+#: Streams of the task draws (seeded by the run's seed): random train tasks, validation tasks, random guards.
+TASK_STREAM, VALIDATION_STREAM, RANDOM_GUARD_STREAM = 400, 500, 600
 #: Key streams of the tasks' noise on a noisy loop (``fjsac_jax.loop.member_keys``).
-TASK_KEY_STREAM, VALIDATION_KEY_STREAM, TASK_GUARD_KEY_STREAM = 150, 250, 260
+TASK_KEY_STREAM, VALIDATION_KEY_STREAM, TASK_GUARD_KEY_STREAM, RANDOM_GUARD_KEY_STREAM = 150, 250, 260, 270
 
 
 def train_stiffness(k_range: tuple[float, float], points: int) -> list[float]:
@@ -160,17 +160,22 @@ def build_members(spec: TuneSpec, base: PlantParams | None = None) -> Members:
     table = _rows("train", tuned, train_plants) + ([] if guard_plants is None else _rows("guard", tuned, guard_plants))
     (tasks, task_labels), (validation, _) = _tasks(spec, base, table)
     task_guards = _task_guards(spec, tasks, task_labels, table)
+    random_guards = _random_guards(spec, base, table)
     loop = spec.loop
     if loop is not None:
         train, guards, held = _on_loop(loop, train, guards, held)
-        tasks, validation, task_guards = (_task_keys(loop, s, stream) for s, stream in (
-            (tasks, TASK_KEY_STREAM), (validation, VALIDATION_KEY_STREAM), (task_guards, TASK_GUARD_KEY_STREAM)))
+        tasks, validation, task_guards, random_guards = (_task_keys(loop, s, stream) for s, stream in (
+            (tasks, TASK_KEY_STREAM), (validation, VALIDATION_KEY_STREAM), (task_guards, TASK_GUARD_KEY_STREAM),
+            (random_guards, RANDOM_GUARD_KEY_STREAM)))
         what += f", {loop['noise_samples']} noise key(s) per train member"
     if tasks is not None:
         train = concat_scenarios([train, tasks])
         what += f", {spec.random_paths} random tasks (a random path at a drawn plant each)"
-    if task_guards is not None:
-        guards = task_guards if guards is None else concat_scenarios([guards, task_guards])
+    if random_guards is not None:
+        what += f", {spec.random_guards} random guard paths at k = {min(spec.guard_k):.0f}"
+    for extra in (task_guards, random_guards):
+        if extra is not None:
+            guards = extra if guards is None else concat_scenarios([guards, extra])
     n_guard = 0 if guards is None else scenario_size(guards)
     description = (f"{what}, on {len(tuned)} path{'s' if len(tuned) > 1 else ''} ({', '.join(tuned)}): "
                    f"{scenario_size(train)} train and {n_guard} guard members")
@@ -208,6 +213,22 @@ def _task_guards(spec: TuneSpec, tasks: Scenario | None, labels: list[str],
     guards = tasks._replace(plant=plants)
     table.extend(_rows("guard", labels, plants, paired=True))
     return guards
+
+
+def _random_guards(spec: TuneSpec, base: PlantParams, table: list[dict[str, Any]]) -> Scenario | None:
+    """``--random-guards N``: N random paths (a stream of their own) at the softest guard stiffness, or None.
+
+    Constraints only: they keep a margin against divergence and torque peaks on corners the tuned paths
+    lack without pulling the performance towards them (as random train tasks do).
+    """
+    if not spec.random_guards:
+        return None
+    if not spec.guard_k:
+        raise ValueError("--random-guards sits at the softest guard stiffness: give guard values (--guard-k)")
+    labels, _ = draw_tasks(spec, base, spec.random_guards, RANDOM_GUARD_STREAM)
+    plants = plant_batch(base, stiffness=[min(spec.guard_k)] * len(labels))
+    table.extend(_rows("guard", labels, plants, paired=True))
+    return task_scenario(labels, plants, spec.duration, base)
 
 
 def _task_keys(loop: dict[str, Any], tasks: Scenario | None, stream: int) -> Scenario | None:

@@ -217,7 +217,9 @@ def _validation(spec: TuneSpec, s: TuneSetup):
 
     Their loss is the train loss's formula (each member normalised by the start's terms on it, the same
     weights, aggregate and penalties), so the start scores the sum of the performance weights on them as
-    on the train members, and a lower score is better on tasks never trained on.
+    on the train members, and a lower score is better on tasks never trained on. Its peak-torque hinge
+    (above ``torque_limit`` times the start's peak on each task) can outweigh the tracking terms: the
+    score then prefers early gains that track worse but keep the torque (``docs/tuning.md``).
     """
     if s.members.validation is None:
         return None

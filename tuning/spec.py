@@ -57,7 +57,7 @@ DT = SimConfig().dt
 TRAIN_KEY_STREAM, GUARD_KEY_STREAM, HELD_OUT_KEY_STREAM = 100, 200, 300
 #: Fields a ``run.json`` of an older version may lack, with the value they then had.
 _ADDED_FIELDS = {"time_budget": None, "require": {}, "tie": [], "kv_floor": None, "plant": None, "ideal_first": 0,
-                 "random_paths": 0, "validation_tasks": 0, "validate_every": 5, "patience": 0}
+                 "random_paths": 0, "validation_tasks": 0, "validate_every": 5, "patience": 0, "random_guards": 0}
 #: Fields every ``run.json`` has.
 _REQUIRED_FIELDS = ("controller", "train_k", "eval_k", "iterations", "weights", "paths", "eval_paths", "method")
 
@@ -101,6 +101,8 @@ class TuneSpec:
         validation_tasks: tasks drawn the same way from streams of their own, on which the returned
             gains are selected (0: the best train loss is returned); validate_every: steps between
             checks; patience: checks without improvement before the run stops (0: never).
+        random_guards: random paths at the softest guard stiffness that enter only the constraints
+            (divergence, peak torque): a margin on paths of other corners without training on them.
     """
 
     controller: str
@@ -146,6 +148,7 @@ class TuneSpec:
     validation_tasks: int = 0
     validate_every: int = 5
     patience: int = 0
+    random_guards: int = 0
 
     def to_json(self) -> dict[str, Any]:
         """The JSON-ready settings (``run.json``'s ``settings``)."""
@@ -310,13 +313,18 @@ def _tasks(args: argparse.Namespace, quick: bool, loop: dict[str, Any] | None) -
                      or args.duration < RANDOM_SHORTEST)
         random = DEFAULT_RANDOM_PATHS[args.controller] if plain else 0
     out = {"random_paths": random, "validation_tasks": getattr(args, "validation", 0),
-           "validate_every": getattr(args, "validate_every", 5), "patience": getattr(args, "patience", 0)}
+           "validate_every": getattr(args, "validate_every", 5), "patience": getattr(args, "patience", 0),
+           "random_guards": getattr(args, "random_guards", 0)}
     for name, flag, least in (("random_paths", "--random-paths", 0), ("validation_tasks", "--validation", 0),
-                              ("validate_every", "--validate-every", 1), ("patience", "--patience", 0)):
+                              ("validate_every", "--validate-every", 1), ("patience", "--patience", 0),
+                              ("random_guards", "--random-guards", 0)):
         if isinstance(out[name], bool) or not isinstance(out[name], int) or out[name] < least:
             raise ValueError(f"{flag} must be an integer >= {least}, got {out[name]!r}")
     if out["patience"] and not out["validation_tasks"]:
         raise ValueError("--patience stops on the validation tasks: give --validation N as well")
+    if out["random_guards"] and (args.uncertain or args.uncertain_from):
+        raise ValueError("--random-guards sits at the softest guard stiffness: it takes a stiffness range, "
+                         "not --uncertain (whose guards are the box's corners)")
     return out
 
 
