@@ -120,7 +120,6 @@ def _add_task_options(p: argparse.ArgumentParser) -> None:
                    help="stop after this many validation checks without improvement (default 0: never)")
 
 
-
 #: ``--ideal-first`` (docs/loop.md has the curriculum measured beside the one-stage tune).
 IDEAL_FIRST_HELP = ("on a realistic loop, tune N steps on the ideal loop first and start the tune on the stated loop "
                     "from those gains (a curriculum); auto: unless --init-gains, half the method's steps on each "
