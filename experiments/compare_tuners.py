@@ -236,10 +236,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if budget_s <= 0 or seeds < 1:
         raise ValueError("--budget-seconds must be > 0 and --seeds >= 1")
     methods = _installed(args.methods)
-    # fjsac-tune's default loss for this controller: its members, weights, parametrisation and bounds.
+    # fjsac-tune's default loss for this controller: its members, weights, parametrisation and bounds
+    # (on a realistic loop its one-stage loss: a curriculum is two losses in turn, not one to compare on).
     spec = tune_spec(controller=args.controller, duration=args.duration, quick=quick, plant=args.plant,
                      noise=args.noise, disturbance=args.disturbance, torque_limit=args.torque_limit,
-                     control_rate=args.control_rate, delay=args.delay, seed=args.seed)
+                     control_rate=args.control_rate, delay=args.delay, seed=args.seed, ideal_first="0")
     # fjsac-tune's start: the paper's gains, K_v under a sampled loop's limit.
     cfg, _, _, start, param, members = setup(spec)
     objective = make_objective(param, members.train, cfg, guards=members.guards, alpha=spec.cvar_alpha)

@@ -139,11 +139,13 @@ def test_the_k_v_floor_is_off_on_a_stiffness_range_and_on_over_an_uncertain_box(
     with pytest.raises(ValueError, match="at least 15 s"):
         build_members(spec_from_args(parse(["--duration", "10", "--random-paths", "1"])))
     realistic = spec_from_args(parse(["--control-rate", "500"]))
-    assert realistic.random_paths == 0 and realistic.kv_floor == "auto"  # no tasks: the floor guards
+    # A sampled loop keeps the floor, with the curriculum's tasks on it as without them.
+    assert realistic.random_paths == 4 and realistic.kv_floor == "auto"
+    assert spec_from_args(parse(["--control-rate", "500", "--ideal-first", "0"])).random_paths == 0
     assert spec_from_args(parse(["--random-paths", "0"])).kv_floor == "auto"
     dmsac = spec_from_args(parse(["--controller", "DMSAC"]))
     assert dmsac.random_paths == 0 and dmsac.kv_floor == "auto"  # DMSAC keeps its floor
-    assert spec_from_args(parse(["--control-rate", "500", "--random-paths", "2"])).kv_floor is None
+    assert spec_from_args(parse(["--control-rate", "500", "--random-paths", "2"])).kv_floor == "auto"
 
 
 def test_a_tune_spec_survives_its_json_round_trip_and_matches_the_flags():
@@ -171,10 +173,21 @@ def test_an_ideal_loop_stage_goes_only_before_a_realistic_loop_and_auto_halves_t
     from tuning import TuneSpec, tune_spec
 
     loop = {"control_rate": 500.0, "delay": 1, "noise": "pos=1e-3", "torque_limit": "30"}
-    assert (tune_spec(**loop).ideal_first, tune_spec(**loop).iterations) == (0, 60)  # the default is one stage
-    spec = tune_spec(**loop, ideal_first="auto")
-    assert (spec.ideal_first, spec.iterations) == (30, 30)  # half the population's 60 steps on each loop
+    # DSAC over a stiffness range: by default a curriculum, half the population's 60 steps on each loop;
+    # the random tasks, their closer guards and the K_v floor on the stated loop, the ideal stage without
+    # tasks and with the plain guards.
+    spec = tune_spec(**loop)
+    assert (spec.ideal_first, spec.iterations, spec.random_paths, spec.kv_floor) == (30, 30, 4, "auto")
+    assert spec.guard_k == [120.0, 1260.0] and spec.ideal_stage == {"random_paths": 0, "guard_k": [90.0, 1260.0]}
     assert TuneSpec.from_json(spec.to_json()) == spec
+    assert tune_spec(**loop, ideal_first="auto") == spec
+    one = tune_spec(**loop, ideal_first="0")  # one stage: no tasks (as before the curriculum was the default)
+    assert (one.ideal_first, one.iterations, one.random_paths, one.guard_k, one.ideal_stage) == (
+        0, 60, 0, [90.0, 1260.0], None)
+    dmsac = tune_spec(**loop, controller="DMSAC")  # the curriculum did not help DMSAC: one stage
+    assert (dmsac.ideal_first, dmsac.random_paths) == (0, 0)
+    assert tune_spec(**loop, uncertain=["k1=150:900"]).ideal_first == 0
+    assert tune_spec(**loop, ideal_first="auto", controller="DMSAC").ideal_stage is None  # nothing to take off
     assert tune_spec(**loop, ideal_first="auto", quick=True).ideal_first == 2
     assert tune_spec(**loop, ideal_first="auto", iterations=50).iterations == 50
     assert (tune_spec(**loop, ideal_first="12").ideal_first, tune_spec(**loop, ideal_first="12").iterations) == (12, 60)

@@ -95,7 +95,7 @@ def _add_member_options(p: argparse.ArgumentParser) -> None:
                    "loss is a deterministic function of the gains; default 2 with noise or a disturbance, else 1); "
                    "the held-out check draws fresh keys")
     add_loop_options(p, seed=False)
-    p.add_argument("--ideal-first", default="0", metavar="N|auto", help=IDEAL_FIRST_HELP)
+    p.add_argument("--ideal-first", default=None, metavar="N|auto", help=IDEAL_FIRST_HELP)
 
 
 def _add_task_options(p: argparse.ArgumentParser) -> None:
@@ -121,10 +121,10 @@ def _add_task_options(p: argparse.ArgumentParser) -> None:
 
 
 #: ``--ideal-first`` (docs/loop.md has the curriculum measured beside the one-stage tune).
-IDEAL_FIRST_HELP = ("on a realistic loop, tune N steps on the ideal loop first and start the tune on the stated loop "
-                    "from those gains (a curriculum); auto: unless --init-gains, half the method's steps on each "
-                    "(population: 30 + 30); default 0: none (the curriculum tracked better on the square and "
-                    "diverged on a random test path: docs/loop.md)")
+IDEAL_FIRST_HELP = ("on a realistic loop, tune N steps on the ideal loop first (the tuned paths alone, with the K_v "
+                    "floor) and start the tune on the stated loop from those gains (a curriculum); auto: unless "
+                    "--init-gains, half the method's steps on each (population: 30 + 30); default: auto for DSAC "
+                    "over a stiffness range, with random tasks (--random-paths) on the stated loop, else 0 (none)")
 
 
 def _add_loss_options(p: argparse.ArgumentParser) -> None:

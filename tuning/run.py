@@ -170,7 +170,8 @@ def _ideal_stage(spec: TuneSpec, out: Path, resume: bool, started: float):
     from .checkpoint import CHECKPOINT_NAME
     from .objective import make_objective
 
-    stage = spec.replace(loop=None, iterations=spec.ideal_first, ideal_first=0, pareto=0, time_budget=None)
+    stage = spec.replace(loop=None, iterations=spec.ideal_first, ideal_first=0, pareto=0, time_budget=None,
+                         ideal_stage=None, **(spec.ideal_stage or {}))
     folder = out / IDEAL_STAGE
     s = setup(stage)
     print(f"fjsac-tune: stage 1 of 2, the ideal loop, {stage.iterations} steps -> {folder}", file=sys.stderr)

@@ -57,7 +57,8 @@ DT = SimConfig().dt
 TRAIN_KEY_STREAM, GUARD_KEY_STREAM, HELD_OUT_KEY_STREAM = 100, 200, 300
 #: Fields a ``run.json`` of an older version may lack, with the value they then had.
 _ADDED_FIELDS = {"time_budget": None, "require": {}, "tie": [], "kv_floor": None, "plant": None, "ideal_first": 0,
-                 "random_paths": 0, "validation_tasks": 0, "validate_every": 5, "patience": 0, "random_guards": 0}
+                 "random_paths": 0, "validation_tasks": 0, "validate_every": 5, "patience": 0, "random_guards": 0,
+                 "ideal_stage": None}
 #: Fields every ``run.json`` has.
 _REQUIRED_FIELDS = ("controller", "train_k", "eval_k", "iterations", "weights", "paths", "eval_paths", "method")
 
@@ -103,6 +104,8 @@ class TuneSpec:
             checks; patience: checks without improvement before the run stops (0: never).
         random_guards: random paths at the softest guard stiffness that enter only the constraints
             (divergence, peak torque): a margin on paths of other corners without training on them.
+        ideal_stage: the fields the curriculum's ideal-loop stage sets otherwise than this spec (it
+            trains on the tuned paths alone, with the K_v floor and the plain guards), None: none.
     """
 
     controller: str
@@ -149,6 +152,7 @@ class TuneSpec:
     validate_every: int = 5
     patience: int = 0
     random_guards: int = 0
+    ideal_stage: dict[str, Any] | None = None
 
     def to_json(self) -> dict[str, Any]:
         """The JSON-ready settings (``run.json``'s ``settings``)."""
@@ -268,10 +272,17 @@ def spec_from_args(args: argparse.Namespace) -> TuneSpec:
     settings.update(_uncertain_members(args))
     settings["loop"] = _loop_settings(args)
     settings["ideal_first"] = _ideal_first(args, settings)
-    settings.update(_tasks(args, quick, settings["loop"]))
-    settings["kv_floor"] = _kv_floor(args.kv_floor or ("none" if settings["random_paths"] else "auto"))
+    settings.update(_tasks(args, quick, settings["loop"], settings["ideal_first"]))
+    # The K_v floor is off where random tasks guard the other paths on the ideal loop; a sampled loop
+    # keeps it (the ideal loop's floor-free gains lean on a K_v its delay and noise punish).
+    floor_off = settings["random_paths"] and settings["loop"] is None
+    settings["kv_floor"] = _kv_floor(args.kv_floor or ("none" if floor_off else "auto"))
+    plain_guards = settings["guard_k"]
     if settings["random_paths"] and settings["train_k"] and args.guard_k == "auto":
         settings["guard_k"] = _guard_k("auto", settings["train_k"], quick, TASK_GUARD_FACTORS)
+    if settings["ideal_first"]:  # the ideal stage: the tuned paths alone, the floor, the plain guards
+        stage = {"random_paths": 0, "kv_floor": _kv_floor(args.kv_floor or "auto"), "guard_k": plain_guards}
+        settings["ideal_stage"] = {k: v for k, v in stage.items() if v != settings[k]} or None
     _check_budget(settings)
     return TuneSpec(**settings)
 
@@ -280,9 +291,15 @@ def _ideal_first(args: argparse.Namespace, settings: dict[str, Any]) -> int:
     """``--ideal-first N|auto``: steps on the ideal loop before a realistic-loop tune (a curriculum; 0: none).
 
     ``auto``: on a realistic loop without ``--init-gains``, half the method's default steps (the rest
-    of them, unless ``--iterations`` says otherwise, on the stated loop); otherwise none.
+    of them, unless ``--iterations`` says otherwise, on the stated loop); otherwise none. Unset:
+    ``auto`` for DSAC over a stiffness range (where the curriculum with random tasks on the stated
+    loop was measured to win), else none.
     """
-    text = getattr(args, "ideal_first", "0")
+    text = getattr(args, "ideal_first", None)
+    if text is None:  # the default: a curriculum where it was measured to win (docs/loop.md)
+        measured = (DEFAULT_RANDOM_PATHS[settings["controller"]] and not settings["uncertain"]
+                    and not settings["quick"] and settings["duration"] >= RANDOM_SHORTEST)
+        text = "auto" if measured else "0"
     if text == "auto":
         if settings["loop"] is None or settings["init_gains"]:
             return 0
@@ -300,16 +317,17 @@ def _ideal_first(args: argparse.Namespace, settings: dict[str, Any]) -> int:
     return steps
 
 
-def _tasks(args: argparse.Namespace, quick: bool, loop: dict[str, Any] | None) -> dict[str, int]:
+def _tasks(args: argparse.Namespace, quick: bool, loop: dict[str, Any] | None, ideal_first: int = 0) -> dict[str, int]:
     """``--random-paths``, ``--validation``, ``--validate-every``, ``--patience``, checked.
 
-    The random tasks are on by default where they were measured to win within the time of a default
-    run: DSAC over a stiffness range on the ideal loop (``docs/tuning.md``). An ``--uncertain`` box keeps
-    its Latin hypercube alone, and on a realistic loop every task runs the loop (about twice the time).
+    The random tasks are on by default where they were measured to win: DSAC over a stiffness range on
+    the ideal loop (``docs/tuning.md``) and, on a realistic loop, in the curriculum's second stage
+    (``docs/loop.md``; its ideal stage trains without them). An ``--uncertain`` box keeps its Latin
+    hypercube alone, and a one-stage realistic tune runs without them.
     """
     random = getattr(args, "random_paths", None)
     if random is None:
-        plain = not (quick or args.uncertain or args.uncertain_from or loop is not None
+        plain = not (quick or args.uncertain or args.uncertain_from or (loop is not None and not ideal_first)
                      or args.duration < RANDOM_SHORTEST)
         random = DEFAULT_RANDOM_PATHS[args.controller] if plain else 0
     out = {"random_paths": random, "validation_tasks": getattr(args, "validation", 0),
