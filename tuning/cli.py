@@ -105,7 +105,7 @@ def _add_task_options(p: argparse.ArgumentParser) -> None:
                    "3-5 corners of 20-160 degrees either way over 60 s, at the square's speed) each at a stiffness "
                    "drawn from --k-range, with a guard copy at the softer guard stiffness (with --uncertain: a point "
                    f"of the box); default {DEFAULT_RANDOM_PATHS['DSAC']} for DSAC over a stiffness range on the ideal "
-                   "loop, else 0")
+                   "loop and in a realistic loop's curriculum (its stage on the loop), else 0")
     p.add_argument("--random-guards", type=int, default=0, metavar="N",
                    help="N random paths (drawn as --random-paths draws them) at the softest guard stiffness that "
                    "enter only the constraints (divergence, peak torque): a margin on other corners without "
@@ -170,8 +170,8 @@ def _add_method_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--kv-floor", default=None, metavar="auto|none|K",
                    help="lowest joint damping K_v the tuner may reach [N·m·s/rad]: 'auto' keeps the motor-damping "
                    "rate K_v/J_m >= 150 1/s for DSAC, 80 1/s for DMSAC (K_v >= 15 and 8 on the SPEC arm), 'none' "
-                   "leaves only --span, or a value; default: none with random tasks (--random-paths: they keep the "
-                   "gains stable on other paths), else auto")
+                   "leaves only --span, or a value; default: none with random tasks on the ideal loop (--random-paths: "
+                   "they keep the gains stable on other paths), else auto")
 
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:

@@ -322,6 +322,10 @@ def write_evaluation_markdown(path, evaluation: dict[str, Any], paper_gains: Gai
              f"Tuned on {', '.join(tuned_paths)}; held-out paths: {', '.join(other) if other else 'none'}. "
              f"On every path: {plants}. Exact SPEC §7 metrics over the full horizon, the worst over the "
              "plants (any divergence makes it ∞).", ""]
+    start = evaluation.get("start_gains", "paper")
+    if start != "paper":
+        lines += [f"**The start:** the gains of `{start}` (`--init-gains`). The columns named paper below hold "
+                  "those gains, not the paper's: every ratio is tuned / start.", ""]
     if evaluation.get("loop"):
         lines += [f"**The loop:** {evaluation['loop']['description']}. The paper column is the "
                   f"{evaluation['loop']['reference']}: what tuning gives back on this loop against what the paper "
