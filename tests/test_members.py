@@ -181,6 +181,11 @@ def test_an_ideal_loop_stage_goes_only_before_a_realistic_loop_and_auto_halves_t
     assert spec.guard_k == [120.0, 1260.0] and spec.ideal_stage == {"random_paths": 0, "guard_k": [90.0, 1260.0]}
     assert TuneSpec.from_json(spec.to_json()) == spec
     assert tune_spec(**loop, ideal_first="auto") == spec
+    from tuning.run import ideal_stage_spec
+
+    stage = ideal_stage_spec(spec)
+    assert (stage.loop, stage.iterations, stage.ideal_first, stage.random_paths, stage.kv_floor, stage.guard_k) == (
+        None, 30, 0, 0, "auto", [90.0, 1260.0])
     one = tune_spec(**loop, ideal_first="0")  # one stage: no tasks (as before the curriculum was the default)
     assert (one.ideal_first, one.iterations, one.random_paths, one.guard_k, one.ideal_stage) == (
         0, 60, 0, [90.0, 1260.0], None)

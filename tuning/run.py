@@ -162,6 +162,16 @@ def tune(spec: TuneSpec, out: str | Path, resume: bool = False, started: float |
 IDEAL_STAGE = "ideal_stage"
 
 
+def ideal_stage_spec(spec: TuneSpec) -> TuneSpec:
+    """The curriculum's first stage of ``spec``: the ideal loop for ``spec.ideal_first`` steps.
+
+    It takes the fields ``spec.ideal_stage`` sets (by default the tuned paths alone, the K_v floor and the
+    plain guards).
+    """
+    return spec.replace(loop=None, iterations=spec.ideal_first, ideal_first=0, pareto=0, time_budget=None,
+                        ideal_stage=None, **(spec.ideal_stage or {}))
+
+
 def _ideal_stage(spec: TuneSpec, out: Path, resume: bool, started: float):
     """The curriculum's first stage: ``spec`` on the ideal loop for ``spec.ideal_first`` steps; its best gains.
 
@@ -170,8 +180,7 @@ def _ideal_stage(spec: TuneSpec, out: Path, resume: bool, started: float):
     from .checkpoint import CHECKPOINT_NAME
     from .objective import make_objective
 
-    stage = spec.replace(loop=None, iterations=spec.ideal_first, ideal_first=0, pareto=0, time_budget=None,
-                         ideal_stage=None, **(spec.ideal_stage or {}))
+    stage = ideal_stage_spec(spec)
     folder = out / IDEAL_STAGE
     s = setup(stage)
     print(f"fjsac-tune: stage 1 of 2, the ideal loop, {stage.iterations} steps -> {folder}", file=sys.stderr)
