@@ -272,7 +272,7 @@ def spec_from_args(args: argparse.Namespace) -> TuneSpec:
     settings.update(_uncertain_members(args))
     settings["loop"] = _loop_settings(args)
     settings["ideal_first"] = _ideal_first(args, settings)
-    settings.update(_tasks(args, quick, settings["loop"], settings["ideal_first"]))
+    settings.update(_tasks(args, settings["loop"], settings["ideal_first"]))
     # The K_v floor is off where random tasks guard the other paths on the ideal loop; a sampled loop
     # keeps it (the ideal loop's floor-free gains lean on a K_v its delay and noise punish).
     floor_off = settings["random_paths"] and settings["loop"] is None
@@ -297,9 +297,7 @@ def _ideal_first(args: argparse.Namespace, settings: dict[str, Any]) -> int:
     """
     text = getattr(args, "ideal_first", None)
     if text is None:  # the default: a curriculum where it was measured to win (docs/loop.md)
-        measured = (DEFAULT_RANDOM_PATHS[settings["controller"]] and not settings["uncertain"]
-                    and not settings["quick"] and settings["duration"] >= RANDOM_SHORTEST)
-        text = "auto" if measured else "0"
+        text = "auto" if _random_by_default(args) else "0"
     if text == "auto":
         if settings["loop"] is None or settings["init_gains"]:
             return 0
@@ -317,7 +315,14 @@ def _ideal_first(args: argparse.Namespace, settings: dict[str, Any]) -> int:
     return steps
 
 
-def _tasks(args: argparse.Namespace, quick: bool, loop: dict[str, Any] | None, ideal_first: int = 0) -> dict[str, int]:
+def _random_by_default(args: argparse.Namespace) -> int:
+    """The default number of random tasks of a stiffness-range tune (0 for quick runs, boxes, short horizons)."""
+    if args.quick or args.uncertain or args.uncertain_from or args.duration < RANDOM_SHORTEST:
+        return 0
+    return DEFAULT_RANDOM_PATHS[args.controller]
+
+
+def _tasks(args: argparse.Namespace, loop: dict[str, Any] | None, ideal_first: int = 0) -> dict[str, int]:
     """``--random-paths``, ``--validation``, ``--validate-every``, ``--patience``, checked.
 
     The random tasks are on by default where they were measured to win: DSAC over a stiffness range on
@@ -327,9 +332,7 @@ def _tasks(args: argparse.Namespace, quick: bool, loop: dict[str, Any] | None, i
     """
     random = getattr(args, "random_paths", None)
     if random is None:
-        plain = not (quick or args.uncertain or args.uncertain_from or (loop is not None and not ideal_first)
-                     or args.duration < RANDOM_SHORTEST)
-        random = DEFAULT_RANDOM_PATHS[args.controller] if plain else 0
+        random = _random_by_default(args) if loop is None or ideal_first else 0
     out = {"random_paths": random, "validation_tasks": getattr(args, "validation", 0),
            "validate_every": getattr(args, "validate_every", 5), "patience": getattr(args, "patience", 0),
            "random_guards": getattr(args, "random_guards", 0)}
