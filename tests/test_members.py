@@ -255,7 +255,28 @@ def test_random_guards_are_constraint_members_on_paths_no_train_task_takes():
         build_members(tune_spec(k_range="200:600", random_guards=1, guard_k="none", eval_path=["none"]))
 
 
+def test_a_task_pool_keeps_its_tasks_and_their_guards_out_of_the_fixed_members():
+    from tuning.members import build_members
+    from tuning.spec import tune_spec
+
+    spec = tune_spec(k_range="200:600", random_paths=2, task_pool=5, eval_path=["none"])
+    assert (spec.random_paths, spec.task_pool) == (2, 5)
+    members = build_members(spec)
+    pool = [r for r in members.table if r["role"] == "task pool"]
+    pool_guards = [r for r in members.table if r["role"] == "task pool guard"]
+    assert len(pool) == len(pool_guards) == 5 and [r["path"] for r in pool] == [r["path"] for r in pool_guards]
+    assert all(r["path"].startswith("random:") and 200.0 <= r["stiffness"][0] <= 600.0 for r in pool)
+    assert all(r["stiffness"] == [160.0, 160.0] for r in pool_guards)
+    tasks, guards = members.pool
+    assert fj.scenario_size(tasks) == fj.scenario_size(guards) == 5
+    assert fj.scenario_size(members.train) == 4 and fj.scenario_size(members.guards) == 2  # the square's alone
+    assert "from a pool of 5" in members.description and "6 train and 4 guard members a step" in members.description
+
+
 @pytest.mark.parametrize("options, message", [({"random_paths": -1}, "--random-paths"),
+                                              ({"random_paths": 4, "task_pool": 4}, "a pool P > N"),
+                                              ({"random_paths": 0, "task_pool": 8}, "--random-paths N >= 1"),
+                                              ({"random_paths": 2, "task_pool": 8, "method": "adam"}, "population"),
                                               ({"validation": 1, "validate_every": 0}, "--validate-every"),
                                               ({"patience": 2}, "--validation N"),
                                               ({"random_guards": -2}, "--random-guards"),
@@ -265,3 +286,14 @@ def test_task_options_are_checked(options, message):
 
     with pytest.raises(ValueError, match=message):
         tune_spec(**options)
+
+
+@pytest.mark.parametrize("pool, train, returned", [
+    (0, "and 4 random tasks: random polylines", "the point of the lowest train loss"),
+    (32, "and 4 random tasks a step, drawn afresh from a pool of 32:", "the last step's best point")])
+def test_the_report_says_whether_the_tasks_were_fixed_or_drawn_from_a_pool(pool, train, returned):
+    from tuning.evaluate import _tasks_section
+
+    evaluation = {"tasks": {"random_paths": 4, "task_pool": pool, "validation_tasks": 0}, "held_out": {"paths": []}}
+    text = "\n".join(_tasks_section(evaluation))
+    assert train in text and returned in text

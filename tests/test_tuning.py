@@ -354,3 +354,40 @@ def test_cmaes_without_pycma_names_the_extra(monkeypatch, short_objective):
     monkeypatch.setattr(builtins, "__import__", no_cma)
     with pytest.raises(ValueError, match=r"fjsac-jax\[compare\]"):
         run_tuning(short_objective, iterations=1, method="cmaes", progress=False)
+
+
+def test_a_task_pool_draws_fresh_tasks_each_step_and_scores_a_draw_as_those_tasks_fixed():
+    from fjsac_jax.scenario import as_scenario, concat_scenarios, take_members
+    from tuning.members import task_scenario
+    from tuning.objective import TaskPool
+
+    base, cfg = fj.default_plant(), fj.SimConfig(duration=2.0, save_every=10)
+    tasks = task_scenario(["random:11", "random:12", "random:13"], fj.plant_batch(stiffness=[300.0, 500.0, 700.0]),
+                          15.0, base)  # the shortest random path; the loss runs its first 2 s
+    task_guards = tasks._replace(plant=fj.plant_batch(stiffness=[150.0] * 3))
+    param = make_parametrization(fj.paper_gains(), "DSAC", tune=["gamma_pe", "k_v"])
+    train, guard = fj.plant_batch(stiffness=[400.0]), fj.plant_batch(stiffness=[250.0])
+    pool = TaskPool(tasks, task_guards, per_step=2, seed=5)
+    draws = [pool.draw(step) for step in range(8)]
+    assert all(len(set(d.tolist())) == 2 and d.max() < 3 for d in draws)
+    assert len({tuple(d.tolist()) for d in draws}) > 1  # the draw changes between steps
+    np.testing.assert_array_equal(pool.draw(3), draws[3])  # and is a function of the seed and the step
+    obj = make_objective(param, train, cfg, guards=guard, pool=pool, remat=False)  # 2 s: no checkpoints needed
+    assert obj.num_train == 3 and np.array_equal(obj.draw(4), draws[4])
+
+    # Draw [0, 2] scores what an objective with those two tasks (and their guards) fixed scores, to the
+    # round-off of two separately compiled programs: every member keeps its own normaliser whichever draw
+    # it is in.
+    fixed = make_objective(param, concat_scenarios([as_scenario(train), take_members(tasks, [0, 2])]), cfg,
+                           guards=concat_scenarios([as_scenario(guard), take_members(task_guards, [0, 2])]),
+                           remat=False)
+    leaves, tree = jax.tree_util.tree_flatten(param.init())
+    theta = jax.tree_util.tree_unflatten(tree, [np.asarray(x) * 1.1 for x in leaves])
+    got, (_, member) = jax.jit(obj.loss)(theta, LossWeights(), np.array([0, 2]))
+    want, (_, want_member) = fixed.loss_jit(theta, LossWeights())
+    np.testing.assert_allclose(float(got), float(want), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(member), np.asarray(want_member), rtol=1e-10, atol=1e-14)
+    with pytest.raises(ValueError, match="needs the population or CMA-ES"):
+        run_tuning(obj, iterations=1, method="adam", progress=False)
+    with pytest.raises(ValueError, match="draws 1 to 3"):
+        TaskPool(tasks, task_guards, per_step=4)

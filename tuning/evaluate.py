@@ -364,9 +364,11 @@ def _tasks_section(evaluation: dict[str, Any]) -> list[str]:
     box = bool(evaluation.get("uncertain"))
     train = "the tuned paths at the box's train plants" if box else "the tuned paths at the train stiffness values"
     n = tasks.get("random_paths") or 0
+    pool = tasks.get("task_pool") or 0
     if n:
-        train += (f", and {n} random task{'s' if n > 1 else ''}: random polylines of the square's family, each at a "
-                  f"plant drawn from the {'box' if box else 'range'} (`run.json` lists them)")
+        drawn = f" a step, drawn afresh from a pool of {pool}" if pool else ""
+        train += (f", and {n} random task{'s' if n > 1 else ''}{drawn}: random polylines of the square's family, "
+                  f"each at a plant drawn from the {'box' if box else 'range'} (`run.json` lists them)")
     lines.append(f"* **Train:** {train}.")
     checks = tasks.get("validation") or []
     if tasks.get("validation_tasks") and checks:
@@ -379,7 +381,9 @@ def _tasks_section(evaluation: dict[str, Any]) -> list[str]:
         lines.append(f"* **Validation:** {v} random task{'s' if v > 1 else ''} drawn from streams of their own, "
                      f"checked every {tasks['validate_every']} steps; returned: {how}{stop}.")
     else:
-        lines.append("* **Validation:** none (`--validation N`): the point of the lowest train loss is returned.")
+        returned = ("the last step's best point is returned (the steps' losses score different draws)" if pool
+                    else "the point of the lowest train loss is returned")
+        lines.append(f"* **Validation:** none (`--validation N`): {returned}.")
     lines.append("* **Test:** every path below at every held-out plant, none of them a train or validation task.")
     worst = _test_worst(held)
     if worst:

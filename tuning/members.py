@@ -90,6 +90,7 @@ class Members:
     description: str
     table: list[dict[str, Any]]
     validation: Scenario | None = None  # the validation tasks (selection and early stopping), or None
+    pool: tuple[Scenario, Scenario | None] | None = None  # a task pool's tasks and their guards, or None
 
 
 def _rows(role: str, labels: list[str], plants: PlantParams, paired: bool = False) -> list[dict[str, Any]]:
@@ -161,6 +162,7 @@ def build_members(spec: TuneSpec, base: PlantParams | None = None) -> Members:
     (tasks, task_labels), (validation, _) = _tasks(spec, base, table)
     task_guards = _task_guards(spec, tasks, task_labels, table)
     random_guards = _random_guards(spec, base, table)
+    pooled = tasks is not None and bool(spec.task_pool)
     loop = spec.loop
     if loop is not None:
         train, guards, held = _on_loop(loop, train, guards, held)
@@ -168,27 +170,34 @@ def build_members(spec: TuneSpec, base: PlantParams | None = None) -> Members:
             (tasks, TASK_KEY_STREAM), (validation, VALIDATION_KEY_STREAM), (task_guards, TASK_GUARD_KEY_STREAM),
             (random_guards, RANDOM_GUARD_KEY_STREAM)))
         what += f", {loop['noise_samples']} noise key(s) per train member"
-    if tasks is not None:
+    if pooled:
+        what += (f", {spec.random_paths} random tasks a step drawn afresh from a pool of {spec.task_pool} "
+                 "(a random path at a drawn plant each)")
+    elif tasks is not None:
         train = concat_scenarios([train, tasks])
         what += f", {spec.random_paths} random tasks (a random path at a drawn plant each)"
     if random_guards is not None:
         what += f", {spec.random_guards} random guard paths at k = {min(spec.guard_k):.0f}"
-    for extra in (task_guards, random_guards):
+    for extra in (None if pooled else task_guards, random_guards):
         if extra is not None:
             guards = extra if guards is None else concat_scenarios([guards, extra])
-    n_guard = 0 if guards is None else scenario_size(guards)
+    n_train, n_guard = scenario_size(train), 0 if guards is None else scenario_size(guards)
+    if pooled:  # a step's members: the fixed ones and the draw (each drawn task with its guard)
+        n_train += spec.random_paths
+        n_guard += spec.random_paths if task_guards is not None else 0
     description = (f"{what}, on {len(tuned)} path{'s' if len(tuned) > 1 else ''} ({', '.join(tuned)}): "
-                   f"{scenario_size(train)} train and {n_guard} guard members")
+                   f"{n_train} train and {n_guard} guard members" + (" a step" if pooled else ""))
     if validation is not None:
         description += f"; {spec.validation_tasks} validation tasks"
-    return Members(train, guards, held, paths, description, table, validation)
+    return Members(train, guards, held, paths, description, table, validation,
+                   (tasks, task_guards) if pooled else None)
 
 
 def _tasks(spec: TuneSpec, base: PlantParams, table: list[dict[str, Any]]):
     """``(scenario, labels)`` of the random train tasks and of the validation tasks (None, [] where none)."""
     out = []
-    for role, count, stream in (("train", spec.random_paths, TASK_STREAM),
-                                ("validation", spec.validation_tasks, VALIDATION_STREAM)):
+    train = ("task pool", spec.task_pool) if spec.task_pool and spec.random_paths else ("train", spec.random_paths)
+    for role, count, stream in ((*train, TASK_STREAM), ("validation", spec.validation_tasks, VALIDATION_STREAM)):
         if not count:
             out.append((None, []))
             continue
@@ -211,7 +220,7 @@ def _task_guards(spec: TuneSpec, tasks: Scenario | None, labels: list[str],
     soft = np.full(np.shape(tasks.plant.stiffness), min(spec.guard_k), dtype=float)
     plants = tasks.plant._replace(stiffness=soft)
     guards = tasks._replace(plant=plants)
-    table.extend(_rows("guard", labels, plants, paired=True))
+    table.extend(_rows("task pool guard" if spec.task_pool else "guard", labels, plants, paired=True))
     return guards
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 
 import jax
@@ -43,6 +44,42 @@ class Objective:
     parametrization: GainParametrization
     config: SimConfig
     cache: dict = dataclasses.field(default_factory=dict)  # compiled functions built on this objective
+    pool: TaskPool | None = None  # tasks drawn afresh every step, or None (a fixed member set)
+
+    def draw(self, step: int) -> np.ndarray | None:
+        """Step ``step``'s draw from the task pool (the ``draw`` argument of :attr:`loss`), None without one."""
+        return None if self.pool is None else self.pool.draw(step)
+
+
+#: Stream of the task pool's draws (see :meth:`TaskPool.draw`).
+POOL_STREAM = 0x5EED
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskPool:
+    """Train tasks drawn afresh each step: ``per_step`` of the pool's ``tasks``, each with its guard.
+
+    Task ``i`` of a draw enters the performance aggregate and guard ``i`` (when ``guards`` is given, one
+    per task) the constraints, as a fixed task and its guard do. Every task's normaliser (the start's
+    terms on it) is computed once for the whole pool, so a task scores the same in every draw it is in.
+    """
+
+    tasks: Scenario
+    guards: Scenario | None
+    per_step: int
+    seed: int = 0
+
+    def __post_init__(self):
+        size = scenario_size(self.tasks)
+        if not 1 <= self.per_step <= size:
+            raise ValueError(f"a task pool of {size} tasks draws 1 to {size} per step, got {self.per_step}")
+        if self.guards is not None and scenario_size(self.guards) != size:
+            raise ValueError("a task pool's guards are one per task")
+
+    def draw(self, step: int) -> np.ndarray:
+        """The tasks of step ``step`` (sorted indices into the pool; a function of the seed and the step)."""
+        rng = np.random.default_rng([int(self.seed), POOL_STREAM, int(step)])
+        return np.sort(rng.choice(scenario_size(self.tasks), self.per_step, replace=False))
 
 
 def make_objective(
@@ -56,6 +93,7 @@ def make_objective(
     trajectory: Trajectory | None = None,
     remat: bool = True,
     guards: PlantParams | Scenario | None = None,
+    pool: TaskPool | None = None,
     devices=None,
 ) -> Objective:
     """Build the objective over the train members ``plants`` (a plant batch, or a :class:`Scenario`).
@@ -74,43 +112,37 @@ def make_objective(
             (e.g. stiffness beyond the train range), that enter only the constraint
             penalties (peak torque, divergence), not the performance aggregate: a
             stability margin outside the train set.
+        pool: train tasks drawn afresh every step (a stochastic loss: ``loss(theta, weights, draw)``
+            with ``draw`` from :meth:`Objective.draw`; without ``draw`` the pool's first ``per_step``
+            tasks), or None.
         devices: devices the members are split over (all of ``jax.devices()`` by
             default; see :func:`fjsac_jax.use_cpu_cores` for one CPU device per core).
 
     The loss is ``aggregate(performance of train members) + Σ_all members penalty``:
     the constraints bind on every member, not only on the aggregate's tail.
     """
-    def members(batch):
-        batch = as_scenario(batch, None if isinstance(batch, Scenario) else trajectory)
-        return batch._replace(plant=validate_plant(batch.plant, batch=True),
-                              trajectory=validate_trajectory(batch.trajectory))
-
-    train = members(plants)
-    n_train = scenario_size(train)
-    every = concat_scenarios([train] + ([members(guards)] if guards is not None else []))
+    every, sizes = _all_members(plants, trajectory, guards, pool)
+    n_train = sizes[0] + (pool.per_step if pool is not None else 0)
     static = static_config(config, remat=remat, realistic=every.loop is not None and not is_ideal(every.loop))
     ref_model = reference_from_config(config)
     aggregate(jnp.zeros(n_train), aggregate_method, alpha=alpha)  # validates
 
-    n_members = scenario_size(every)
     mesh = device_mesh(jax.local_devices() if devices is None else devices)
-    batch_terms = _batch_terms(parametrization, every, static, ref_model, config, mesh)
-    every = _pad_members(every, mesh.devices.size)
+    select = _selection(sizes, pool, guards is not None)
+    # The members of one loss evaluation, and the batch they are run as (padded to the devices).
+    loss_members = every if select is None else take_members(every, select(None))
+    batch_terms = _batch_terms(parametrization, loss_members, static, ref_model, config, mesh)
+    all_terms = batch_terms if select is None else _batch_terms(parametrization, every, static, ref_model, config,
+                                                                mesh)
+    reference, torque_scale = _normalisers(all_terms, np.asarray(parametrization.init()),
+                                           _pad_members(every, mesh.devices.size), sum(sizes))
+    drawn = _drawer(every, reference, torque_scale, select, mesh.devices.size)
 
-    theta0 = np.asarray(parametrization.init())
-    terms_jit = jax.jit(batch_terms)
-    # Host arrays in both calls: a device output (sharded by shard_map) as the second call's
-    # input would compile the function again.
-    first = terms_jit(theta0, every, np.ones(n_members, theta0.dtype))
-    torque_scale = np.asarray(first.peak_torque)  # soft peak ≈ hard peak: a fine relative scale
-    reference = jax.tree_util.tree_map(np.asarray, terms_jit(theta0, every, torque_scale))
-    if bool(jnp.any(reference.diverged > 0)):
-        raise ValueError("the starting gains diverge on a train or guard member; start from stable gains")
-
-    def loss(theta, weights: LossWeights):
-        terms = batch_terms(theta, every, torque_scale)
-        perf = jax.vmap(performance_loss, in_axes=(0, 0, None))(terms, reference, weights)
-        penalty = jax.vmap(constraint_penalty, in_axes=(0, 0, None))(terms, reference, weights)
+    def loss(theta, weights: LossWeights, draw=None):
+        members_, ref, scale = drawn(draw)
+        terms = batch_terms(theta, members_, scale)
+        perf = jax.vmap(performance_loss, in_axes=(0, 0, None))(terms, ref, weights)
+        penalty = jax.vmap(constraint_penalty, in_axes=(0, 0, None))(terms, ref, weights)
         robust = aggregate(perf[:n_train], aggregate_method, temperature=temperature, alpha=alpha)
         member = perf.at[n_train:].set(0.0) + penalty
         return robust + jnp.sum(penalty), (terms, member)
@@ -124,7 +156,90 @@ def make_objective(
         num_train=n_train,
         parametrization=parametrization,
         config=config,
+        pool=pool,
     )
+
+
+def _all_members(plants, trajectory, guards, pool: TaskPool | None) -> tuple[Scenario, list[int]]:
+    """Every member, ordered fixed train, pool tasks, fixed guards, pool guards, and each part's size."""
+    def members(batch):
+        batch = as_scenario(batch, None if isinstance(batch, Scenario) else trajectory)
+        return batch._replace(plant=validate_plant(batch.plant, batch=True),
+                              trajectory=validate_trajectory(batch.trajectory))
+
+    parts = [members(plants)] + ([members(pool.tasks)] if pool is not None else [])
+    parts += ([members(guards)] if guards is not None else []) + (
+        [members(pool.guards)] if pool is not None and pool.guards is not None else [])
+    return concat_scenarios(parts), [scenario_size(p) for p in parts]
+
+
+def _normalisers(all_terms, theta0: np.ndarray, every: Scenario, n_members: int):
+    """Every member's terms at the start (the normalisers) and its peak torque there (the torque scale)."""
+    terms_jit = jax.jit(all_terms)
+    # Host arrays in both calls: a device output (sharded by shard_map) as the second call's
+    # input would compile the function again.
+    first = terms_jit(theta0, every, np.ones(n_members, theta0.dtype))
+    torque_scale = np.asarray(first.peak_torque)  # soft peak ≈ hard peak: a fine relative scale
+    reference = jax.tree_util.tree_map(np.asarray, terms_jit(theta0, every, torque_scale))
+    if bool(jnp.any(reference.diverged > 0)):
+        raise ValueError("the starting gains diverge on a train or guard member; start from stable gains")
+    return reference, torque_scale
+
+
+def _drawer(every: Scenario, reference: LossTerms, torque_scale: np.ndarray, select, n_dev: int):
+    """``drawn(draw)``: the members (padded to the devices), normalisers and torque scales of one evaluation."""
+    if select is None:
+        padded_every = _pad_members(every, n_dev)
+        return lambda draw: (padded_every, reference, torque_scale)
+    first = select(None)
+    fixed = (_pad_members(take_members(every, first), n_dev),
+             jax.tree_util.tree_map(lambda a: a[first], reference), torque_scale[first])
+    n_loss = len(first)
+    padded = -(-n_loss // n_dev) * n_dev
+
+    def drawn(draw):
+        if draw is None:
+            return fixed
+        index = select(jnp.asarray(draw))
+        batch = jnp.concatenate([index, jnp.repeat(index[-1:], padded - n_loss)])
+        take = functools.partial(jnp.take, axis=0)
+        return _gather(every, batch), jax.tree_util.tree_map(lambda a: take(a, index), reference), take(
+            torque_scale, index)
+
+    return drawn
+
+
+def _selection(sizes: list[int], pool: TaskPool | None, guarded: bool):
+    """``select(draw)``: the indices (into every member) of one evaluation's members, None without a pool.
+
+    The members are ordered fixed train, pool tasks, fixed guards, pool guards; an evaluation takes the
+    fixed ones and the drawn tasks with their guards, train members first. ``draw=None``: the first
+    ``per_step`` tasks.
+    """
+    if pool is None:
+        return None
+    n_train, n_pool = sizes[0], sizes[1]
+    n_guard = sizes[2] if guarded else 0
+    pool_guards = pool.guards is not None
+
+    def select(draw):
+        xp = np if draw is None else jnp
+        draw = np.arange(pool.per_step) if draw is None else draw
+        parts = [xp.arange(n_train), n_train + draw, n_train + n_pool + xp.arange(n_guard)]
+        if pool_guards:
+            parts.append(n_train + n_pool + n_guard + draw)
+        return xp.concatenate(parts)
+
+    return select
+
+
+def _gather(scenario: Scenario, index) -> Scenario:
+    """The members ``index`` (a traced integer array) of a scenario, inside a transformation."""
+    def take(tree):
+        return jax.tree_util.tree_map(lambda a: jnp.take(a, index, axis=0), tree)
+
+    paths = take(scenario.trajectory) if is_batched(scenario.trajectory) else scenario.trajectory
+    return Scenario(take(scenario.plant), paths, take(scenario.loop), take(scenario.key))
 
 
 def _pad_members(every: Scenario, n_dev: int) -> Scenario:

@@ -255,6 +255,8 @@ def _make_runner(objective: Objective, method: str, lr: float | None, chains: in
     lr = DEFAULT_LR[method] if lr is None else lr
     if iterations < 1 or not lr > 0 or chains < 1:
         raise ValueError("iterations and chains must be >= 1 and lr > 0")
+    if method == "adam" and objective.pool is not None:
+        raise ValueError("a task pool (fresh tasks every step) needs the population or CMA-ES, not method 'adam'")
     if timed_schedule and not (schedule_budget and schedule_budget > 0):
         raise ValueError("timed_schedule=True needs a time_budget > 0")
     loop = {"population": _PopulationLoop, "adam": _AdamLoop, "cmaes": _CMALoop}[method]
@@ -306,6 +308,21 @@ class _Loop:
     def offer(self, loss: float, theta: np.ndarray) -> None:
         if loss < self.best_loss:
             self.best_loss, self.best_theta = float(loss), np.asarray(theta).copy()
+
+    def offer_step(self, losses: np.ndarray, thetas: np.ndarray, bad: np.ndarray) -> None:
+        """Offer one step's valid points.
+
+        On a fixed member set the lowest loss so far is kept. On a task pool the losses of different
+        steps score different draws and do not compare: the step's best point is kept (the validation
+        tasks, when given, choose among those), and the lowest loss only scales the rejection test.
+        """
+        if self.objective.pool is None:
+            for k in np.flatnonzero(~bad):
+                self.offer(losses[k], thetas[k])
+        elif not bad.all():
+            k = int(np.argmin(np.where(bad, np.inf, losses)))
+            self.best_theta = np.asarray(thetas[k]).copy()
+            self.best_loss = min(self.best_loss, float(losses[k]))
 
     def meta(self) -> dict[str, Any]:
         meta = {"method": self.name, "chains": self.chains, "iteration": self.iteration, "best_loss": self.best_loss,
@@ -377,13 +394,13 @@ class _PopulationLoop(_Loop):
         it, state = self.iteration, self.state
         factor = schedule_factor(self.fraction(), self.warmup())
         steps = (state.lrs * factor).astype(state.thetas.dtype)
-        new, new_opt, loss, aux, gnorm = _host(self.update(state.thetas, state.opt_state, self.weights, steps))
+        new, new_opt, loss, aux, gnorm = _host(self.update(state.thetas, state.opt_state, self.weights, steps,
+                                                           self.objective.draw(it)))
         diverged = np.asarray(aux[0].diverged).max(axis=1) > 0
         bad = _invalid(loss, diverged, self.best_loss)
         self.evaluations += len(bad)
         self.invalid += int(bad.sum())
-        for k in np.flatnonzero(~bad):
-            self.offer(loss[k], state.thetas[k])
+        self.offer_step(loss, state.thetas, bad)
         stale = np.where(bad, state.stale + 1, 0)
         best, replace = pop.select(loss, bad, stale, it)
         row_index = best if best is not None else int(np.argmin(loss))
@@ -538,13 +555,12 @@ class _CMALoop(_Loop):
     def step(self) -> dict[str, Any]:
         it = self.iteration
         candidates = np.asarray(self.es.ask(), float)
-        loss, aux = _host(self.evaluate(candidates, self.weights))
+        loss, aux = _host(self.evaluate(candidates, self.weights, self.objective.draw(it)))
         diverged = np.asarray(aux[0].diverged).max(axis=1) > 0
         bad = _invalid(loss, diverged, self.best_loss)
         self.evaluations += len(bad)
         self.invalid += int(bad.sum())
-        for k in np.flatnonzero(~bad):
-            self.offer(loss[k], candidates[k])
+        self.offer_step(loss, candidates, bad)
         told = np.where(np.isfinite(loss), loss, 1e12)
         self.es.tell(list(candidates), told.tolist())
         self.asked.append(candidates)
@@ -593,9 +609,10 @@ class _CMALoop(_Loop):
 
 
 def batched_loss(objective: Objective) -> Callable:
-    """Jitted ``(thetas (P, n), weights) -> (loss (P,), aux)``: the loss of many gain sets in one batch."""
+    """Jitted ``(thetas (P, n), weights, draw=None) -> (loss (P,), aux)``: the loss of many gain sets in one batch."""
     if "batched_loss" not in objective.cache:
-        objective.cache["batched_loss"] = jax.jit(jax.vmap(objective.loss, in_axes=(0, None)))
+        batched = jax.jit(jax.vmap(objective.loss, in_axes=(0, None, None)))
+        objective.cache["batched_loss"] = lambda thetas, weights, draw=None: batched(thetas, weights, draw)
     return objective.cache["batched_loss"]
 
 

@@ -54,16 +54,17 @@ def make_optimizer() -> optax.GradientTransformation:
 
 
 def make_population_update(objective: Objective, optimizer: optax.GradientTransformation):
-    """Jitted ``(thetas, opt_state, weights, step_sizes) -> (thetas', opt_state', loss, aux, |g|)``.
+    """Jitted ``(thetas, opt_state, weights, step_sizes, draw) -> (thetas', opt_state', loss, aux, |g|)``.
 
-    Evaluates the loss and gradient of every chain at ``thetas`` (vmapped) and
-    takes one projected Adam step per chain with its own step size.
+    Evaluates the loss and gradient of every chain at ``thetas`` (vmapped; every chain on the same
+    ``draw`` of a task pool, None without one) and takes one projected Adam step per chain with its
+    own step size.
     """
     param = objective.parametrization
     value_and_grad = jax.value_and_grad(objective.loss, has_aux=True)
 
-    def population_update(thetas, opt_state, weights, step_sizes):
-        (loss, aux), grads = jax.vmap(value_and_grad, in_axes=(0, None))(thetas, weights)
+    def population_update(thetas, opt_state, weights, step_sizes, draw=None):
+        (loss, aux), grads = jax.vmap(value_and_grad, in_axes=(0, None, None))(thetas, weights, draw)
         grads = jnp.where(jnp.isfinite(grads), grads, 0.0)
         updates, new_state = jax.vmap(optimizer.update)(grads, opt_state, thetas)
         new = jax.vmap(param.project)(thetas - step_sizes[:, None] * updates)

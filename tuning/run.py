@@ -124,8 +124,6 @@ def tune(spec: TuneSpec, out: str | Path, resume: bool = False, started: float |
     import fjsac_jax as fj
     from fjsac_jax.files import write_json_atomic
 
-    from .objective import make_objective
-
     out = Path(out)
     started = time.perf_counter() if started is None else started
     s = setup(spec, _ideal_stage(spec, out, resume, started) if spec.ideal_first else None)
@@ -133,8 +131,7 @@ def tune(spec: TuneSpec, out: str | Path, resume: bool = False, started: float |
           f"{spec.method}, {spec.iterations} {'generations' if spec.method == 'cmaes' else 'iterations'} -> {out}",
           file=sys.stderr)
     t0 = time.perf_counter()
-    objective = make_objective(s.param, s.members.train, s.config, aggregate_method=spec.aggregate,
-                               temperature=spec.softmax_temperature, alpha=spec.cvar_alpha, guards=s.members.guards)
+    objective = train_objective(spec, s)
     out.mkdir(parents=True, exist_ok=True)
     arm = {"file": spec.plant, "values": fj.plant_to_dict(s.base)}
     write_json_atomic(out / "run.json", {"settings": spec.to_json(), "plant": arm,
@@ -158,6 +155,16 @@ def tune(spec: TuneSpec, out: str | Path, resume: bool = False, started: float |
     return TuneOutcome(spec, tuned, evaluation, result, out)
 
 
+def train_objective(spec: TuneSpec, s: TuneSetup):
+    """The loss of ``spec`` over its train and guard members (and its task pool, drawn afresh every step)."""
+    from .objective import TaskPool, make_objective
+
+    pool = None if s.members.pool is None else TaskPool(*s.members.pool, per_step=spec.random_paths, seed=spec.seed)
+    return make_objective(s.param, s.members.train, s.config, aggregate_method=spec.aggregate,
+                          temperature=spec.softmax_temperature, alpha=spec.cvar_alpha, guards=s.members.guards,
+                          pool=pool)
+
+
 #: The folder (under the run's) of the curriculum's ideal-loop stage.
 IDEAL_STAGE = "ideal_stage"
 
@@ -178,14 +185,12 @@ def _ideal_stage(spec: TuneSpec, out: Path, resume: bool, started: float):
     Its gains, history and checkpoint go to ``out/ideal_stage``; a resumed run continues (or reuses) it.
     """
     from .checkpoint import CHECKPOINT_NAME
-    from .objective import make_objective
 
     stage = ideal_stage_spec(spec)
     folder = out / IDEAL_STAGE
     s = setup(stage)
     print(f"fjsac-tune: stage 1 of 2, the ideal loop, {stage.iterations} steps -> {folder}", file=sys.stderr)
-    objective = make_objective(s.param, s.members.train, s.config, aggregate_method=stage.aggregate,
-                               temperature=stage.softmax_temperature, alpha=stage.cvar_alpha, guards=s.members.guards)
+    objective = train_objective(stage, s)
     folder.mkdir(parents=True, exist_ok=True)
     result, _ = _optimise(stage, s, objective, folder, resume and (folder / CHECKPOINT_NAME).exists(), started)
     print("fjsac-tune: stage 2 of 2, the stated loop, from the ideal stage's gains", file=sys.stderr)
@@ -316,7 +321,7 @@ def _task_summary(spec: TuneSpec, result) -> dict[str, Any]:
         best = min((r for r in result.validation if r["validation_loss"] is not None),
                    key=lambda r: r["validation_loss"], default=None)
         chosen = None if best is None else best["iteration"]
-    return {"random_paths": spec.random_paths, "validation_tasks": spec.validation_tasks,
+    return {"random_paths": spec.random_paths, "task_pool": spec.task_pool, "validation_tasks": spec.validation_tasks,
             "validate_every": spec.validate_every, "patience": spec.patience,
             "validation": result.validation, "selected_iteration": chosen,
             "stopped_early": bool(result.stopped_early)}

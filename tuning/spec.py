@@ -58,7 +58,7 @@ TRAIN_KEY_STREAM, GUARD_KEY_STREAM, HELD_OUT_KEY_STREAM = 100, 200, 300
 #: Fields a ``run.json`` of an older version may lack, with the value they then had.
 _ADDED_FIELDS = {"time_budget": None, "require": {}, "tie": [], "kv_floor": None, "plant": None, "ideal_first": 0,
                  "random_paths": 0, "validation_tasks": 0, "validate_every": 5, "patience": 0, "random_guards": 0,
-                 "ideal_stage": None}
+                 "ideal_stage": None, "task_pool": 0}
 #: Fields every ``run.json`` has.
 _REQUIRED_FIELDS = ("controller", "train_k", "eval_k", "iterations", "weights", "paths", "eval_paths", "method")
 
@@ -106,6 +106,8 @@ class TuneSpec:
             (divergence, peak torque): a margin on paths of other corners without training on them.
         ideal_stage: the fields the curriculum's ideal-loop stage sets otherwise than this spec (it
             trains on the tuned paths alone, with the K_v floor and the plain guards), None: none.
+        task_pool: a pool of this many random tasks from which ``random_paths`` are drawn afresh every
+            step (0: the ``random_paths`` tasks are fixed for the run).
     """
 
     controller: str
@@ -153,6 +155,7 @@ class TuneSpec:
     patience: int = 0
     random_guards: int = 0
     ideal_stage: dict[str, Any] | None = None
+    task_pool: int = 0
 
     def to_json(self) -> dict[str, Any]:
         """The JSON-ready settings (``run.json``'s ``settings``)."""
@@ -281,7 +284,8 @@ def spec_from_args(args: argparse.Namespace) -> TuneSpec:
     if settings["random_paths"] and settings["train_k"] and args.guard_k == "auto":
         settings["guard_k"] = _guard_k("auto", settings["train_k"], quick, TASK_GUARD_FACTORS)
     if settings["ideal_first"]:  # the ideal stage: the tuned paths alone, the floor, the plain guards
-        stage = {"random_paths": 0, "kv_floor": _kv_floor(args.kv_floor or "auto"), "guard_k": plain_guards}
+        stage = {"random_paths": 0, "task_pool": 0, "kv_floor": _kv_floor(args.kv_floor or "auto"),
+                 "guard_k": plain_guards}
         settings["ideal_stage"] = {k: v for k, v in stage.items() if v != settings[k]} or None
     _check_budget(settings)
     return TuneSpec(**settings)
@@ -335,14 +339,20 @@ def _tasks(args: argparse.Namespace, loop: dict[str, Any] | None, ideal_first: i
         random = _random_by_default(args) if loop is None or ideal_first else 0
     out = {"random_paths": random, "validation_tasks": getattr(args, "validation", 0),
            "validate_every": getattr(args, "validate_every", 5), "patience": getattr(args, "patience", 0),
-           "random_guards": getattr(args, "random_guards", 0)}
+           "random_guards": getattr(args, "random_guards", 0), "task_pool": getattr(args, "task_pool", 0)}
     for name, flag, least in (("random_paths", "--random-paths", 0), ("validation_tasks", "--validation", 0),
                               ("validate_every", "--validate-every", 1), ("patience", "--patience", 0),
-                              ("random_guards", "--random-guards", 0)):
+                              ("random_guards", "--random-guards", 0), ("task_pool", "--task-pool", 0)):
         if isinstance(out[name], bool) or not isinstance(out[name], int) or out[name] < least:
             raise ValueError(f"{flag} must be an integer >= {least}, got {out[name]!r}")
     if out["patience"] and not out["validation_tasks"]:
         raise ValueError("--patience stops on the validation tasks: give --validation N as well")
+    if out["task_pool"] and not out["task_pool"] > out["random_paths"] > 0:
+        raise ValueError(f"--task-pool {out['task_pool']} draws the --random-paths tasks from a larger pool: give "
+                         f"--random-paths N >= 1 and a pool P > N (N is {out['random_paths']})")
+    if out["task_pool"] and (args.method or DEFAULT_METHOD[args.controller]) == "adam":
+        raise ValueError("--task-pool needs --method population or cmaes (the single Adam chain's backtracking "
+                         "compares losses of one fixed member set)")
     if out["random_guards"] and (args.uncertain or args.uncertain_from):
         raise ValueError("--random-guards sits at the softest guard stiffness: it takes a stiffness range, "
                          "not --uncertain (whose guards are the box's corners)")
