@@ -134,9 +134,9 @@ def make_objective(
     batch_terms = _batch_terms(parametrization, loss_members, static, ref_model, config, mesh)
     all_terms = batch_terms if select is None else _batch_terms(parametrization, every, static, ref_model, config,
                                                                 mesh)
-    reference, torque_scale = _normalisers(all_terms, np.asarray(parametrization.init()),
-                                           _pad_members(every, mesh.devices.size), sum(sizes))
-    drawn = _drawer(every, reference, torque_scale, select, mesh.devices.size)
+    padded_every = _pad_members(every, mesh.devices.size)
+    reference, torque_scale = _normalisers(all_terms, np.asarray(parametrization.init()), padded_every, sum(sizes))
+    drawn = _drawer(every, padded_every, reference, torque_scale, select, mesh.devices.size)
 
     def loss(theta, weights: LossWeights, draw=None):
         members_, ref, scale = drawn(draw)
@@ -186,10 +186,10 @@ def _normalisers(all_terms, theta0: np.ndarray, every: Scenario, n_members: int)
     return reference, torque_scale
 
 
-def _drawer(every: Scenario, reference: LossTerms, torque_scale: np.ndarray, select, n_dev: int):
+def _drawer(every: Scenario, padded_every: Scenario, reference: LossTerms, torque_scale: np.ndarray, select,
+            n_dev: int):
     """``drawn(draw)``: the members (padded to the devices), normalisers and torque scales of one evaluation."""
     if select is None:
-        padded_every = _pad_members(every, n_dev)
         return lambda draw: (padded_every, reference, torque_scale)
     first = select(None)
     fixed = (_pad_members(take_members(every, first), n_dev),
