@@ -110,11 +110,10 @@ def _add_task_options(p: argparse.ArgumentParser) -> None:
                    help="N random paths (drawn as --random-paths draws them) at the softest guard stiffness that "
                    "enter only the constraints (divergence, peak torque): a margin on other corners without "
                    "training on them (default 0)")
-    p.add_argument("--task-pool", type=int, default=0, metavar="P",
-                   help="draw the --random-paths tasks afresh every step from a pool of P tasks (P > N; a "
-                   "stochastic loss, each step on another draw; with --validation the validation tasks choose "
-                   "the returned step, else the last step's best point is returned); default 0: the N tasks are "
-                   "fixed for the whole run")
+    pool = ("draw the --random-paths tasks afresh every step from a pool of P tasks (P > N; a stochastic loss, "
+            "each step on another draw; with --validation the validation tasks choose the returned step, else the "
+            "last step's best point is returned); default 0: the N tasks are fixed for the whole run")
+    p.add_argument("--task-pool", type=int, default=0, metavar="P", help=pool)
     p.add_argument("--validation", type=int, default=0, metavar="N",
                    help="select the returned gains on N validation tasks drawn the same way from streams of their "
                    "own (never a train or held-out task), checked every --validate-every steps; default 0: the "

@@ -147,17 +147,9 @@ def make_objective(
         member = perf.at[n_train:].set(0.0) + penalty
         return robust + jnp.sum(penalty), (terms, member)
 
-    return Objective(
-        loss=loss,
-        value_and_grad=jax.jit(jax.value_and_grad(loss, has_aux=True)),
-        loss_jit=jax.jit(loss),
-        reference=reference,
-        torque_scale=torque_scale,
-        num_train=n_train,
-        parametrization=parametrization,
-        config=config,
-        pool=pool,
-    )
+    return Objective(loss=loss, value_and_grad=jax.jit(jax.value_and_grad(loss, has_aux=True)),
+                     loss_jit=jax.jit(loss), reference=reference, torque_scale=torque_scale, num_train=n_train,
+                     parametrization=parametrization, config=config, pool=pool)
 
 
 def _all_members(plants, trajectory, guards, pool: TaskPool | None) -> tuple[Scenario, list[int]]:
