@@ -5,6 +5,11 @@ on ``random:800000`` … ``random:800023`` at k = 150, 230, 370, 580 and 900 N·
 loop), prints the divergences and each set's worst and median ratio to the paper's gains over the paths
 (the worst corner overshoot and RMS model-following error over the stiffness values of a path), and
 writes ``docs/task_check.json``. ``paper`` stands for the paper's DSAC gains.
+
+``python docs/task_check.py --box paper GAINS.json ...`` runs the same paths at 12 points of the box
+k1, k2 ∈ [150, 900] N·m/rad, payload ∈ [0, 2] kg (its 8 corners and 4 uniform draws, seed 7), where
+the paper's gains diverge on some runs: its ratios are tuned / paper at the same path and plant over
+the runs the paper's gains survive, plus the peak torque's (``docs/box_check.json``).
 """
 
 from __future__ import annotations
@@ -24,6 +29,50 @@ PATHS = [f"random:{800000 + i}" for i in range(24)]
 STIFFNESS = [150.0, 230.0, 370.0, 580.0, 900.0]
 
 
+def box_points() -> np.ndarray:
+    """(k1, k2, payload) of the box check: the 8 corners of the box, then 4 uniform draws."""
+    corners = [(k1, k2, m) for k1 in (150.0, 900.0) for k2 in (150.0, 900.0) for m in (0.0, 2.0)]
+    rng = np.random.default_rng(7)
+    draws = [(rng.uniform(150, 900), rng.uniform(150, 900), rng.uniform(0, 2)) for _ in range(4)]
+    return np.array(corners + draws)
+
+
+def per_run(gains, controller: str) -> dict[str, np.ndarray]:
+    """Per path and box point: divergence, worst corner overshoot, RMS model error and peak torque (inf if diverged)."""
+    pts, base = box_points(), fj.default_plant()
+    plants = fj.plant_batch(stiffness=pts[:, :2], payload_mass=pts[:, 2])
+    members = fj.scenario_grid(plants, [fj.path_from_option(p, 60.0, base) for p in PATHS])
+    m = fj.sweep(members, gains, fj.SimConfig(duration=60.0, controller=controller)).metrics
+    shape = (len(PATHS), len(pts))
+    diverged = np.asarray(m.diverged).astype(bool).reshape(shape)
+    over = np.nanmax(np.asarray(m.corner_overshoots), axis=1).reshape(shape)
+    values = {"overshoot": over, "rms": np.asarray(m.model_error_rms).reshape(shape),
+              "torque": np.asarray(m.torque_peak).reshape(shape)}
+    return {"diverged": diverged, **{k: np.where(diverged, np.inf, v) for k, v in values.items()}}
+
+
+def box_main(names: list[str]) -> int:
+    """The box check for the paper's gains and the gains files ``names``."""
+    paper = per_run(fj.paper_gains("DSAC"), "DSAC")
+    kept = ~paper["diverged"]
+    out = {"paths": PATHS, "box_points": box_points().tolist(), "paper_diverged": int(paper["diverged"].sum()),
+           "versions": {"jax": jax.__version__}, "gains": {}}
+    print(f"paper: diverged {out['paper_diverged']} of {kept.size}")
+    for name in names:
+        gains, controller = fj.load_gains(name)
+        run = per_run(gains, controller)
+        row = {"diverged": int(run["diverged"].sum()), "runs": int(kept.size)}
+        for key in ("overshoot", "rms", "torque"):
+            ratio = run[key][kept] / np.where(paper[key][kept] > 0, paper[key][kept], np.nan)
+            row[f"{key}_worst"], row[f"{key}_median"] = float(np.nanmax(ratio)), float(np.nanmedian(ratio))
+        out["gains"][name] = row
+        print(f"{name}: diverged {row['diverged']} of {row['runs']}; worst/median ratio to the paper where it "
+              f"did not diverge: overshoot {row['overshoot_worst']:.3f}/{row['overshoot_median']:.3f}, RMS "
+              f"{row['rms_worst']:.3f}/{row['rms_median']:.3f}, peak torque {row['torque_worst']:.3f}")
+    (Path(__file__).parent / "box_check.json").write_text(json.dumps(out, indent=1) + "\n")
+    return 0
+
+
 def worst_per_path(gains, controller: str) -> dict[str, np.ndarray]:
     """Per path: which runs diverged, and the worst overshoot and RMS error over the stiffness values."""
     base = fj.default_plant()
@@ -38,10 +87,14 @@ def worst_per_path(gains, controller: str) -> dict[str, np.ndarray]:
 
 
 def main(argv: list[str]) -> int:
-    """Run the check for ``paper`` and the gains files named in ``argv``."""
+    """Run the check for ``paper`` and the gains files named in ``argv`` (``--box`` first: the box check)."""
+    box = bool(argv) and argv[0] == "--box"
+    argv = argv[1:] if box else argv
     if not argv or argv[0] != "paper":
-        print("usage: python docs/task_check.py paper GAINS.json [GAINS.json ...]", file=sys.stderr)
+        print("usage: python docs/task_check.py [--box] paper GAINS.json [GAINS.json ...]", file=sys.stderr)
         return 2
+    if box:
+        return box_main(argv[1:])
     paper = worst_per_path(fj.paper_gains("DSAC"), "DSAC")
     out = {"paths": PATHS, "stiffness": STIFFNESS, "versions": {"jax": jax.__version__}, "gains": {}}
     for name in argv[1:]:

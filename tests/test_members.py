@@ -112,7 +112,7 @@ def test_compilation_cache_folder_is_created_moved_or_turned_off(tmp_path, monke
         jax.config.update("jax_compilation_cache_dir", before)
 
 
-def test_the_k_v_floor_is_off_on_a_stiffness_range_and_on_over_an_uncertain_box():
+def test_the_k_v_floor_is_off_where_random_tasks_guard_and_on_without_them():
     from tuning.members import build_members
 
     parse = tune.build_parser().parse_args
@@ -127,13 +127,18 @@ def test_the_k_v_floor_is_off_on_a_stiffness_range_and_on_over_an_uncertain_box(
     assert kv_lower([]) == pytest.approx(120.0 / 20)  # only the span: the random tasks guard other paths
     assert kv_lower(["--kv-floor", "auto"]) == pytest.approx(15.0)  # K_v / J_m >= 150 1/s on 0.1 kg·m² motors
     assert kv_lower([], "DMSAC") == pytest.approx(8.0)
-    assert kv_lower(["--uncertain", "k1=200:500"]) == pytest.approx(15.0)  # a box keeps the floor
+    assert kv_lower(["--uncertain", "k1=200:500"]) == pytest.approx(120.0 / 20)  # tasks guard a box too
+    assert kv_lower(["--uncertain", "k1=200:500", "--random-paths", "0"]) == pytest.approx(15.0)
     assert kv_lower(["--kv-floor", "40"]) == pytest.approx(40.0)
     with pytest.raises(ValueError, match="--kv-floor"):
         spec_from_args(parse(["--kv-floor", "-3"]))
     default = spec_from_args(parse([]))
     assert default.random_paths == 4 and default.validation_tasks == 0 and default.guard_k == [120.0, 1260.0]
-    assert spec_from_args(parse(["--uncertain", "k1=200:500"])).random_paths == 0
+    box = spec_from_args(parse(["--uncertain", "k1=200:500"]))
+    assert box.random_paths == 4 and box.kv_floor is None and box.ideal_first == 0
+    # On a sampled loop a box stays one stage, without tasks and with the floor.
+    box_loop = spec_from_args(parse(["--uncertain", "k1=200:500", "--control-rate", "500"]))
+    assert box_loop.random_paths == 0 and box_loop.ideal_first == 0 and box_loop.kv_floor == "auto"
     short = spec_from_args(parse(["--duration", "10"]))  # no random path fits in 10 s: none trained or checked on
     assert short.random_paths == 0 and not [p for p in short.eval_paths if p.startswith("random:")]
     with pytest.raises(ValueError, match="at least 15 s"):
@@ -235,6 +240,22 @@ def test_random_tasks_and_validation_tasks_are_drawn_apart_from_the_range_and_li
     assert guards == [("square", [160.0, 160.0]), ("square", [840.0, 840.0])] + [(p, [160.0, 160.0])
                                                                                   for p in task_paths]
     assert fj.scenario_size(full.guards) == 4 and full.validation is None
+
+
+def test_random_tasks_over_a_box_sit_inside_it_and_its_corners_alone_guard():
+    from tuning.members import build_members
+    from tuning.spec import tune_spec
+
+    spec = tune_spec(uncertain=["k1=200:500", "payload=0:2"], random_paths=3, eval_path=["none"])
+    table = build_members(spec).table
+    tasks = [r for r in table if r["role"] == "train" and r["path"].startswith("random:")]
+    assert len(tasks) == 3 and len({r["path"] for r in tasks}) == 3
+    for r in tasks:
+        assert 200.0 <= r["stiffness"][0] <= 500.0 and 0.0 <= r["payload_mass"] <= 2.0
+    guards = [r for r in table if r["role"] == "guard"]
+    assert len(guards) == 4 and {r["path"] for r in guards} == {"square"}  # the 2^2 corners, no task guards
+    assert {(r["stiffness"][0], r["payload_mass"]) for r in guards} == {(200.0, 0.0), (200.0, 2.0), (500.0, 0.0),
+                                                                   (500.0, 2.0)}
 
 
 def test_random_guards_are_constraint_members_on_paths_no_train_task_takes():

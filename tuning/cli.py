@@ -104,8 +104,8 @@ def _add_task_options(p: argparse.ArgumentParser) -> None:
                    help="train also on N random tasks: random polylines of the square's family (random:SEED, "
                    "3-5 corners of 20-160 degrees either way over 60 s, at the square's speed) each at a stiffness "
                    "drawn from --k-range, with a guard copy at the softer guard stiffness (with --uncertain: a point "
-                   f"of the box); default {DEFAULT_RANDOM_PATHS['DSAC']} for DSAC over a stiffness range on the ideal "
-                   "loop and in a realistic loop's curriculum (its stage on the loop), else 0")
+                   f"of the box, no guard copy); default {DEFAULT_RANDOM_PATHS['DSAC']} for DSAC on the ideal loop (a "
+                   "stiffness range or a box) and in a realistic loop's curriculum (its stage on the loop), else 0")
     p.add_argument("--random-guards", type=int, default=0, metavar="N",
                    help="N random paths (drawn as --random-paths draws them) at the softest guard stiffness that "
                    "enter only the constraints (divergence, peak torque): a margin on other corners without "

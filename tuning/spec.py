@@ -297,11 +297,12 @@ def _ideal_first(args: argparse.Namespace, settings: dict[str, Any]) -> int:
     ``auto``: on a realistic loop without ``--init-gains``, half the method's default steps (the rest
     of them, unless ``--iterations`` says otherwise, on the stated loop); otherwise none. Unset:
     ``auto`` for DSAC over a stiffness range (where the curriculum with random tasks on the stated
-    loop was measured to win), else none.
+    loop was measured to win), else none (an ``--uncertain`` box included).
     """
     text = getattr(args, "ideal_first", None)
     if text is None:  # the default: a curriculum where it was measured to win (docs/loop.md)
-        text = "auto" if _random_by_default(args) else "0"
+        box = args.uncertain or args.uncertain_from
+        text = "auto" if _random_by_default(args) and not box else "0"
     if text == "auto":
         if settings["loop"] is None or settings["init_gains"]:
             return 0
@@ -320,8 +321,8 @@ def _ideal_first(args: argparse.Namespace, settings: dict[str, Any]) -> int:
 
 
 def _random_by_default(args: argparse.Namespace) -> int:
-    """The default number of random tasks of a stiffness-range tune (0 for quick runs, boxes, short horizons)."""
-    if args.quick or args.uncertain or args.uncertain_from or args.duration < RANDOM_SHORTEST:
+    """The default number of random tasks of a tune on the ideal loop (0 for quick runs and short horizons)."""
+    if args.quick or args.duration < RANDOM_SHORTEST:
         return 0
     return DEFAULT_RANDOM_PATHS[args.controller]
 
@@ -329,10 +330,10 @@ def _random_by_default(args: argparse.Namespace) -> int:
 def _tasks(args: argparse.Namespace, loop: dict[str, Any] | None, ideal_first: int = 0) -> dict[str, int]:
     """``--random-paths``, ``--validation``, ``--validate-every``, ``--patience``, checked.
 
-    The random tasks are on by default where they were measured to win: DSAC over a stiffness range on
-    the ideal loop (``docs/tuning.md``) and, on a realistic loop, in the curriculum's second stage
-    (``docs/loop.md``; its ideal stage trains without them). An ``--uncertain`` box keeps its Latin
-    hypercube alone, and a one-stage realistic tune runs without them.
+    The random tasks are on by default where they were measured to win: DSAC on the ideal loop, over a
+    stiffness range or an ``--uncertain`` box (``docs/tuning.md``), and, on a realistic loop, in the
+    curriculum's second stage (``docs/loop.md``; its ideal stage trains without them). A one-stage
+    realistic tune (an ``--uncertain`` box's default there) runs without them.
     """
     random = getattr(args, "random_paths", None)
     if random is None:
