@@ -318,3 +318,39 @@ def test_the_report_says_whether_the_tasks_were_fixed_or_drawn_from_a_pool(pool,
     evaluation = {"tasks": {"random_paths": 4, "task_pool": pool, "validation_tasks": 0}, "held_out": {"paths": []}}
     text = "\n".join(_tasks_section(evaluation))
     assert train in text and returned in text
+
+
+def test_random_tasks_the_start_diverges_on_are_replaced_by_further_draws():
+    from tuning.members import build_members
+    from tuning.spec import tune_spec
+
+    # Joints this soft (10-100 N·m/rad) break the paper's gains on some random paths and not on others.
+    spec = tune_spec(k_range="10:100", random_paths=4, guard_k="none", duration=20.0, eval_path=["none"])
+    paper = fj.paper_gains()
+    cfg = spec.sim_config()
+
+    def tasks(table):
+        return [(r["path"], r["stiffness"][0]) for r in table
+                if r["role"] == "train" and r["path"].startswith("random:")]
+
+    def holds(path, k):
+        plant = fj.default_plant(k)
+        return not bool(fj.simulate(plant, paper, cfg, trajectory=fj.path_from_option(path, 20.0, plant)).diverged)
+
+    first = tasks(build_members(spec).table)
+    checked = tasks(build_members(spec, start=paper).table)
+    assert len(checked) == 4 and len(set(checked)) == 4
+    assert all(holds(*task) for task in checked)
+    broken = [task for task in first if not holds(*task)]
+    assert broken  # the case is a real one: the first draw has a task the start diverges on
+    assert [task for task in first if task not in broken] == checked[: 4 - len(broken)]  # the rest kept, in order
+
+
+
+def test_a_start_that_holds_on_no_random_task_is_refused_by_name(monkeypatch):
+    from tuning import members
+    from tuning.spec import tune_spec
+
+    monkeypatch.setattr(members, "_start_holds", lambda spec, base, start, labels, *_: np.zeros(len(labels), bool))
+    with pytest.raises(ValueError, match="diverge on the random tasks of all 8 draws"):
+        members.build_members(tune_spec(random_paths=2, eval_path=["none"]), start=fj.paper_gains())

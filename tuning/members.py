@@ -37,6 +37,11 @@ _TEST_SEEDS = {int(p.split(":")[1]) for p in TEST_RANDOM_PATHS}
 TASK_STREAM, VALIDATION_STREAM, RANDOM_GUARD_STREAM = 400, 500, 600
 #: Key streams of the tasks' noise on a noisy loop (``fjsac_jax.loop.member_keys``).
 TASK_KEY_STREAM, VALIDATION_KEY_STREAM, TASK_GUARD_KEY_STREAM, RANDOM_GUARD_KEY_STREAM = 150, 250, 260, 270
+#: A task the start diverges on is replaced from a further draw, from stream ``stream + REPLACEMENT_STREAM * r``
+#: in round r = 1, 2, ... (streams of their own: a first draw the start holds on is kept as it is).
+REPLACEMENT_STREAM, REPLACEMENT_ROUNDS = 1000, 8
+#: Key stream of the start's check of the tasks on a noisy loop.
+CHECK_KEY_STREAM = 280
 
 
 def train_stiffness(k_range: tuple[float, float], points: int) -> list[float]:
@@ -127,11 +132,16 @@ def task_scenario(labels: list[str], plants: PlantParams, duration: float, base:
     return Scenario(plants, paths)
 
 
-def build_members(spec: TuneSpec, base: PlantParams | None = None) -> Members:
+def build_members(spec: TuneSpec, base: PlantParams | None = None, start=None) -> Members:
     """Train, guard and held-out members of ``spec`` (see ``fjsac-tune --help``).
 
+    ``start``: the gains the tune starts from. Each term of the loss is normalised by the start's
+    value, so a random task (train, pool or validation) on which they diverge, or on whose guard copy
+    they do, is replaced by a further draw; None (the default) keeps the draws unchecked.
+
     Raises:
-        ValueError: for a path that cannot be read or leaves the arm's reach.
+        ValueError: for a path that cannot be read or leaves the arm's reach, or when no replacement
+            holds.
     """
     base = base if base is not None else default_plant()
     duration = spec.duration
@@ -159,7 +169,7 @@ def build_members(spec: TuneSpec, base: PlantParams | None = None) -> Members:
     edge = spec.edge_sweep
     held = held_out_set(paths, tuned, eval_plants, base, tuple(edge))
     table = _rows("train", tuned, train_plants) + ([] if guard_plants is None else _rows("guard", tuned, guard_plants))
-    (tasks, task_labels), (validation, _) = _tasks(spec, base, table)
+    (tasks, task_labels), (validation, _) = _tasks(spec, base, table, start)
     task_guards = _task_guards(spec, tasks, task_labels, table)
     random_guards = _random_guards(spec, base, table)
     pooled = tasks is not None and bool(spec.task_pool)
@@ -193,7 +203,7 @@ def build_members(spec: TuneSpec, base: PlantParams | None = None) -> Members:
                    (tasks, task_guards) if pooled else None)
 
 
-def _tasks(spec: TuneSpec, base: PlantParams, table: list[dict[str, Any]]):
+def _tasks(spec: TuneSpec, base: PlantParams, table: list[dict[str, Any]], start=None):
     """``(scenario, labels)`` of the random train tasks and of the validation tasks (None, [] where none)."""
     out = []
     train = ("task pool", spec.task_pool) if spec.task_pool and spec.random_paths else ("train", spec.random_paths)
@@ -201,7 +211,7 @@ def _tasks(spec: TuneSpec, base: PlantParams, table: list[dict[str, Any]]):
         if not count:
             out.append((None, []))
             continue
-        labels, plants = draw_tasks(spec, base, count, stream)
+        labels, plants = _held_draw(spec, base, count, stream, start, guarded=role != "validation")
         table.extend(_rows(role, labels, plants, paired=True))
         out.append((task_scenario(labels, plants, spec.duration, base), labels))
     return out
@@ -215,13 +225,64 @@ def _task_guards(spec: TuneSpec, tasks: Scenario | None, labels: list[str],
     every path yet lose its margin below the range on paths other than the tuned ones. None without
     random tasks, guard stiffness values or with ``--uncertain`` (its guards are the box corners).
     """
-    if tasks is None or not spec.guard_k or spec.uncertain:
+    plants = None if tasks is None else _soft_copy(spec, tasks.plant)
+    if plants is None:
         return None
-    soft = np.full(np.shape(tasks.plant.stiffness), min(spec.guard_k), dtype=float)
-    plants = tasks.plant._replace(stiffness=soft)
     guards = tasks._replace(plant=plants)
     table.extend(_rows("task pool guard" if spec.task_pool else "guard", labels, plants, paired=True))
     return guards
+
+
+def _soft_copy(spec: TuneSpec, plants: PlantParams) -> PlantParams | None:
+    """``plants`` at the softest guard stiffness (a task's guard copy), or None where tasks have none."""
+    if not spec.guard_k or spec.uncertain:
+        return None
+    return plants._replace(stiffness=np.full(np.shape(plants.stiffness), min(spec.guard_k), dtype=float))
+
+
+def _held_draw(spec: TuneSpec, base: PlantParams, count: int, stream: int, start, guarded: bool):
+    """:func:`draw_tasks`, each task the ``start`` gains diverge on (or on its guard copy) replaced.
+
+    The replacements come from streams of their own, in rounds; a draw the start holds on is kept
+    as drawn. ``start=None`` returns the first draw unchecked.
+    """
+    labels, plants = draw_tasks(spec, base, count, stream)
+    if start is None:
+        return labels, plants
+    kept_labels, kept = [], []
+    for round_ in range(REPLACEMENT_ROUNDS):
+        if round_:  # a whole draw of ``count`` again (the check's program compiled once), its first holding taken
+            labels, plants = draw_tasks(spec, base, count, stream + REPLACEMENT_STREAM * round_)
+        holds = _start_holds(spec, base, start, labels, plants, guarded)
+        fresh = [i for i in np.flatnonzero(holds) if labels[i] not in kept_labels][: count - len(kept_labels)]
+        kept_labels += [labels[i] for i in fresh]
+        kept.append(_take(plants, np.asarray(fresh, int)))
+        if len(kept_labels) == count:
+            import jax
+
+            return kept_labels, jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *kept)
+    raise ValueError(f"the starting gains diverge on the random tasks of all {REPLACEMENT_ROUNDS} draws "
+                     f"({len(kept_labels)} of {count} hold): start from gains that hold on the path family, or "
+                     "use fewer random tasks (--random-paths)")
+
+
+def _take(plants: PlantParams, index: np.ndarray) -> PlantParams:
+    return PlantParams(*(np.asarray(v)[index] for v in plants))
+
+
+def _start_holds(spec: TuneSpec, base: PlantParams, start, labels: list[str], plants: PlantParams,
+                 guarded: bool) -> np.ndarray:
+    """Whether the ``start`` gains hold on each task (and on its guard copy), on the run's loop."""
+    import fjsac_jax as fj
+
+    soft = _soft_copy(spec, plants) if guarded else None
+    every = task_scenario(labels, plants, spec.duration, base)
+    if soft is not None:
+        every = concat_scenarios([every, every._replace(plant=soft)])
+    if spec.loop is not None:
+        every = _task_keys(spec.loop, every, CHECK_KEY_STREAM)
+    diverged = np.asarray(fj.sweep(every, start, spec.sim_config()).metrics.diverged).astype(bool)
+    return ~diverged.reshape(-1, len(labels)).any(axis=0)
 
 
 def _random_guards(spec: TuneSpec, base: PlantParams, table: list[dict[str, Any]]) -> Scenario | None:

@@ -96,7 +96,7 @@ def setup(spec: TuneSpec, start=None) -> TuneSetup:
     paper = _start_gains(spec)
     init = stable_start(paper if start is None else start, spec, config)
     param = build_parametrization(spec, init, base, config.dt)
-    return TuneSetup(config, base, paper, init, param, build_members(spec, base))
+    return TuneSetup(config, base, paper, init, param, build_members(spec, base, init))
 
 
 class TuneOutcome(NamedTuple):
