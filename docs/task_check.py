@@ -58,18 +58,29 @@ def box_main(names: list[str]) -> int:
     out = {"paths": PATHS, "box_points": box_points().tolist(), "paper_diverged": int(paper["diverged"].sum()),
            "versions": {"jax": jax.__version__}, "gains": {}}
     print(f"paper: diverged {out['paper_diverged']} of {kept.size}")
-    for name in names:
-        gains, controller = fj.load_gains(name)
+
+    def ratios(gains, controller):
         run = per_run(gains, controller)
-        row = {"diverged": int(run["diverged"].sum()), "runs": int(kept.size)}
-        for key in ("overshoot", "rms", "torque"):
-            ratio = run[key][kept] / np.where(paper[key][kept] > 0, paper[key][kept], np.nan)
-            row[f"{key}_worst"], row[f"{key}_median"] = float(np.nanmax(ratio)), float(np.nanmedian(ratio))
+        return run["diverged"], {key: run[key][kept] / np.where(paper[key][kept] > 0, paper[key][kept], np.nan)
+                                 for key in ("overshoot", "rms", "torque")}
+
+    return report(out, names, ratios, " where it did not diverge", "box_check.json")
+
+
+def report(out: dict, names: list[str], ratios, where: str, filename: str) -> int:
+    """Each gains file's divergences and worst and median ratios, printed and written to ``docs/filename``.
+
+    ``ratios(gains, controller)`` returns the runs' divergence flags and a ratio array per metric.
+    """
+    for name in names:
+        diverged, per_key = ratios(*fj.load_gains(name))
+        row = {"diverged": int(diverged.sum()), "runs": int(diverged.size),
+               **{f"{key}_worst": float(np.nanmax(r)) for key, r in per_key.items()},
+               **{f"{key}_median": float(np.nanmedian(r)) for key, r in per_key.items()}}
         out["gains"][name] = row
-        print(f"{name}: diverged {row['diverged']} of {row['runs']}; worst/median ratio to the paper where it "
-              f"did not diverge: overshoot {row['overshoot_worst']:.3f}/{row['overshoot_median']:.3f}, RMS "
-              f"{row['rms_worst']:.3f}/{row['rms_median']:.3f}, peak torque {row['torque_worst']:.3f}")
-    (Path(__file__).parent / "box_check.json").write_text(json.dumps(out, indent=1) + "\n")
+        text = ", ".join(f"{key} {row[key + '_worst']:.3f}/{row[key + '_median']:.3f}" for key in per_key)
+        print(f"{name}: diverged {row['diverged']} of {row['runs']}; worst/median ratio to the paper{where}: {text}")
+    (Path(__file__).parent / filename).write_text(json.dumps(out, indent=1) + "\n")
     return 0
 
 
@@ -97,19 +108,12 @@ def main(argv: list[str]) -> int:
         return box_main(argv[1:])
     paper = worst_per_path(fj.paper_gains("DSAC"), "DSAC")
     out = {"paths": PATHS, "stiffness": STIFFNESS, "versions": {"jax": jax.__version__}, "gains": {}}
-    for name in argv[1:]:
-        gains, controller = fj.load_gains(name)
+
+    def ratios(gains, controller):
         run = worst_per_path(gains, controller)
-        ratios = {key: run[key] / paper[key] for key in ("overshoot", "rms")}
-        row = {"diverged": int(run["diverged"].sum()), "runs": int(run["diverged"].size),
-               **{f"{key}_worst": float(np.nanmax(r)) for key, r in ratios.items()},
-               **{f"{key}_median": float(np.nanmedian(r)) for key, r in ratios.items()}}
-        out["gains"][name] = row
-        print(f"{name}: diverged {row['diverged']} of {row['runs']}; worst/median ratio to the paper: overshoot "
-              f"{row['overshoot_worst']:.3f}/{row['overshoot_median']:.3f}, RMS {row['rms_worst']:.3f}/"
-              f"{row['rms_median']:.3f}")
-    (Path(__file__).parent / "task_check.json").write_text(json.dumps(out, indent=1) + "\n")
-    return 0
+        return run["diverged"], {key: run[key] / paper[key] for key in ("overshoot", "rms")}
+
+    return report(out, argv[1:], ratios, "", "task_check.json")
 
 
 if __name__ == "__main__":
