@@ -211,7 +211,7 @@ def _tasks(spec: TuneSpec, base: PlantParams, table: list[dict[str, Any]], start
         if not count:
             out.append((None, []))
             continue
-        labels, plants = _held_draw(spec, base, count, stream, start, guarded=role != "validation")
+        labels, plants = _stable_draw(spec, base, count, stream, start, guarded=role != "validation")
         table.extend(_rows(role, labels, plants, paired=True))
         out.append((task_scenario(labels, plants, spec.duration, base), labels))
     return out
@@ -240,7 +240,7 @@ def _soft_copy(spec: TuneSpec, plants: PlantParams) -> PlantParams | None:
     return plants._replace(stiffness=np.full(np.shape(plants.stiffness), min(spec.guard_k), dtype=float))
 
 
-def _held_draw(spec: TuneSpec, base: PlantParams, count: int, stream: int, start, guarded: bool):
+def _stable_draw(spec: TuneSpec, base: PlantParams, count: int, stream: int, start, guarded: bool):
     """:func:`draw_tasks`, each task the ``start`` gains diverge on (or on its guard copy) replaced.
 
     The replacements come from streams of their own, in rounds; a draw the start holds on is kept
@@ -258,9 +258,7 @@ def _held_draw(spec: TuneSpec, base: PlantParams, count: int, stream: int, start
         kept_labels += [labels[i] for i in fresh]
         kept.append(_take(plants, np.asarray(fresh, int)))
         if len(kept_labels) == count:
-            import jax
-
-            return kept_labels, jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *kept)
+            return kept_labels, PlantParams(*(np.concatenate(parts) for parts in zip(*kept, strict=True)))
     raise ValueError(f"the starting gains diverge on the random tasks of all {REPLACEMENT_ROUNDS} draws "
                      f"({len(kept_labels)} of {count} hold): start from gains that hold on the path family, or "
                      "use fewer random tasks (--random-paths)")
