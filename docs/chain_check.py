@@ -34,13 +34,17 @@ def simulate(args: list[str]) -> dict:
 def summary(runs: list[dict]) -> dict:
     """Worst over runs: corner overshoot, RMS model error [m], peak torque [N·m]; divergences."""
     diverged = sum(bool(m["diverged"]) for m in runs)
-    worst = (lambda key: float("inf") if diverged else max(m[key] for m in runs))
-    overshoot = float("inf") if diverged else max(max(m["corner_overshoots"]) for m in runs)
-    return {"worst_overshoot": overshoot, "model_error_rms": worst("model_error_rms"),
-            "torque_peak": worst("torque_peak"), "diverged": diverged, "runs": len(runs)}
+
+    def worst(values) -> float:
+        return float("inf") if diverged else max(values)
+
+    return {"worst_overshoot": worst(max(m["corner_overshoots"]) for m in runs),
+            "model_error_rms": worst(m["model_error_rms"] for m in runs),
+            "torque_peak": worst(m["torque_peak"] for m in runs), "diverged": diverged, "runs": len(runs)}
 
 
 def main(files: list[str]) -> int:
+    """Check every gains file of ``files``; 2 without one."""
     if not files:
         print("usage: python docs/chain_check.py GAINS.json [GAINS.json ...]", file=sys.stderr)
         return 2
