@@ -26,9 +26,12 @@ PATHS = ("square", "square:reversed")
 
 def simulate(args: list[str]) -> dict:
     """The metrics ``fjsac-simulate --json`` prints for the true arm and ``args``."""
-    out = subprocess.run(["fjsac-simulate", "--plant", str(ARM), "--json", *args],
-                         capture_output=True, text=True, check=True).stdout
-    return json.loads(out)
+    run = subprocess.run(["fjsac-simulate", "--plant", str(ARM), "--json", *args], capture_output=True, text=True)
+    if run.returncode != 0:
+        why = (run.stderr.strip().splitlines() or [f"exit {run.returncode}"])[-1]
+        print(f"chain_check: fjsac-simulate {' '.join(args)} failed: {why}", file=sys.stderr)
+        sys.exit(2)
+    return json.loads(run.stdout)
 
 
 def summary(runs: list[dict]) -> dict:
@@ -47,6 +50,10 @@ def main(files: list[str]) -> int:
     """Check every gains file of ``files``; 2 without one."""
     if not files:
         print("usage: python docs/chain_check.py GAINS.json [GAINS.json ...]", file=sys.stderr)
+        return 2
+    missing = [name for name in files if not Path(name).is_file()]
+    if missing:
+        print(f"chain_check: no such gains file: {', '.join(missing)}", file=sys.stderr)
         return 2
     report = {"arm": ARM.name, "loop": LOOP, "seeds": list(SEEDS), "paths": {}}
     for path in PATHS:
