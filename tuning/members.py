@@ -265,6 +265,7 @@ def _stable_draw(spec: TuneSpec, base: PlantParams, count: int, stream: int, sta
 
 
 def _take(plants: PlantParams, index: np.ndarray) -> PlantParams:
+    """The plants ``index`` of a batch (host arrays)."""
     return PlantParams(*(np.asarray(v)[index] for v in plants))
 
 
