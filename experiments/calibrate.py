@@ -87,7 +87,7 @@ def make_residuals(duration: float, window: float, fit_beta: bool, save_every: i
             plants = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (len(members), *jnp.shape(a))),
                                             base._replace(link_masses=masses, motor_inertias=inertias))
             r = rollout_batch(plants._replace(stiffness=ks), fj.paper_gains(controller), ref, traj, cfg.dt,
-                              cfg.divergence_bound, static_config(cfg, remat=True))
+                              cfg.divergence_bound, static_config(cfg, remat=True, plant=base))
             over = jax.vmap(lambda r: soft_corner_overshoots(r, overshoot_window=window))(r)
             for i, (row, _) in enumerate(members):
                 rows[row] = over[i]

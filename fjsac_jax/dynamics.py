@@ -1,4 +1,4 @@
-"""Flexible-joint arm dynamics and kinematics (SPEC §1, §2; paper eqs. 2.1–2.5)."""
+"""Flexible-joint arm dynamics and kinematics (SPEC §1, §1b, §2; paper eqs. 2.1–2.5)."""
 
 from __future__ import annotations
 
@@ -81,11 +81,15 @@ def inverse_kinematics(plant: PlantParams, x: ArrayLike, elbow: float = -1.0) ->
     return jnp.array([q1, q2])
 
 
-def plant_derivative(plant: PlantParams, state: jax.Array, tau: jax.Array) -> jax.Array:
+def plant_derivative(plant: PlantParams, state: jax.Array, tau: jax.Array, losses: bool = True) -> jax.Array:
     """Time derivative of the plant state ``[q, q̇, q_m, q̇_m]`` (8,) under torque τ (2,).
 
-    Link side ``M q̈ + C q̇ + k (q − q_m) = 0``; motor side
-    ``J_m q̈_m − k (q − q_m) = τ`` (SPEC §1). The 2×2 solve is written out.
+    Link side ``M q̈ + C q̇ + B_l q̇ + τ_s = 0``; motor side
+    ``J_m q̈_m − τ_s + B_m q̇_m + F_c tanh(q̇_m / v_s) = τ`` with the transmission torque
+    ``τ_s = k δ + k3 δ³ + D δ̇``, ``δ = q − q_m`` (SPEC §1b; with every loss zero SPEC §1's
+    ``τ_s = k δ``). ``losses=False`` leaves the §1b terms out of the program: only for a plant
+    known to be lossless (:func:`fjsac_jax.params.is_lossless`), where they add exact zeros.
+    The 2×2 solve is written out.
     """
     q1, q2, qd1, qd2 = state[0], state[1], state[2], state[3]
     qm1, qm2, qmd1, qmd2 = state[4], state[5], state[6], state[7]
@@ -95,15 +99,42 @@ def plant_derivative(plant: PlantParams, state: jax.Array, tau: jax.Array) -> ja
     h = -b * s2
     spring1 = plant.stiffness[0] * (q1 - qm1)
     spring2 = plant.stiffness[1] * (q2 - qm2)
-    # Right-hand side −C q̇ − k (q − q_m), with C q̇ = [h (2 q̇1 q̇2 + q̇2²), −h q̇1²].
+    # Right-hand side −C q̇ − τ_s, with C q̇ = [h (2 q̇1 q̇2 + q̇2²), −h q̇1²].
     r1 = -h * (2.0 * qd1 * qd2 + qd2 * qd2) - spring1
     r2 = h * qd1 * qd1 - spring2
+    f1, f2 = tau[0] + spring1, tau[1] + spring2  # J_m q̈_m
+    if losses:
+        (e1, e2), (g1, g2) = _transmission_losses(plant, state)
+        r1, r2 = r1 - e1, r2 - e2
+        f1, f2 = f1 + g1, f2 + g2
     det = m11 * d - m12 * m12
     qdd1 = (d * r1 - m12 * r2) / det
     qdd2 = (m11 * r2 - m12 * r1) / det
-    qmdd1 = (tau[0] + spring1) / plant.motor_inertias[0]
-    qmdd2 = (tau[1] + spring2) / plant.motor_inertias[1]
+    qmdd1 = f1 / plant.motor_inertias[0]
+    qmdd2 = f2 / plant.motor_inertias[1]
     return jnp.stack([qd1, qd2, qdd1, qdd2, qmd1, qmd2, qmdd1, qmdd2])
+
+
+def _transmission_losses(plant: PlantParams, state: jax.Array):
+    """The §1b terms per joint: what the link side loses and the motor gains.
+
+    The link ``k3 δ³ + D δ̇ + B_l q̇``, the motor ``k3 δ³ + D δ̇ − B_m q̇_m − F_c tanh(q̇_m / v_s)``.
+    """
+    link, motor = [], []
+    for j in range(2):
+        delta, rate, motor_rate = state[j] - state[4 + j], state[2 + j] - state[6 + j], state[6 + j]
+        spring = plant.stiffness_cubic[j] * delta * delta * delta + plant.joint_damping[j] * rate
+        friction = plant.motor_viscous[j] * motor_rate + plant.motor_coulomb[j] * jnp.tanh(
+            motor_rate / plant.coulomb_velocity[j])
+        link.append(spring + plant.link_viscous[j] * state[2 + j])
+        motor.append(spring - friction)
+    return link, motor
+
+
+def transmission_torque(plant: PlantParams, state: jax.Array) -> jax.Array:
+    """The transmission torque ``τ_s = k δ + k3 δ³ + D δ̇`` (2,) of the plant state ``[q, q̇, q_m, q̇_m]`` (SPEC §1b)."""
+    delta, rate = state[0:2] - state[4:6], state[2:4] - state[6:8]
+    return plant.stiffness * delta + plant.stiffness_cubic * delta**3 + plant.joint_damping * rate
 
 
 def rk4_step(f, x: jax.Array, dt: jax.Array) -> jax.Array:
@@ -117,7 +148,11 @@ def rk4_step(f, x: jax.Array, dt: jax.Array) -> jax.Array:
 
 
 def total_energy(plant: PlantParams, state: jax.Array) -> jax.Array:
-    """Kinetic plus spring energy ``½q̇ᵀMq̇ + ½q̇_mᵀJ_m q̇_m + ½(q−q_m)ᵀk(q−q_m)``."""
+    """Kinetic plus spring energy ``½q̇ᵀMq̇ + ½q̇_mᵀJ_m q̇_m + Σ (½ k δ² + ¼ k3 δ⁴)``, δ = q − q_m.
+
+    Conserved with τ = 0 and no damping or friction; the §1b losses only ever take from it.
+    """
     q, qd, qm, qmd = state[0:2], state[2:4], state[4:6], state[6:8]
     kinetic = 0.5 * qd @ mass_matrix(plant, q) @ qd + 0.5 * jnp.sum(plant.motor_inertias * qmd**2)
-    return kinetic + 0.5 * jnp.sum(plant.stiffness * (q - qm) ** 2)
+    delta = q - qm
+    return kinetic + jnp.sum(0.5 * plant.stiffness * delta**2 + 0.25 * plant.stiffness_cubic * delta**4)

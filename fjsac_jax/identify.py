@@ -36,11 +36,23 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import SimConfig
-from .dynamics import coriolis_matrix, inverse_kinematics, mass_matrix
+from .dynamics import coriolis_matrix, inverse_kinematics, mass_matrix, transmission_torque
 from .gains import Gains
 from .logs import LOG_COLUMNS, RunLog
 from .loop import loop_settings
-from .named import PARAMETERS, base_values, check_names, with_values
+from .named import (
+    PARAMETERS,
+    base_values,
+    check_names,
+    from_internal,
+    internal_lower,
+    internal_slope,
+    physical_bounds,
+    sets_losses,
+    to_internal,
+    undetermined,
+    with_values,
+)
 from .params import PlantParams, validate_plant
 from .reference_model import reference_from_config
 from .simulate import prepare, rollout, static_config
@@ -48,7 +60,8 @@ from .trajectory import Trajectory
 
 #: What ``--fit`` can name: what it is and its unit in the results (:data:`fjsac_jax.named.PARAMETERS`).
 FIT_PARAMETERS = {name: (p.what, p.unit) for name, p in PARAMETERS.items()}
-#: Parameters fitted on the growing windows; the others (inertia and mass factors) join on the whole log.
+#: Parameters fitted on the growing windows; the others (inertia and mass factors, the §1b losses) join on the
+#: whole log.
 PRIMARY = ("k", "k1", "k2", "payload")
 #: Whole-log stages repeated at most this many times with re-estimated noise levels.
 MAX_REWEIGHTINGS = 3
@@ -80,16 +93,6 @@ def start_values(base: PlantParams, names: list[str]) -> np.ndarray:
 def plant_with(base: PlantParams, names: list[str], values) -> PlantParams:
     """``base`` with the fitted parameters set to ``values`` (result units; traced values allowed)."""
     return with_values(base, names, values)
-
-
-def to_internal(names: list[str], values: np.ndarray) -> np.ndarray:
-    """Result units to the fit's coordinates: log for positive parameters, the payload as it is."""
-    return np.asarray([v if n == "payload" else math.log(v) for n, v in zip(names, values, strict=True)])
-
-
-def from_internal(names: list[str], u):
-    """Inverse of :func:`to_internal` (traced values allowed)."""
-    return jnp.stack([u[i] if n == "payload" else jnp.exp(u[i]) for i, n in enumerate(names)])
 
 
 class Replay(NamedTuple):
@@ -168,7 +171,7 @@ def make_problem(base: PlantParams, names: list[str], log: RunLog, gains: Gains,
                        control_period=loop.control_period, delay=loop.delay)
     base, gains, trajectory, reference = prepare(base, gains, config, trajectory, reference_from_config(config))
     settings = None if loop.torque_limit is None else loop_settings(torque_limit=jnp.asarray(loop.torque_limit))
-    static = static_config(config, realistic=settings is not None)
+    static = static_config(config, realistic=settings is not None, plant=None if sets_losses(names) else base)
     replay = make_replay(log, dt, loop.log_start)
 
     def columns(u):
@@ -228,7 +231,7 @@ def fit(problem: Problem, start: np.ndarray, *, windows: tuple[float, ...] = WIN
     if plan[0][1] is not None:
         plan.append((math.inf, None))
     stages, evaluations = [], 0
-    lower_u = np.where(np.array([n == "payload" for n in names]), 0.0, -np.inf)
+    lower_u = internal_lower(names)
     reweightings = 0
     while plan:
         end, free = plan.pop(0)
@@ -311,7 +314,7 @@ def _fit_errors(names, u, sim, jac, replay, noise):
     cov_u = cluster_covariance([jw[g] for g in groups], [r[g] for g in groups]) if len(groups) > 2 else white_u
     values = np.asarray(from_internal(names, u))
     # Chain rule to result units: d value / d u is the value itself for the log-fitted ones.
-    grad = np.asarray([1.0 if n == "payload" else v for n, v in zip(names, values, strict=True)])
+    grad = internal_slope(names, values)
     cov = cov_u * np.outer(grad, grad)
     white_se = np.sqrt(np.maximum(np.diag(white_u), 0.0)) * np.abs(grad)
     # The larger of the two: a cluster-robust estimate over a few blocks is itself uncertain; white noise's
@@ -320,12 +323,10 @@ def _fit_errors(names, u, sim, jac, replay, noise):
     se = np.maximum(sd, white_se)
     corr = cov / np.maximum(np.outer(sd, sd), 1e-300)
     cond = float(np.linalg.cond(jtj))
-    undetermined = [n for n, v, s in zip(names, values, se, strict=True)
-                    if not np.isfinite(s) or s > UNDETERMINED * (1.0 if n == "payload" else abs(v))]
+    loose = undetermined(names, values, se, UNDETERMINED)
     if cond > 1e12:
-        undetermined = sorted(set(undetermined) | set(names[i] for i in np.flatnonzero(
-            np.abs(np.linalg.eigh(jtj)[1][:, 0]) > 0.5)))
-    return values, se, corr, cond, undetermined, white_se
+        loose = sorted(set(loose) | set(names[i] for i in np.flatnonzero(np.abs(np.linalg.eigh(jtj)[1][:, 0]) > 0.5)))
+    return values, se, corr, cond, loose, white_se
 
 
 def cluster_covariance(jacobians: list[np.ndarray], residuals: list[np.ndarray]) -> np.ndarray:
@@ -374,10 +375,10 @@ def savitzky_golay(h: float, half: int, order: int = 3) -> np.ndarray:
 
 def equation_error_start(base: PlantParams, names: list[str], log: RunLog, start: np.ndarray,
                          smoothing_s: float = 0.3) -> EquationErrorStart:
-    """A first estimate from the equations of motion (SPEC §1) with the measured signals in them.
+    """A first estimate from the equations of motion (SPEC §1, §1b) with the measured signals in them.
 
-    ``M(q) q̈ + C(q, q̇) q̇ + k (q − q_m) = 0`` and ``J_m q̈_m − k (q − q_m) = τ`` are
-    affine in every fittable parameter, so with q (the logged link angles, or the
+    ``M(q) q̈ + C(q, q̇) q̇ + B_l q̇ + τ_s = 0`` and ``J_m q̈_m − τ_s + B_m q̇_m + F_c tanh(q̇_m / v_s) = τ``
+    (``τ_s = k δ + k3 δ³ + D δ̇``) are affine in every fittable parameter, so with q (the logged link angles, or the
     inverse kinematics of x, y), q_m and τ smoothed and differentiated by a local cubic
     fit over ``smoothing_s``, a weighted linear least-squares fit gives all of them at
     once, without any simulation and without a start to be trapped by. It is biased
@@ -410,18 +411,20 @@ def equation_error_start(base: PlantParams, names: list[str], log: RunLog, start
         return np.stack([np.correlate(signal[:, j], rows[which], "valid") for j in range(signal.shape[1])], axis=1)
 
     q_s, qd, qdd = smooth(q, 0), smooth(q, 1), smooth(q, 2)
-    qm_s, qmdd, tau_s = smooth(q_m, 0), smooth(q_m, 2), smooth(tau, 0)
+    qm_s, qmd, qmdd, tau_s = smooth(q_m, 0), smooth(q_m, 1), smooth(q_m, 2), smooth(tau, 0)
 
     def residual(values):
         plant = plant_with(base, names, values)
 
-        def one(q_, qd_, qdd_, qm_, qmdd_, tau_):
-            spring = plant.stiffness * (q_ - qm_)
-            link = mass_matrix(plant, q_) @ qdd_ + coriolis_matrix(plant, q_, qd_) @ qd_ + spring
-            motor = plant.motor_inertias * qmdd_ - spring - tau_
+        def one(q_, qd_, qdd_, qm_, qmd_, qmdd_, tau_):
+            spring = transmission_torque(plant, jnp.concatenate([q_, qd_, qm_, qmd_]))
+            link = mass_matrix(plant, q_) @ qdd_ + coriolis_matrix(plant, q_, qd_) @ qd_ + plant.link_viscous * qd_ \
+                + spring
+            friction = plant.motor_viscous * qmd_ + plant.motor_coulomb * jnp.tanh(qmd_ / plant.coulomb_velocity)
+            motor = plant.motor_inertias * qmdd_ - spring + friction - tau_
             return jnp.concatenate([link, motor])
 
-        return jax.vmap(one)(*(jnp.asarray(a) for a in (q_s, qd, qdd, qm_s, qmdd, tau_s)))
+        return jax.vmap(one)(*(jnp.asarray(a) for a in (q_s, qd, qdd, qm_s, qmd, qmdd, tau_s)))
 
     v0 = jnp.asarray(start, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
     r0 = np.asarray(residual(v0), np.float64)  # (N, 4); affine in the values, so one Jacobian is exact
@@ -437,9 +440,7 @@ def equation_error_start(base: PlantParams, names: list[str], log: RunLog, start
         res = r0 + np.einsum("nep,p->ne", jac, values - start)
         weight = 1.0 / np.maximum(np.sqrt(np.mean(res**2, axis=0)), 1e-12)
     # Physical values only: positive (a twentieth to twenty times the start), the payload >= 0.
-    low = np.where([n == "payload" for n in names], 0.0, 0.05 * np.asarray(start, float))
-    high = np.where([n == "payload" for n in names], np.inf, 20.0 * np.asarray(start, float))
-    values = np.clip(values, low, high)
+    values = np.clip(values, *physical_bounds(names, start))
     return EquationErrorStart(values, True, f"local cubic fit over {2 * half + 1} samples ({(2 * half) * h:g} s)",
                               time.perf_counter() - t0)
 

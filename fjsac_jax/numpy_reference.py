@@ -33,6 +33,7 @@ def reference_simulate(
     disturbance=None,
     disturbance_sigma: float = 0.0,
     torque_limit=None,
+    transmission: dict | None = None,
 ) -> dict[str, np.ndarray]:
     """Simulate the paper's square (or a polyline) with the paper's arm; return the recorded rows.
 
@@ -62,6 +63,9 @@ def reference_simulate(
         disturbance: standard-normal joint torques (steps, 2), added at the plant over each step.
         disturbance_sigma: σ of the disturbance torques [N·m].
         torque_limit: (2,) the motors clip the torque at ± this; None: no limit.
+        transmission: SPEC §1b's terms by their plant-file names (``stiffness_cubic``,
+            ``joint_damping``, ``link_viscous``, ``motor_viscous``, ``motor_coulomb``,
+            ``coulomb_velocity``), each a number or a pair; missing ones zero (v_s 0.01).
 
     Returns:
         Dict with ``t`` (N,), ``y`` (N, 4), ``y_m`` (N, 4), ``x_rd`` (N, 2),
@@ -84,7 +88,23 @@ def reference_simulate(
         lc2 = (rod * l2 / 2.0 + tip * l2) / m2
         i2 = rod * l2 * l2 / 12.0 + rod * (l2 / 2.0 - lc2) ** 2 + tip * (l2 - lc2) ** 2
 
-    def accel(q1, q2, w1, w2, p1, p2, tau1, tau2):
+    extra = dict(transmission or {})
+
+    def pair(name, default=0.0):
+        v = extra.pop(name, default)
+        return [float(v), float(v)] if np.ndim(v) == 0 else [float(v[0]), float(v[1])]
+
+    cubic, damp, b_link = pair("stiffness_cubic"), pair("joint_damping"), pair("link_viscous")
+    b_motor, coulomb, v_s = pair("motor_viscous"), pair("motor_coulomb"), pair("coulomb_velocity", 0.01)
+    if extra:
+        raise ValueError(f"unknown transmission terms {sorted(extra)}")
+
+    def shaft(j, q, w, p, v):
+        """The torque the transmission of joint j passes from motor to link, τ_s = k δ + k3 δ³ + D δ̇."""
+        stiff = (k1, k2)[j]
+        return stiff * (q - p) + cubic[j] * (q - p) ** 3 + damp[j] * (w - v)
+
+    def accel(q1, q2, w1, w2, p1, p2, tau1, tau2, v1=0.0, v2=0.0):
         c2, s2 = math.cos(q2), math.sin(q2)
         M11 = m1 * lc1**2 + i1 + m2 * (l1**2 + lc2**2 + 2.0 * l1 * lc2 * c2) + i2
         M12 = m2 * (lc2**2 + l1 * lc2 * c2) + i2
@@ -93,18 +113,19 @@ def reference_simulate(
         # C q̇ with C = [[h w2, h (w1 + w2)], [-h w1, 0]]
         cq1 = h * w2 * w1 + h * (w1 + w2) * w2
         cq2 = -h * w1 * w1
-        f1 = -cq1 - k1 * (q1 - p1)
-        f2 = -cq2 - k2 * (q2 - p2)
+        s1, s2 = shaft(0, q1, w1, p1, v1), shaft(1, q2, w2, p2, v2)
+        f1 = -cq1 - b_link[0] * w1 - s1
+        f2 = -cq2 - b_link[1] * w2 - s2
         inv = np.linalg.inv(np.array([[M11, M12], [M12, M22]]))
         a1 = inv[0, 0] * f1 + inv[0, 1] * f2
         a2 = inv[1, 0] * f1 + inv[1, 1] * f2
-        b1 = (tau1 + k1 * (q1 - p1)) / jm1
-        b2 = (tau2 + k2 * (q2 - p2)) / jm2
+        b1 = (tau1 + s1 - b_motor[0] * v1 - coulomb[0] * math.tanh(v1 / v_s[0])) / jm1
+        b2 = (tau2 + s2 - b_motor[1] * v2 - coulomb[1] * math.tanh(v2 / v_s[1])) / jm2
         return a1, a2, b1, b2
 
     def deriv(s, tau, xrd, vrd):
         q1, q2, w1, w2, p1, p2, v1, v2, mx, my, mvx, mvy = s
-        a1, a2, b1, b2 = accel(q1, q2, w1, w2, p1, p2, tau[0], tau[1])
+        a1, a2, b1, b2 = accel(q1, q2, w1, w2, p1, p2, tau[0], tau[1], v1, v2)
         ax = omega_n**2 * (xrd[0] - mx) + 2 * zeta * omega_n * (beta * vrd[0] - mvx)
         ay = omega_n**2 * (xrd[1] - my) + 2 * zeta * omega_n * (beta * vrd[1] - mvy)
         return np.array([w1, w2, a1, a2, v1, v2, b1, b2, mvx, mvy, ax, ay])

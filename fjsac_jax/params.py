@@ -1,4 +1,4 @@
-"""Plant parameters of the two-link flexible-joint arm (SPEC §1)."""
+"""Plant parameters of the two-link flexible-joint arm (SPEC §1) and its transmission's losses (SPEC §1b)."""
 
 from __future__ import annotations
 
@@ -23,13 +23,32 @@ PLANT_DEFAULTS = {
     "stiffness": (500.0, 500.0),
 }
 
+#: SPEC §1b, the transmission as harmonic drives build it: field -> (default per joint, unit, what it is).
+#: All losses zero is SPEC §1 exactly; ``coulomb_velocity`` only matters with ``motor_coulomb``.
+TRANSMISSION_FIELDS = {
+    "stiffness_cubic": (0.0, "N·m/rad³", "hardening of the spring, k3 in τ_s = k δ + k3 δ³ + D δ̇"),
+    "joint_damping": (0.0, "N·m·s/rad", "damping in the transmission, D"),
+    "link_viscous": (0.0, "N·m·s/rad", "viscous friction at the link bearing, B_l"),
+    "motor_viscous": (0.0, "N·m·s/rad", "viscous friction at the motor, B_m"),
+    "motor_coulomb": (0.0, "N·m", "Coulomb friction at the motor, F_c"),
+    "coulomb_velocity": (0.01, "rad/s", "velocity over which the Coulomb term turns, v_s in F_c tanh(q̇_m / v_s)"),
+}
+#: The §1b fields that add a term to the equations of motion (all zero: the lossless arm of SPEC §1).
+LOSS_FIELDS = ("stiffness_cubic", "joint_damping", "link_viscous", "motor_viscous", "motor_coulomb")
+
+
+def _per_joint(value: float) -> np.ndarray:
+    return np.full(2, value)
+
 
 class PlantParams(NamedTuple):
     """Physical parameters of the arm; every field is a traced array.
 
     Links are uniform slender rods (centre of mass at ``l/2``, inertia ``m l²/12``);
     an optional point payload sits at the tip of link 2. All quantities are
-    referred to the link side (gear ratio 1).
+    referred to the link side (gear ratio 1). The last six fields are the
+    transmission's of SPEC §1b (a stiffening spring, damping, friction); all
+    losses zero is SPEC §1's arm.
     """
 
     link_lengths: jax.Array  # (2,) l1, l2 [m]
@@ -37,6 +56,12 @@ class PlantParams(NamedTuple):
     motor_inertias: jax.Array  # (2,) J_m1, J_m2 [kg·m²]
     stiffness: jax.Array  # (2,) k1, k2 [N·m/rad]
     payload_mass: jax.Array = np.float64(0.0)  # () point mass at the tip [kg]
+    stiffness_cubic: jax.Array = _per_joint(0.0)  # (2,) k3 [N·m/rad³] (SPEC §1b)
+    joint_damping: jax.Array = _per_joint(0.0)  # (2,) D [N·m·s/rad]
+    link_viscous: jax.Array = _per_joint(0.0)  # (2,) B_l [N·m·s/rad]
+    motor_viscous: jax.Array = _per_joint(0.0)  # (2,) B_m [N·m·s/rad]
+    motor_coulomb: jax.Array = _per_joint(0.0)  # (2,) F_c [N·m]
+    coulomb_velocity: jax.Array = _per_joint(0.01)  # (2,) v_s [rad/s]
 
 
 def default_plant(stiffness: ArrayLike = 500.0, payload_mass: ArrayLike = 0.0) -> PlantParams:
@@ -92,7 +117,23 @@ def validate_plant(plant: PlantParams, *, batch: bool = False) -> PlantParams:
         fields[name] = arr
     payload = as_scalar("payload_mass", plant.payload_mass, batch=batch)
     require_nonnegative("payload_mass", payload)
+    for name in LOSS_FIELDS:
+        arr = as_vector(name, getattr(plant, name), 2, batch=batch)
+        require_nonnegative(name, arr)
+        fields[name] = arr
+    fields["coulomb_velocity"] = as_vector("coulomb_velocity", plant.coulomb_velocity, 2, batch=batch)
+    require_positive("coulomb_velocity", fields["coulomb_velocity"])
     return PlantParams(payload_mass=payload, **fields)
+
+
+def is_lossless(plant: PlantParams) -> bool:
+    """Whether ``plant`` is concretely SPEC §1's arm: every §1b loss zero (False when any is traced).
+
+    The closed loop then leaves the §1b terms out of its program (they would add exact zeros).
+    """
+    if is_traced(*(getattr(plant, name) for name in LOSS_FIELDS)):
+        return False
+    return all(not np.any(np.asarray(getattr(plant, name))) for name in LOSS_FIELDS)
 
 
 def stack_plants(plants: list[PlantParams]) -> PlantParams:
@@ -155,28 +196,36 @@ def _as_batch(name: str, value: ArrayLike):
 
 
 #: Fields of a plant file: name -> (entries: 2 for per-joint pairs, 1 for scalars; scalar allowed for pairs).
-PLANT_FILE_FIELDS = {"link_lengths": 2, "link_masses": 2, "motor_inertias": 2, "stiffness": 2, "payload_mass": 1}
+PLANT_FILE_FIELDS = {"link_lengths": 2, "link_masses": 2, "motor_inertias": 2, "stiffness": 2, "payload_mass": 1,
+                     **{name: 2 for name in TRANSMISSION_FIELDS}}
+#: Plant-file fields that may be 0 (the rest must be > 0).
+ZERO_ALLOWED = ("payload_mass", *LOSS_FIELDS)
 
 
 def plant_to_dict(plant: PlantParams) -> dict[str, Any]:
-    """The JSON-ready dict of one concrete plant (the :func:`save_plant` format)."""
+    """The JSON-ready dict of one concrete plant (the :func:`save_plant` format).
+
+    The §1b transmission fields are written only for an arm that has losses (a lossless arm's
+    file is SPEC §1's five fields).
+    """
     if is_traced(plant):
         raise ValueError("plant_to_dict needs a concrete plant: call it outside jax.jit / vmap / grad")
     plant = validate_plant(plant)
-    out: dict[str, Any] = {name: [float(v) for v in np.asarray(getattr(plant, name))] for name in PLANT_FILE_FIELDS
+    written = [n for n in PLANT_FILE_FIELDS if n not in TRANSMISSION_FIELDS or not is_lossless(plant)]
+    out: dict[str, Any] = {name: [float(v) for v in np.asarray(getattr(plant, name))] for name in written
                            if name != "payload_mass"}
     out["payload_mass"] = float(np.asarray(plant.payload_mass))
     return out
 
 
 def plant_from_dict(data: Any, source: str = "plant data") -> PlantParams:
-    """A plant from a dict with any of the :class:`PlantParams` fields; missing ones keep SPEC §1's.
+    """A plant from a dict with any of the :class:`PlantParams` fields; missing ones keep SPEC §1's (and §1b's zeros).
 
     ``stiffness`` (and any per-joint field) may be one number for both joints.
 
     Raises:
         ValueError: naming ``source`` and the field for an unknown field, a wrong length, a
-            non-numeric, non-finite or non-positive value (a negative payload).
+            non-numeric, non-finite or non-positive value (a negative payload or loss).
     """
     if not isinstance(data, dict):
         raise ValueError(f"{source}: a plant file holds a JSON object of plant fields, got {type(data).__name__}")
@@ -185,6 +234,7 @@ def plant_from_dict(data: Any, source: str = "plant data") -> PlantParams:
         raise ValueError(f"{source}: unknown field {unknown[0]!r}; allowed: {', '.join(PLANT_FILE_FIELDS)}")
     fields: dict[str, Any] = {name: np.array(value, dtype=np.float64) for name, value in PLANT_DEFAULTS.items()}
     fields["payload_mass"] = np.float64(0.0)
+    fields.update({name: _per_joint(value[0]) for name, value in TRANSMISSION_FIELDS.items()})
     for name, value in data.items():
         entries = PLANT_FILE_FIELDS[name]
         values = value if isinstance(value, list) else [value]
@@ -195,9 +245,9 @@ def plant_from_dict(data: Any, source: str = "plant data") -> PlantParams:
             raise ValueError(f"{source}: field {name!r} must be numeric, got {value!r}")
         if not all(math.isfinite(v) for v in values):
             raise ValueError(f"{source}: field {name!r} must be finite, got {value!r}")
-        if name == "payload_mass" and values[0] < 0:
-            raise ValueError(f"{source}: field 'payload_mass' must be >= 0 kg, got {value!r}")
-        if name != "payload_mass" and min(values) <= 0:
+        if name in ZERO_ALLOWED and min(values) < 0:
+            raise ValueError(f"{source}: field {name!r} must be >= 0, got {value!r}")
+        if name not in ZERO_ALLOWED and min(values) <= 0:
             raise ValueError(f"{source}: field {name!r} must be > 0, got {value!r}")
         fields[name] = np.float64(values[0]) if entries == 1 else np.broadcast_to(
             np.asarray(values, np.float64), (2,)).copy()

@@ -6,14 +6,15 @@ the torques the real controller computed: its residual is correlated with the
 input and the fit is biased. This fit leaves the controller out and simulates
 a part of the arm under a signal the log measured:
 
-* ``"link"`` (the default): the link side ``M(q) q̈ + C(q, q̇) q̇ = k (q_m − q)``
-  (SPEC §1) driven by the logged motor angles. Neither the motor torque nor a
+* ``"link"`` (the default): the link side ``M(q) q̈ + C(q, q̇) q̇ + B_l q̇ + τ_s = 0``,
+  ``τ_s = k δ + k3 δ³ + D δ̇`` (SPEC §1, §1b), driven by the logged motor angles (and their
+  rates, from the same splines). Neither the motor torque nor a
   disturbance at the motors enters it, so whatever the loop did (its noise,
   its disturbances, its torque limits, its rate and delay) is in the input, and
   the output error is only the sensors' noise. It determines the stiffnesses,
-  the payload and the link masses (everything in M and k).
+  the payload, the link masses and the link-side losses (everything in M and τ_s, and B_l).
 * ``"arm"``: all eight states driven by the logged torque, which the motor
-  inertias need. A disturbance torque at the motors is then unmodelled process
+  inertias and the motor's friction need. A disturbance torque at the motors is then unmodelled process
   noise and biases the fit (see ``docs/identification.md``).
 
 The log is cut into short windows; each starts from a state of its own,
@@ -45,16 +46,18 @@ import jax.numpy as jnp
 import numpy as np
 
 from .dynamics import inverse_kinematics, kinematic_terms, plant_derivative
-from .identify import cluster_covariance, from_internal, plant_with, savitzky_golay, to_internal
+from .identify import cluster_covariance, plant_with, savitzky_golay
 from .logs import RunLog
-from .params import PlantParams, validate_plant
+from .named import PARAMETERS, from_internal, internal_lower, internal_slope, sets_losses, to_internal
+from .params import PlantParams, is_lossless, validate_plant
 
 #: Window length [s]: several periods of the joint oscillations, short enough that a window's drift
 #: (the motor angles' sensor noise integrated by the links) stays small (docs/identification.md).
 WINDOW_S = 2.0
-#: What each subsystem predicts, its state size and the parameters it determines.
+#: What each subsystem predicts, its state size and the side of the named parameters it determines
+#: (:data:`fjsac_jax.named.PARAMETERS`; None: every one).
 SUBSYSTEMS = {
-    "link": (("x", "y", "q1", "q2"), 4, ("k", "k1", "k2", "payload", "link_mass1", "link_mass2")),
+    "link": (("x", "y", "q1", "q2"), 4, "link"),
     "arm": (("x", "y", "q1", "q2", "qm1", "qm2"), 8, None),
 }
 #: Scale of the window-state unknowns (angles [rad], then rates [rad/s]) for a well-conditioned step.
@@ -69,7 +72,8 @@ class Windows(NamedTuple):
     columns: list[str]  # predicted columns, in the subsystem's order
     measured: np.ndarray  # (G, S, C)
     mask: np.ndarray  # (G, S) 1 for a real sample, 0 for padding
-    drive: np.ndarray  # (G, S - 1, m, 3, 2) the input at each integration step's RK4 stage times (t, mid, end)
+    drive: np.ndarray  # (G, S - 1, m, 3, d) the input at each step's RK4 stage times (t, mid, end): the motor
+    # angles and rates (d = 4) for the link side, the torque (d = 2) for the arm
     start: np.ndarray  # (G, n) first guess of each window's state from the log (n = 4 or 8)
     t0: np.ndarray  # (G,) each window's first sample time [s]
     steps_per_sample: int  # m, integration steps between two samples
@@ -90,9 +94,9 @@ def check_subsystem(subsystem: str, names: list[str], columns=None) -> None:
             raise ValueError("multiple shooting needs the motor angles qm1, qm2 and q1, q2 or x, y in the log")
         if subsystem == "arm" and not {"tau1", "tau2"} <= cols:
             raise ValueError("multiple shooting of the whole arm needs the logged torques tau1, tau2 (its input)")
-    allowed = SUBSYSTEMS[subsystem][2]
-    for name in names if allowed is not None else ():
-        if name not in allowed:
+    side = SUBSYSTEMS[subsystem][2]
+    for name in names if side is not None else ():
+        if PARAMETERS[name].side != side:
             raise ValueError(f"{name} does not enter the link-side equations; fit it on the whole arm "
                              "(it needs the logged torques)")
 
@@ -126,7 +130,7 @@ def make_windows(base: PlantParams, log: RunLog, dt: float, window_s: float = WI
     measured = np.stack([cols[c] for c in columns], axis=1)
     guess = _state_guess(base, log, h)
     if subsystem == "link":
-        drive = _hermite_stages(np.stack([cols["qm1"], cols["qm2"]], axis=1), m)
+        drive = _hermite_stages(np.stack([cols["qm1"], cols["qm2"]], axis=1), m, h)
         guess = guess[:, :4]
     else:
         drive = _torque_stages(np.stack([cols["tau1"], cols["tau2"]], axis=1), m, hold)
@@ -155,8 +159,11 @@ def _torque_stages(tau: np.ndarray, m: int, hold: bool) -> np.ndarray:
     return tau[:-1, None, None, :] + frac[None, :, :, None] * (tau[1:] - tau[:-1])[:, None, None, :]
 
 
-def _hermite_stages(signal: np.ndarray, m: int) -> np.ndarray:
-    """(N − 1, m, 3, 2): a signal at the stage times of each step, on Catmull–Rom splines through its samples."""
+def _hermite_stages(signal: np.ndarray, m: int, h: float = 1.0) -> np.ndarray:
+    """(N − 1, m, 3, 4): a signal (2 columns) and its rate at the stage times of each step.
+
+    On Catmull–Rom splines through its samples, ``h`` apart; the rate is the spline's own derivative.
+    """
     padded = np.concatenate([2 * signal[:1] - signal[1:2], signal, 2 * signal[-1:] - signal[-2:-1]])
     p0, p1, p2, p3 = padded[:-3], padded[1:-2], padded[2:-1], padded[3:]
     s = ((np.arange(m)[:, None] + np.array([0.0, 0.5, 1.0])[None]) / m)[None, :, :, None]  # (1, m, 3, 1)
@@ -166,7 +173,10 @@ def _hermite_stages(signal: np.ndarray, m: int) -> np.ndarray:
 
     m1, m2 = 0.5 * (at(p2) - at(p0)), 0.5 * (at(p3) - at(p1))
     h00, h10, h01, h11 = 2 * s**3 - 3 * s**2 + 1, s**3 - 2 * s**2 + s, -2 * s**3 + 3 * s**2, s**3 - s**2
-    return h00 * at(p1) + h10 * m1 + h01 * at(p2) + h11 * m2
+    value = h00 * at(p1) + h10 * m1 + h01 * at(p2) + h11 * m2
+    d00, d10, d01, d11 = 6 * s**2 - 6 * s, 3 * s**2 - 4 * s + 1, -6 * s**2 + 6 * s, 3 * s**2 - 2 * s
+    rate = (d00 * at(p1) + d10 * m1 + d01 * at(p2) + d11 * m2) / h
+    return np.concatenate([value, rate], axis=-1)
 
 
 def _state_guess(base: PlantParams, log: RunLog, h: float) -> np.ndarray:
@@ -210,7 +220,7 @@ def make_shooting_problem(base: PlantParams, names: list[str], windows: Windows,
     names = list(names)
     check_subsystem(windows.subsystem, names)
     base = validate_plant(base)
-    static = (tuple(names), tuple(windows.columns), windows.subsystem)
+    static = (tuple(names), tuple(windows.columns), windows.subsystem, sets_losses(names) or not is_lossless(base))
     dtype = jnp.zeros(()).dtype
     data = (jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype), base), jnp.asarray(windows.start, dtype),
             jnp.asarray(windows.drive, dtype), jnp.asarray(dt, dtype))
@@ -226,16 +236,16 @@ def make_shooting_problem(base: PlantParams, names: list[str], windows: Windows,
 
 def _window(static, u, delta, base, start, drive, dt):
     """One window's predicted columns (S, C) from its state offset ``delta`` under the plant ``u``."""
-    names, columns, subsystem = static
+    names, columns, subsystem, losses = static
     dtype = start.dtype
     plant = plant_with(base, list(names), from_internal(list(names), u))
     x0 = start + jnp.asarray(STATE_SCALE[subsystem], dtype) * delta
 
     def derivative(x, given):
-        if subsystem == "link":  # the link rows of SPEC §1 with the motor angles given (no torque in them)
-            full = jnp.concatenate([x, given, jnp.zeros(2, dtype)])
-            return plant_derivative(plant, full, jnp.zeros(2, dtype))[:4]
-        return plant_derivative(plant, x, given)
+        if subsystem == "link":  # the link rows with the motor angles and rates given (no torque in them)
+            full = jnp.concatenate([x[0:2], x[2:4], given[0:2], given[2:4]])
+            return plant_derivative(plant, full, jnp.zeros(2, dtype), losses)[:4]
+        return plant_derivative(plant, x, given, losses)
 
     def integrate(x, stages):  # one RK4 step, the input at its stage times (start, middle, end)
         k1 = derivative(x, stages[0])
@@ -313,7 +323,7 @@ def fit_shooting(problem: ShootingProblem, start: np.ndarray, *, max_iterations:
     names, win = problem.names, problem.windows
     u = to_internal(names, np.asarray(start, float))
     delta = np.zeros(win.start.shape)
-    lower_u = np.where(np.array([n == "payload" for n in names]), 0.0, -np.inf)
+    lower_u = internal_lower(names)
     noise = np.maximum(np.std(win.measured[win.mask > 0], axis=0) * 1e-2, 1e-9)
     evaluations = 0
     for round_ in range(5):
@@ -351,7 +361,7 @@ def fit_shooting(problem: ShootingProblem, start: np.ndarray, *, max_iterations:
             break
     r, a, b = _weighted(pred, ju, jd, win, noise)
     values = np.asarray(from_internal(names, u))
-    grad = np.asarray([1.0 if n == "payload" else v for n, v in zip(names, values, strict=True)])
+    grad = internal_slope(names, values)
     cov_u, white_u, cond = _covariances(r, a, b, win.mask)
     cov = cov_u * np.outer(grad, grad)
     white = np.sqrt(np.maximum(np.diag(white_u), 0.0)) * np.abs(grad)

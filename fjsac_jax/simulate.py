@@ -17,7 +17,7 @@ from .controller import adaptation_rows, control_law, control_step
 from .dynamics import RK4_STAGE, inverse_kinematics, kinematic_terms, plant_derivative, rk4_step
 from .gains import Gains, validate_gains
 from .loop import LoopSettings, disturbance_draws, ideal_loop, is_ideal, measurement_draws, validate_loop
-from .params import PlantParams, validate_plant
+from .params import PlantParams, is_lossless, validate_plant
 from .reference_model import ReferenceModel, reference_derivative, reference_from_config, validate_reference
 from .scenario import Scenario, as_scenario
 from .stability import check_step_size
@@ -71,13 +71,17 @@ class _Static(NamedTuple):
     control_every: int = 1  # steps per control period
     delay: int = 0  # measurement delay in control periods
     hold_command: bool = False  # the reference model's command held over each control period
+    losses: bool = True  # the §1b transmission terms in the plant (False only for a plant known to be lossless)
 
 
-def static_config(config: SimConfig, remat: bool = False, realistic: bool = False) -> _Static:
+def static_config(config: SimConfig, remat: bool = False, realistic: bool = False,
+                  plant: PlantParams | None = None) -> _Static:
     """The static (compile-shaping) part of ``config``; ``remat`` bounds the gradient's memory.
 
     ``realistic`` selects the step of the realistic loop (:mod:`fjsac_jax.loop`); it is
-    implied by a control period longer than ``dt`` or a delay.
+    implied by a control period longer than ``dt`` or a delay. ``plant`` (one or a batch):
+    where it is concretely lossless (:func:`fjsac_jax.params.is_lossless`) the program leaves
+    the §1b terms out; without it they stay in (exact zeros for a lossless arm).
 
     Raises:
         ValueError: for ``dtype="float64"`` while JAX runs in 32-bit mode (JAX would
@@ -100,6 +104,7 @@ def static_config(config: SimConfig, remat: bool = False, realistic: bool = Fals
         config.control_every,
         config.delay,
         config.hold_command,
+        plant is None or not is_lossless(plant),
     )
 
 
@@ -152,17 +157,19 @@ def plant_output(plant: PlantParams, x: jax.Array) -> tuple[jax.Array, tuple[jax
     return jnp.stack([px, py, j11 * qd[0] + j12 * qd[1], j21 * qd[0] + j22 * qd[1]]), (j11, j12, j21, j22)
 
 
-def plant_step(plant, reference, x, y, t, u_m, tau, dt, bound, diverged, diverged_time, extra_ok=True):
+def plant_step(plant, reference, x, y, t, u_m, tau, dt, bound, diverged, diverged_time, extra_ok=True, losses=True):
     """One RK4 step of the plant (under the torque ``tau`` at the plant) and the reference model (under ``u_m``).
 
     Returns ``(x, diverged, diverged_time)``. The step counts as diverged when the new state
     is non-finite or beyond :data:`STATE_BOUND`, when the true error ``|x_m − y|`` exceeds
     ``bound``, or when ``extra_ok`` is false; a diverged run keeps its last good state, so a
     batch or a gradient never sees NaN. The maxima are elementwise chains, not reductions
-    (a reduction is a kernel of its own on the CPU); NaN fails every comparison.
+    (a reduction is a kernel of its own on the CPU); NaN fails every comparison. ``losses``: as
+    :func:`fjsac_jax.dynamics.plant_derivative`.
     """
     def f(xx):
-        return jnp.concatenate([plant_derivative(plant, xx[:8], tau), reference_derivative(reference, xx[8:], u_m)])
+        return jnp.concatenate([plant_derivative(plant, xx[:8], tau, losses),
+                                reference_derivative(reference, xx[8:], u_m)])
 
     x_new = rk4_step(f, x, dt)
     ok = (_max_abs(x_new) < STATE_BOUND) & (_max_abs(x[8:12] - y) <= bound) & extra_ok
@@ -188,6 +195,7 @@ def make_step(
     bound: jax.Array,
     controller: str,
     record_gains: bool = False,
+    losses: bool = True,
 ):
     """The ideal loop's step ``(state, (t_n, u_m,n)) -> (state, row)`` of SPEC §6 (one RK4 step).
 
@@ -204,7 +212,7 @@ def make_step(
         tau, adapt_new, k = control_step(law, adapt, y, jac, x[2:4], x[6:8], x[8:12], u_m)
         tau = checkpoint_name(tau, TORQUE)
         x_new, diverged, diverged_time = plant_step(plant, reference, x, y, t, u_m, tau, dt, bound, state.diverged,
-                                                    state.diverged_time, _finite(adapt_new))
+                                                    state.diverged_time, _finite(adapt_new), losses)
         new_state = LoopState(x=x_new, adapt=jnp.where(diverged, adapt, adapt_new), diverged=diverged,
                               diverged_time=diverged_time)
         return new_state, pack_row(x, y, tau, k, record_gains)
@@ -233,6 +241,7 @@ def make_realistic_period(
     delay: int,
     period: jax.Array,
     hold_command: bool = False,
+    losses: bool = True,
 ):
     """One control period of the sampled loop (:mod:`fjsac_jax.loop`): ``(state, inputs) -> (state, rows)``.
 
@@ -257,7 +266,8 @@ def make_realistic_period(
 
     def held_step(x, y, t, u_m, tau, disturbance, diverged, diverged_time, extra_ok=True):
         tau_plant = checkpoint_name(tau + loop.disturbance * disturbance.astype(dtype), TORQUE)
-        return plant_step(plant, reference, x, y, t, u_m, tau_plant, dt, bound, diverged, diverged_time, extra_ok)
+        return plant_step(plant, reference, x, y, t, u_m, tau_plant, dt, bound, diverged, diverged_time, extra_ok,
+                          losses)
 
     def step_period(state: LoopState, inputs):
         t, u_m, nu, disturbance = inputs
@@ -475,7 +485,7 @@ def _ideal_loop(plant, gains, reference, dt, bound, state, static: _Static, num_
     se = static.save_every
 
     def member(plant_, gains_):
-        return make_step(plant_, gains_, reference, dt, bound, static.controller, static.record_gains)
+        return make_step(plant_, gains_, reference, dt, bound, static.controller, static.record_gains, static.losses)
 
     if batched:
         def member_step(plant_, gains_, state_, inputs_):
@@ -522,7 +532,7 @@ def _realistic_loop(plant, gains, reference, dt, bound, state, static: _Static, 
 
     def member(plant_, gains_, loop_):
         return make_realistic_period(plant_, gains_, reference, loop_, dt, bound, static.controller,
-                                     static.record_gains, static.delay, period, static.hold_command)
+                                     static.record_gains, static.delay, period, static.hold_command, static.losses)
 
     if batched:
         def member_period(plant_, gains_, loop_, state_, inputs_):
@@ -776,7 +786,7 @@ def simulate(
     """
     plant, gains, trajectory, reference = prepare(plant, gains, config, trajectory, reference)
     loop = None if loop is None else validate_loop(loop)
-    static = static_config(config, realistic=not is_ideal(loop))
+    static = static_config(config, realistic=not is_ideal(loop), plant=plant)
     return _rollout_jit(plant, gains, reference, trajectory, config.dt, config.divergence_bound, static, loop, key)
 
 
@@ -829,7 +839,7 @@ def simulate_batch(
         trajectory,
         config.dt,
         config.divergence_bound,
-        static_config(config, realistic=not is_ideal(loop)),
+        static_config(config, realistic=not is_ideal(loop), plant=plants),
         gains_batched,
         loop,
         key,

@@ -32,19 +32,44 @@ def min_link_inertia(plant: PlantParams) -> np.ndarray:
 
 
 def fast_mode_rate(plant: PlantParams, gains: Gains) -> np.ndarray:
-    """``max(K_v / J_m, √(k (1/J_m + 1/M_min)))`` in 1/s, per batch member."""
+    """``max((K_v + B_m + D) / J_m + (D + B_l) / M_min, √(k (1/J_m + 1/M_min)))`` in 1/s, per batch member.
+
+    Without the §1b losses (SPEC §1) the damping rate is SPEC §6's ``K_v / J_m``; the joint
+    damping acts on both sides of the spring, the bearing's on the link (a bound, not an
+    eigenvalue). The Coulomb term's own rate is :func:`coulomb_rate`'s.
+    """
     jm = np.asarray(plant.motor_inertias)
-    damping = np.asarray(gains.k_v) / jm
+    joint_damping = np.asarray(plant.joint_damping)
+    link = (joint_damping + np.asarray(plant.link_viscous)) / min_link_inertia(plant)[..., None]
+    damping = (np.asarray(gains.k_v) + np.asarray(plant.motor_viscous) + joint_damping) / jm
+    if np.any(link):
+        damping = damping + link
     omega = np.sqrt(np.asarray(plant.stiffness) * (1.0 / jm + 1.0 / min_link_inertia(plant)[..., None]))
     return np.maximum(damping, omega).max(axis=-1)
+
+
+def coulomb_rate(plant: PlantParams) -> np.ndarray:
+    """The Coulomb term's slope at rest ``F_c / (v_s J_m)`` in 1/s (SPEC §1b), per joint (and batch member)."""
+    return np.asarray(plant.motor_coulomb) / (np.asarray(plant.coulomb_velocity) * np.asarray(plant.motor_inertias))
 
 
 def check_step_size(plant: PlantParams, gains: Gains, dt: float) -> None:
     """Refuse a ``dt`` too large for the fast modes instead of producing NaN.
 
     Raises:
-        ValueError: if ``dt · max(K_v / J_m, ω) > 2`` for any batch member.
+        ValueError: if ``dt · max(K_v / J_m, ω) > 2`` for any batch member, or the Coulomb
+            friction's ``F_c dt / (v_s J_m) > 2`` (naming the smallest ``coulomb_velocity`` the step allows).
     """
+    coulomb = coulomb_rate(plant)
+    if dt * np.max(coulomb) > MAX_DT_LAMBDA:
+        worst = np.unravel_index(int(np.argmax(coulomb)), np.shape(coulomb))
+        fc, v_s = (float(np.asarray(getattr(plant, f))[worst]) for f in ("motor_coulomb", "coulomb_velocity"))
+        smallest = fc * dt / (MAX_DT_LAMBDA * float(np.asarray(plant.motor_inertias)[worst]))
+        raise ValueError(
+            f"coulomb_velocity {v_s:g} rad/s (joint {worst[-1] + 1}, motor_coulomb {fc:g} N·m) is too small for the "
+            f"step dt={dt}: the Coulomb friction's slope F_c dt / (v_s J_m) = {dt * float(np.max(coulomb)):.3g} "
+            f"exceeds {MAX_DT_LAMBDA}; use coulomb_velocity >= {smallest:.3g} rad/s (or a smaller motor_coulomb)"
+        )
     rate = np.max(fast_mode_rate(plant, gains))
     if dt * rate > MAX_DT_LAMBDA:
         raise ValueError(

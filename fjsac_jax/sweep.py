@@ -210,7 +210,7 @@ def sweep(
     chunks = sweep_chunks(total, chunk_size, n_dev)
     size = _padded_chunk(total, chunk_size, n_dev)
     tc = _time_chunk(config.num_steps, time_chunk, config.control_every)
-    static = static_config(config, realistic=not is_ideal(loop))
+    static = static_config(config, realistic=not is_ideal(loop), plant=plants)
     shard = NamedSharding(mesh, PartitionSpec("batch"))
     done = dict(done or {})
     metrics_parts, time_parts = [], []

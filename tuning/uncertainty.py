@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from fjsac_jax.named import PARAMETERS, check_names, may_be_zero, physical_value, with_values
+from fjsac_jax.named import LOSS_NAMES, PARAMETERS, check_names, may_be_zero, physical_value, with_values
 from fjsac_jax.params import PlantParams
 
 #: What ``--uncertain`` can vary (:data:`fjsac_jax.named.PARAMETERS`): name -> what it is, with its unit.
@@ -83,9 +83,22 @@ def uniform_sample(n: int, dims: int, seed: int) -> np.ndarray:
     return np.random.default_rng(seed).random((n, dims))
 
 
-def box_corners(dims: int) -> np.ndarray:
-    """The 2^dims corners of the unit box, (2^dims, dims)."""
-    return np.asarray(list(itertools.product((0.0, 1.0), repeat=dims)))
+def box_corners(dims: int, tied: tuple[int, ...] = ()) -> np.ndarray:
+    """The corners of the unit box, (2^dims, dims); the axes ``tied`` move together (one axis of the product).
+
+    The §1b losses of an identified arm are tied so (:func:`samples`): each is known to a few
+    standard errors, and six of them as free axes would make 64 times the corners.
+    """
+    free = [i for i in range(dims) if i not in tied]
+    axes = len(free) + (1 if tied else 0)
+    out = []
+    for corner in itertools.product((0.0, 1.0), repeat=axes):
+        point = np.zeros(dims)
+        point[free] = corner[:len(free)]
+        if tied:
+            point[list(tied)] = corner[-1]
+        out.append(point)
+    return np.asarray(out)
 
 
 def scale(box: dict[str, tuple[float, float]], unit: np.ndarray) -> np.ndarray:
@@ -103,11 +116,14 @@ def plants_at(base: PlantParams, box: dict[str, tuple[float, float]], points: np
 def samples(box: dict[str, tuple[float, float]], train: int, evaluate: int, seed: int) -> dict[str, Any]:
     """The train (Latin hypercube touching every face), guard (box corners) and held-out (fresh uniform) points.
 
+    The corners move the §1b losses together (all at their low ends, then all at their high ends).
+
     The held-out sample uses its own stream (``seed + 1``), so it never repeats
     a train point; the box corners are held out too.
     """
     dims = len(box)
-    corners = scale(box, box_corners(dims))
+    tied = tuple(i for i, name in enumerate(box) if name in LOSS_NAMES)
+    corners = scale(box, box_corners(dims, tied if len(tied) > 1 else ()))
     return {
         "names": list(box),
         "box": {name: list(r) for name, r in box.items()},

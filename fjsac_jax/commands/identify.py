@@ -22,6 +22,7 @@ import argparse
 import math
 import time
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -31,8 +32,13 @@ from .flags import add_path_option, add_plant_option, plant_from_option
 
 #: Parameters fitted unless ``--fit`` names others.
 DEFAULT_FIT = ["k1", "k2", "payload"]
-#: Parameters that need the whole arm (the motor side) and so the logged torques.
-MOTOR_SIDE = ("motor_inertia", "motor_inertia1", "motor_inertia2")
+#: The §1b terms the default fit tests per joint on the link side (by multiple shooting on the link
+#: equations), and with ``--select all`` at the motor (on the whole arm, the logged torques driving it: a
+#: disturbance at the motors biases that fit, so it is not the default). The motor's viscous friction is
+#: not among them: on a 100 Hz log of a 500 Hz loop it trades off against the interpolated torque and
+#: the K_v loop (docs/identification.md), so it is fitted only when named.
+LINK_TERMS = ("stiffness_cubic", "joint_damping", "link_viscous")
+MOTOR_TERMS = ("motor_coulomb",)
 #: A fit whose cluster-robust standard errors exceed the white-residual ones by this factor says so.
 COLOURED = 3.0
 #: Fewer windows than this make the cluster-robust standard errors rough; the report says so.
@@ -42,6 +48,7 @@ FEW_WINDOWS = 10
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``fjsac-identify``."""
     from ..identify import FIT_PARAMETERS
+    from ..selection import Z_KEEP
     from ..shooting import WINDOW_S
 
     p = command_parser("fjsac-identify", help_text(__doc__), out="results/identify")
@@ -53,9 +60,18 @@ def build_parser() -> argparse.ArgumentParser:
     add_path_option(p)
     p.add_argument("--beta", type=float, default=0.0, help="reference-model velocity feed-in of the run")
     add_plant_option(p)
-    p.add_argument("--fit", nargs="+", default=DEFAULT_FIT, metavar="NAME",
-                   help=f"parameters to fit (default {' '.join(DEFAULT_FIT)}): {', '.join(FIT_PARAMETERS)}; "
-                   "stiffness in N·m/rad and payload in kg, inertias and masses as factors on the --plant values")
+    p.add_argument("--fit", nargs="+", default=None, metavar="NAME",
+                   help=f"parameters to fit (default {' '.join(DEFAULT_FIT)}, then the transmission's terms the log "
+                   f"supports, see --select): {', '.join(FIT_PARAMETERS)}; stiffness in N·m/rad and payload in kg, "
+                   "inertias and masses as factors on the --plant values, the transmission's terms (SPEC §1b) in "
+                   "their units; a bare loss name ties both joints")
+    p.add_argument("--select", choices=("auto", "all", "none"), default="auto",
+                   help="'auto' (default): without --fit, also test the link side's transmission terms per joint "
+                   "(stiffness_cubic, joint_damping, link_viscous) and keep those whose estimate is at least "
+                   f"{Z_KEEP:g} cluster-robust standard errors above 0 (backward selection; the statistics are in "
+                   "the report); 'all': then also the motors' Coulomb friction, on the whole arm driven by the "
+                   "logged torques (right for a loop without a disturbance at the motors, which that fit takes for "
+                   "friction); 'none': fit exactly the --fit names")
     p.add_argument("--method", choices=("auto", "shooting", "replay", "cmaes"), default="auto",
                    help="'shooting': multiple shooting, the logged motor angles driving the links (the motor "
                    "inertias need the whole arm, driven by the logged torques); 'replay': Levenberg-Marquardt on the "
@@ -112,7 +128,7 @@ def _inputs(args: argparse.Namespace):
     from ..logs import load_log
     from ..shooting import check_subsystem
 
-    names = check_fit_names(args.fit)
+    names = check_fit_names(DEFAULT_FIT if args.fit is None else args.fit)
     base = plant_from_option(args.plant)
     if args.gains:
         gains, controller = fj.load_gains(args.gains)
@@ -140,7 +156,9 @@ def _inputs(args: argparse.Namespace):
 
 
 def _subsystem(names: list[str]) -> str:
-    return "arm" if any(n in MOTOR_SIDE for n in names) else "link"
+    from ..named import motor_side
+
+    return "arm" if motor_side(names) else "link"
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
@@ -162,11 +180,23 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
            "replay": "Levenberg-Marquardt on the closed-loop replay", "cmaes": "CMA-ES on the closed-loop replay"}
     log(f"{run_log.source}: {len(run_log.t)} samples over {run_log.t[-1]:g} s of {', '.join(run_log.columns)}; "
         f"fitting {', '.join(names)} by {how[method]}")
-    start = start_values(base, names)
-    first = _first_estimate(args, base, names, run_log, start)
+    candidates = _candidates(args, names, method)
+    start = start_values(base, names + candidates)
+    first = _first_estimate(args, base, names + candidates, run_log, start)
     if auto and method in ("replay", "cmaes"):  # the replay's delay first, on the starting estimate
         loop = loop._replace(delay=_pick_delay(args, base, names, first.values, run_log, gains, trajectory, loop)[1])
-    fit = _fit(args, method, names, base, run_log, gains, trajectory, loop, first)
+    if candidates:
+        tested = names + candidates
+        names, fit = _select(args, names, candidates, base, run_log, first)
+        keep = [tested.index(n) for n in names]
+        start, first = start[keep], first._replace(values=np.asarray(first.values)[keep])
+        linked = len(names)
+        names, fit = _select_motor(args, names, fit, base, run_log, method)
+        motor = names[linked:]
+        start = np.concatenate([start, start_values(base, motor)])
+        first = first._replace(values=np.concatenate([first.values, fit["values"][linked:]]))
+    else:
+        fit = _fit(args, method, names, base, run_log, gains, trajectory, loop, first)
     check, picked = _loop_check(args, base, names, fit["values"], run_log, gains, trajectory, loop, auto)
     if method in ("auto", "shooting"):  # the replay's fits keep the delay they were fitted with
         loop = picked
@@ -184,11 +214,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             log(f"keeping multiple shooting: {reason}")
             fit["replay_rejected"] = reason
         else:
+            refined["selection"] = shot.get("selection")
             fit = refined
             fit["shooting_estimate"] = {n: {"value": float(v), "std_error": float(e)} for n, v, e in
                                         zip(names, shot["values"], shot["std_errors"], strict=True)}
             check, loop = _loop_check(args, base, names, fit["values"], run_log, gains, trajectory, loop, False)
-    warnings += _trust(method, fit, check, loop, auto)
+    warnings += _trust(method, names, fit, check, loop, auto)
     fitted = fj.validate_plant(fj.PlantParams(*(np.asarray(a) for a in plant_with(base, names, fit["values"]))))
     report = _report_dict(args, names, base, fitted, start, fit, run_log, loop, check, warnings, first,
                           time.perf_counter() - t_start)
@@ -202,6 +233,74 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     for w in warnings[shown:]:
         log(f"warning: {w}")
     return report
+
+
+def _candidates(args, names: list[str], method: str, stems=LINK_TERMS) -> list[str]:
+    """The §1b terms to test, per joint, with the default --fit on multiple shooting (none otherwise)."""
+    from ..named import PARAMETERS
+
+    if args.select == "none" or args.fit is not None or method not in ("auto", "shooting"):
+        return []
+    return [f"{stem}{j}" for stem in stems for j in (1, 2)
+            if not any(PARAMETERS[n].field == PARAMETERS[f"{stem}{j}"].field for n in names)]
+
+
+def _select(args, names, candidates, base, run_log, first):
+    """Backward selection of the candidate terms by multiple shooting; returns ``(names, fit)``."""
+    from ..selection import select_terms
+
+    tested = names + candidates
+    started = dict(zip(tested, np.asarray(first.values, float).tolist(), strict=True))
+
+    def shoot(fitted, begin):
+        values = np.asarray([begin.get(n, started[n]) for n in fitted])
+        result = _fit_shooting(args, fitted, base, run_log, first._replace(values=values))
+        return SimpleNamespace(values=result["values"], std_errors=result["std_errors"], full=result)
+
+    kept, tests, result = select_terms(shoot, names, candidates, progress=log)
+    log("link-side transmission terms kept: " + (", ".join(kept) if kept else "none"))
+    fit = result.full
+    fit["selection"] = tests
+    return names + kept, fit
+
+
+def _select_motor(args, names, fit, base, run_log, method):
+    """The motor's Coulomb friction tested on the whole arm (the logged torques drive it), the link side as fitted.
+
+    Returns ``(names, fit)`` with the kept terms appended (their standard errors conditional on the
+    link side's estimates).
+    """
+    import fjsac_jax as fj
+
+    from ..identify import plant_with, start_values
+    from ..selection import select_terms
+
+    candidates = _candidates(args, names, method, MOTOR_TERMS) if args.select == "all" else []
+    if not candidates or not {"tau1", "tau2"} <= set(run_log.columns):
+        return names, fit
+    link = fj.validate_plant(fj.PlantParams(*(np.asarray(a) for a in plant_with(base, names, fit["values"]))))
+    first = _first_estimate(args, link, candidates, run_log, start_values(link, candidates))
+    started = dict(zip(candidates, np.asarray(first.values, float).tolist(), strict=True))
+
+    def shoot(fitted, begin):
+        values = np.asarray([begin.get(n, started[n]) for n in fitted])
+        result = _fit_shooting(args, fitted, link, run_log, first._replace(values=values))
+        return SimpleNamespace(values=result["values"], std_errors=result["std_errors"], full=result)
+
+    kept, tests, result = select_terms(shoot, [], candidates, progress=log)
+    log("motor-side transmission terms kept: " + (", ".join(kept) if kept else "none"))
+    fit["selection"] = fit["selection"] + tests
+    if kept:
+        motor = result.full
+        count = len(names)
+        for key in ("values", "std_errors", "white_std_errors"):
+            fit[key] = np.concatenate([np.asarray(fit[key], float), np.asarray(motor[key], float)])
+        corr = np.eye(count + len(kept))
+        corr[:count, :count], corr[count:, count:] = fit["correlation"], motor["correlation"]
+        fit["correlation"] = corr
+        fit["undetermined"] = list(fit["undetermined"]) + list(motor["undetermined"])
+        fit["motor_side"] = {"windows": motor["windows"], "iterations": motor["iterations"]}
+    return names + kept, fit
 
 
 def _first_estimate(args, base, names, run_log, start):
@@ -248,6 +347,7 @@ def _fit(args, method, names, base, run_log, gains, trajectory, loop, first) -> 
 
 def _fit_shooting(args, names, base, run_log, first) -> dict[str, Any]:
     from ..identify import UNDETERMINED, to_internal
+    from ..named import undetermined
     from ..shooting import fit_shooting, make_shooting_problem, make_windows
 
     sub = _subsystem(names)
@@ -257,8 +357,7 @@ def _fit_shooting(args, names, base, run_log, first) -> dict[str, Any]:
     problem = make_shooting_problem(base, names, windows, 1e-3)
     result = fit_shooting(problem, first.values, progress=log)
     size = windows.measured.shape[1]
-    undetermined = [n for n, v, s in zip(names, result.values, result.std_errors, strict=True)
-                    if not np.isfinite(s) or s > UNDETERMINED * (1.0 if n == "payload" else abs(v))]
+    loose = undetermined(names, result.values, result.std_errors, UNDETERMINED)
     analysis = _analysis(result.residuals, windows.mask, windows.columns, run_log, size, windows.measured.shape[0])
     fitted = np.asarray(problem.predict(to_internal(names, result.values), result.delta))
     started = np.asarray(problem.predict(to_internal(names, first.values), np.zeros_like(result.delta)))
@@ -274,7 +373,7 @@ def _fit_shooting(args, names, base, run_log, first) -> dict[str, Any]:
     return {"method": "shooting", "values": result.values, "std_errors": result.std_errors,
             "white_std_errors": result.white_std_errors,
             "correlation": result.correlation, "noise": result.noise, "residual_rms": result.residual_rms,
-            "undetermined": undetermined, "condition": result.condition, "iterations": result.evaluations,
+            "undetermined": loose, "condition": result.condition, "iterations": result.evaluations,
             "seconds": result.seconds, "windows": int(windows.measured.shape[0]), "window_s": args.window,
             "subsystem": sub, "history": [], "stages": [], "analysis": analysis,
             "plot": {"t": t, "columns": windows.columns, "measured": measured, "start": series(started),
@@ -325,15 +424,20 @@ def _loop_check(args, base, names, values, run_log, gains, trajectory, loop, aut
                         delays), loop
 
 
-def _trust(method, fit, check, loop, auto) -> list[str]:
+def _trust(method, names, fit, check, loop, auto) -> list[str]:
     """Plain warnings where the fit or the stated loop is not to be trusted."""
+    from ..named import PARAMETERS
+
     out = list(fit["analysis"]["flags"])
     stated = [c for c in check["candidates"] if c["delay"] == loop.delay][0]
     best = min(check["candidates"], key=lambda c: c["score"])
     if not auto and best["delay"] != loop.delay and best["score"] < stated["score"] - 0.05:
+        friction = "" if any(PARAMETERS[n].field == "motor_coulomb" for n in names) else (
+            "; friction at the motors, which the fit did not include, looks the same to the replay (--select all "
+            "tests it)")
         out.append(f"the closed-loop replay fits the log better with --delay {best['delay']} than with the stated "
                    f"--delay {loop.delay} (score {best['score']:.3f} against {stated['score']:.3f}); check the loop "
-                   "flags (--delay auto tries 0-4)")
+                   f"flags (--delay auto tries 0-4){friction}")
     if stated["diverged"]:
         out.append("the closed-loop replay of the stated loop diverges on the fitted arm: the gains, the path or "
                    "the loop flags are not the ones the log was made with")
@@ -361,14 +465,14 @@ def _fit_cmaes(problem, start: np.ndarray, budget: float, seed: int):
         import cma
     except ImportError:
         raise ValueError("--method cmaes needs pycma: pip install 'fjsac-jax[compare]' (or pip install cma)") from None
-    from ..identify import from_internal, to_internal
+    from ..named import from_internal, internal_lower, to_internal
 
     t0 = time.perf_counter()
     names, replay = problem.names, problem.replay
     u0 = to_internal(names, start)
     sim0, _ = (np.asarray(a) for a in problem.columns(u0))
     noise = np.sqrt(np.mean((sim0 - replay.measured) ** 2, axis=0))  # re-estimated as the fit improves
-    lower = [0.0 if n == "payload" else -np.inf for n in names]
+    lower = internal_lower(names).tolist()
     es = cma.CMAEvolutionStrategy(u0, 0.3, {"bounds": [lower, [np.inf] * len(names)], "seed": seed + 1,
                                             "verbose": -9})
     best_u, best_cost, history, generation = u0, math.inf, [], 0
@@ -400,6 +504,7 @@ def _report_dict(args, names, base, fitted, start, fit, run_log, loop, check, wa
     import fjsac_jax as fj
 
     from ..identify import FIT_PARAMETERS
+    from ..selection import Z_KEEP
 
     estimates = {}
     for i, name in enumerate(names):
@@ -417,6 +522,7 @@ def _report_dict(args, names, base, fitted, start, fit, run_log, loop, check, wa
     return {"log": run_log.source, "samples": len(run_log.t), "duration_s": float(run_log.t[-1]),
             "columns": list(run_log.columns), "method": args.method, "method_used": fit["method"],
             "shooting_estimate": fit.get("shooting_estimate"), "replay_rejected": fit.get("replay_rejected"),
+            "selection": None if fit.get("selection") is None else {"threshold_z": Z_KEEP, "terms": fit["selection"]},
             "shooting": None if fit["method"] != "shooting" else {
                 "subsystem": fit["subsystem"], "window_s": fit["window_s"], "windows": fit["windows"]},
             "fit": names, "estimates": estimates,
@@ -441,13 +547,11 @@ def _report_dict(args, names, base, fitted, start, fit, run_log, loop, check, wa
 
 def _physical(name: str, base) -> tuple[float, str] | None:
     """For a factor parameter, the --plant value it multiplies and its unit."""
-    if name == "motor_inertia":
-        return float(np.sqrt(np.prod(np.asarray(base.motor_inertias)))), "kg·m²"
-    if name in ("motor_inertia1", "motor_inertia2"):
-        return float(np.asarray(base.motor_inertias)[int(name[-1]) - 1]), "kg·m²"
-    if name in ("link_mass1", "link_mass2"):
-        return float(np.asarray(base.link_masses)[int(name[-1]) - 1]), "kg"
-    return None
+    from ..named import PARAMETERS, physical_value
+
+    units = {"motor_inertias": "kg·m²", "link_masses": "kg"}
+    p = PARAMETERS[name]
+    return (physical_value(base, name), units[p.field]) if p.factor else None
 
 
 def _describe_loop(loop: dict[str, Any]) -> str:
@@ -489,6 +593,7 @@ def _markdown(path: Path, report: dict[str, Any]) -> None:
     if report["shooting_estimate"]:
         lines.append("Multiple shooting alone gave " + ", ".join(
             f"{n} {e['value']:.5g} ± {e['std_error']:.3g}" for n, e in report["shooting_estimate"].items()) + ".")
+    lines += _selection_table(report)
     names = list(report["estimates"])
     lines += ["", "## Correlation of the estimates", "", "| | " + " | ".join(names) + " |",
               "|---|" + "---|" * len(names)]
@@ -514,6 +619,22 @@ def _method_text(report: dict[str, Any]) -> str:
         method = {"replay": "Levenberg-Marquardt on the closed-loop replay",
                   "cmaes": "CMA-ES on the closed-loop replay"}[report["method"]]
     return method
+
+
+def _selection_table(report: dict[str, Any]) -> list[str]:
+    """The transmission terms tested beside the default fit, with their Wald statistics."""
+    selection = report.get("selection")
+    if not selection:
+        return []
+    lines = ["", "## Transmission terms tested (SPEC §1b)", "",
+             f"Each fitted beside the parameters above, kept where its estimate is at least "
+             f"{selection['threshold_z']:g} cluster-robust standard errors above 0 (z = estimate / standard error; "
+             "the terms that fall short are dropped and the rest refitted).", "",
+             "| term | estimate | standard error | z | kept |", "|---|---|---|---|---|"]
+    for t in selection["terms"]:
+        lines.append(f"| {t['name']} | {t['value']:.4g} | {t['std_error']:.3g} | {t['z']:.1f} | "
+                     f"{'**yes**' if t['kept'] else 'no'} |")
+    return lines
 
 
 def _residual_table(report: dict[str, Any]) -> list[str]:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import math
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,9 @@ from .flags import (
     plant_from_option,
 )
 
-GRIDS = ("k-payload", "k-inertia", "k1-k2")
+#: The §1b loss fields a grid can put on its second axis (``k-joint_damping``, ...) and a Monte-Carlo run can draw.
+LOSS_AXES = ("stiffness_cubic", "joint_damping", "link_viscous", "motor_viscous", "motor_coulomb")
+GRIDS = ("k-payload", "k-inertia", "k1-k2", *(f"k-{name}" for name in LOSS_AXES))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,7 +43,13 @@ def build_parser() -> argparse.ArgumentParser:
                    help="vary both joints together, or only joint 1 / 2 (the other keeps the arm's stiffness, "
                    "500 by default)")
     p.add_argument("--grid", choices=GRIDS, default=None,
-                   help="2-D grid: stiffness x tip payload, stiffness x motor inertia, or k1 x k2")
+                   help="2-D grid: stiffness x tip payload, stiffness x motor inertia, k1 x k2, or stiffness x one of "
+                   "the transmission's terms (SPEC §1b, both joints, over --loss-range)")
+    p.add_argument("--loss-range", type=float, nargs=2, default=None, metavar=("LO", "HI"),
+                   help="the range of the transmission term of a k-<term> grid, in its unit (SPEC §1b)")
+    p.add_argument("--sample-losses", nargs="+", default=[], metavar="TERM=LO:HI",
+                   help="Monte-Carlo: also draw these transmission terms, U(LO, HI) per joint "
+                   f"({', '.join(LOSS_AXES)})")
     p.add_argument("--grid-num", type=int, default=24, help="points per axis of the 2-D grid")
     p.add_argument("--payload-max", type=float, default=5.0, help="largest tip payload [kg] (k-payload)")
     p.add_argument("--inertia-range", type=float, nargs=2, default=[0.07, 1.0], metavar=("LO", "HI"),
@@ -80,12 +89,16 @@ def _plants(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
         mass = np.asarray(base.link_masses) * np.asarray(jax.random.uniform(keys[1], (n, 2), minval=0.8, maxval=1.2))
         jm = np.asarray(base.motor_inertias) * np.asarray(jax.random.uniform(keys[2], (n, 2), minval=0.8, maxval=1.2))
         payload = np.asarray(jax.random.uniform(keys[3], (n,), minval=0.0, maxval=args.payload_max))
+        losses = _loss_ranges(args.sample_losses)
+        drawn = {name: np.asarray(jax.random.uniform(jax.random.fold_in(key, 100 + i), (n, 2), minval=lo,
+                                                     maxval=hi)) for i, (name, (lo, hi)) in enumerate(losses.items())}
         plants = fj.plant_batch(base, stiffness=np.exp(np.asarray(logk)), link_masses=mass,
-                                motor_inertias=jm, payload_mass=payload)
+                                motor_inertias=jm, payload_mass=payload, **drawn)
         axes = {"kind": "monte-carlo", "seed": args.seed, "samples": n, "prng": "jax.random.PRNGKey",
                 "distributions": {"stiffness": f"log-uniform [{args.k_min}, {args.k_max}] per joint",
                                   "link_masses": "nominal x U(0.8, 1.2)", "motor_inertias": "nominal x U(0.8, 1.2)",
-                                  "payload_mass": f"U(0, {args.payload_max})"}}
+                                  "payload_mass": f"U(0, {args.payload_max})",
+                                  **{name: f"U({lo:g}, {hi:g}) per joint" for name, (lo, hi) in losses.items()}}}
         return plants, axes
     if args.grid:
         ks = space(args.k_min, args.k_max, args.grid_num)
@@ -100,11 +113,20 @@ def _plants(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
             kk, oo = np.meshgrid(ks, other, indexing="ij")
             plants = fj.plant_batch(base, stiffness=kk.ravel(), motor_inertias=oo.ravel())
             names = ("stiffness", "motor_inertia")
-        else:
+        elif args.grid == "k1-k2":
             other = ks
             kk, oo = np.meshgrid(ks, other, indexing="ij")
             plants = fj.plant_batch(base, stiffness=np.stack([kk.ravel(), oo.ravel()], 1))
             names = ("stiffness_1", "stiffness_2")
+        else:
+            field = args.grid[2:]
+            if args.loss_range is None:
+                raise ValueError(f"--grid {args.grid} needs --loss-range LO HI (the range of {field})")
+            lo, hi = _loss_ranges([f"{field}={args.loss_range[0]}:{args.loss_range[1]}"])[field]
+            other = np.linspace(lo, hi, args.grid_num)
+            kk, oo = np.meshgrid(ks, other, indexing="ij")
+            plants = fj.plant_batch(base, stiffness=kk.ravel(), **{field: oo.ravel()})
+            names = ("stiffness", field)
         return plants, {"kind": "grid", "grid": args.grid, "x_name": names[0], "y_name": names[1],
                         "x": ks.tolist(), "y": other.tolist()}
     ks = space(args.k_min, args.k_max, args.num)
@@ -114,6 +136,25 @@ def _plants(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
         stiff = np.tile(np.asarray(base.stiffness, float), (ks.size, 1))  # the other joint keeps the arm's
         stiff[:, int(args.joint) - 1] = ks
     return fj.plant_batch(base, stiffness=stiff), {"kind": "1d", "joint": args.joint, "stiffness": ks.tolist()}
+
+
+def _loss_ranges(items: list[str]) -> dict[str, tuple[float, float]]:
+    """``["motor_coulomb=0:3"]`` -> ``{"motor_coulomb": (0.0, 3.0)}``, checked (0 <= LO <= HI, a known term)."""
+    out = {}
+    for item in items:
+        name, _, text = item.partition("=")
+        lo_text, colon, hi_text = text.partition(":")
+        try:
+            lo, hi = float(lo_text), float(hi_text)
+        except ValueError:
+            lo = hi = math.nan
+        if name not in LOSS_AXES or not colon:
+            raise ValueError(f"a transmission range is TERM=LO:HI with TERM one of {', '.join(LOSS_AXES)}; "
+                             f"got {item!r}")
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0 <= lo <= hi) or name in out:
+            raise ValueError(f"{name}: the range must be finite with 0 <= LO <= HI, given once; got {text!r}")
+        out[name] = (lo, hi)
+    return out
 
 
 def _segments(flag: np.ndarray) -> list[tuple[int, int]]:

@@ -1,0 +1,181 @@
+"""The transmission as harmonic drives build it (SPEC §1b): simulated, checked, identified."""
+
+import json
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import fjsac_jax as fj
+from fjsac_jax import named
+from fjsac_jax.commands import identify
+from fjsac_jax.dynamics import plant_derivative, rk4_step, total_energy
+from fjsac_jax.logs import save_log
+from fjsac_jax.numpy_reference import reference_simulate
+from fjsac_jax.params import is_lossless
+from fjsac_jax.simulate import _rollout_jit, prepare, static_config
+
+from .conftest import REFERENCE_TOL
+
+#: A harmonic drive's terms, different per joint: a spring 20-35 % stiffer at 0.05 rad, damping,
+#: bearing and motor friction (Coulomb 3 % of a 30 N·m limit).
+TERMS = {"stiffness_cubic": [18000.0, 12000.0], "joint_damping": [0.9, 0.7], "link_viscous": [0.3, 0.2],
+         "motor_viscous": [0.4, 0.25], "motor_coulomb": [0.9, 0.8], "coulomb_velocity": [0.02, 0.015]}
+K = (430.0, 540.0)
+DURATION = 3.0
+#: Low K_v: inside the sampled motor loop's limit at 500 Hz with one period of delay (docs/loop.md).
+LOW_KV = fj.paper_gains("DSAC")._replace(k_v=np.array([15.0, 15.0]))
+
+
+def _arm(terms=TERMS, stiffness=K, payload=0.0):
+    return fj.validate_plant(fj.default_plant(list(stiffness), payload)._replace(
+        **{name: np.broadcast_to(np.asarray(v, float), (2,)).copy() for name, v in terms.items()}))
+
+
+def test_each_term_changes_the_run_and_the_whole_matches_the_numpy_reference_on_both_loops():
+    ideal = fj.simulate(_arm(), fj.paper_gains(), fj.SimConfig(duration=DURATION))
+    ref = reference_simulate(K, duration=DURATION, transmission=TERMS)
+    lossless = reference_simulate(K, duration=DURATION)
+    for name in ("y", "y_m", "q", "q_m", "tau"):
+        np.testing.assert_allclose(np.asarray(getattr(ideal, name)), ref[name], atol=REFERENCE_TOL, err_msg=name)
+    assert np.max(np.abs(ref["q_m"] - lossless["q_m"])) > 1e-3  # the terms matter on this horizon
+    sampled = fj.simulate(_arm(), LOW_KV, fj.SimConfig(duration=DURATION, control_period=0.002, delay=1),
+                          loop=fj.loop_settings(torque_limit=30.0))
+    ref = reference_simulate(K, gains=fj.gains_to_dict(LOW_KV, "DSAC"), duration=DURATION, control_every=2,
+                             delay=1, torque_limit=(30.0, 30.0), transmission=TERMS)
+    for name in ("y", "q", "q_m"):
+        np.testing.assert_allclose(np.asarray(getattr(sampled, name)), ref[name], atol=REFERENCE_TOL, err_msg=name)
+    assert not bool(sampled.diverged)
+
+
+def test_zero_terms_are_spec_1_exactly_with_or_without_the_terms_in_the_program():
+    plant = fj.default_plant(list(K))
+    assert is_lossless(plant) and not is_lossless(_arm())
+    config = fj.SimConfig(duration=1.0)
+    plant_, gains, trajectory, reference = prepare(plant, fj.paper_gains(), config, None, None)
+    without = _rollout_jit(plant_, gains, reference, trajectory, config.dt, config.divergence_bound,
+                           static_config(config, plant=plant_))
+    kept = _rollout_jit(plant_, gains, reference, trajectory, config.dt, config.divergence_bound,
+                        static_config(config))
+    assert not static_config(config, plant=plant_).losses and static_config(config).losses
+    for name in ("y", "q_m", "tau"):
+        np.testing.assert_array_equal(np.asarray(getattr(without, name)), np.asarray(getattr(kept, name)))
+
+
+def test_energy_is_conserved_by_the_cubic_spring_and_only_taken_by_the_losses():
+    def energy_track(terms):
+        plant = jax.tree_util.tree_map(jnp.asarray, _arm(terms))
+        x0 = jnp.array([0.1, -1.4, 0.5, -0.3, 0.05, -1.45, -0.2, 0.4])
+
+        def step(x, _):
+            x = rk4_step(lambda s: plant_derivative(plant, s, jnp.zeros(2)), x, 1e-4)
+            return x, total_energy(plant, x)
+
+        return np.asarray(jax.lax.scan(step, x0, None, length=20000)[1])
+
+    spring = energy_track({"stiffness_cubic": [18000.0, 12000.0]})
+    assert np.ptp(spring) < 1e-8 * spring[0]
+    lossy = energy_track(TERMS)
+    assert np.all(np.diff(lossy) <= 1e-12 * lossy[0]) and lossy[-1] < 0.9 * lossy[0]
+
+
+def test_terms_stay_differentiable_and_traced_terms_keep_them_in_the_program():
+    config = fj.SimConfig(duration=0.5)
+
+    def final_qm(damping):
+        plant = fj.default_plant(list(K))._replace(joint_damping=jnp.stack([damping, damping]))
+        return fj.simulate(plant, fj.paper_gains(), config).q_m[-1, 0]
+
+    grad = float(jax.grad(final_qm)(jnp.asarray(0.8)))
+    h = 1e-4
+    fd = (float(final_qm(jnp.asarray(0.8 + h))) - float(final_qm(jnp.asarray(0.8 - h)))) / (2 * h)
+    assert grad != 0.0 and abs(grad - fd) <= 1e-6 * max(abs(fd), 1e-9) + 1e-10
+
+
+def test_plant_files_take_the_terms_by_name_and_refuse_bad_ones(tmp_path):
+    path = tmp_path / "arm.json"
+    fj.save_plant(path, _arm(payload=0.4))
+    back = fj.load_plant(path)
+    for name, value in TERMS.items():
+        np.testing.assert_array_equal(np.asarray(getattr(back, name)), value)
+    assert "joint_damping" not in json.loads(json.dumps(fj.plant_to_dict(fj.default_plant())))
+    assert float(fj.plant_from_dict({"joint_damping": 0.5}).joint_damping[1]) == 0.5  # a scalar for both joints
+    bad = {"joint_damping": -0.1, "coulomb_velocity": 0.0, "motor_coulomb": [1.0, float("nan")],
+           "stiffness_quartic": 1.0}
+    for name, value in bad.items():
+        with pytest.raises(ValueError, match=name):
+            fj.plant_from_dict({name: value})
+    with pytest.raises(ValueError, match=r"coulomb_velocity >= 0\.0[0-9]* rad/s"):
+        fj.simulate(_arm({"motor_coulomb": 3.0, "coulomb_velocity": 0.01}), fj.paper_gains(),
+                    fj.SimConfig(duration=0.1))
+
+
+def test_simulate_refuses_a_coulomb_slope_the_step_cannot_run_in_one_line_and_writes_nothing(tmp_path):
+    arm = tmp_path / "arm.json"
+    arm.write_text(json.dumps({"motor_coulomb": 2.0, "coulomb_velocity": 0.005}))
+    out = tmp_path / "out"
+    done = subprocess.run([sys.executable, "-m", "fjsac_jax.commands.simulate", "--plant", str(arm), "--duration",
+                           "1", "--out", str(out), "--log", str(tmp_path / "run.csv")], capture_output=True, text=True)
+    assert done.returncode == 2, done.stderr
+    assert done.stderr.count("\n") == 1 and "coulomb_velocity >= 0.01 rad/s" in done.stderr
+    assert not out.exists() and not (tmp_path / "run.csv").exists()
+
+
+def test_named_loss_parameters_tie_both_joints_or_set_one():
+    base = fj.default_plant()
+    both = named.with_values(base, ["joint_damping", "motor_coulomb2"], np.array([0.6, 1.5]))
+    np.testing.assert_array_equal(np.asarray(both.joint_damping), [0.6, 0.6])
+    np.testing.assert_array_equal(np.asarray(both.motor_coulomb), [0.0, 1.5])
+    with pytest.raises(ValueError, match="same plant entry"):
+        named.check_names(["joint_damping", "joint_damping1"], "--fit")
+    assert named.may_be_zero("stiffness_cubic1") and not named.may_be_zero("k1")
+    assert named.motor_side(["k1", "motor_coulomb"]) and not named.motor_side(["k1", "joint_damping2"])
+
+
+#: The log of the identification test: an arm with a stiffening spring, joint damping and Coulomb friction at
+#: the motors (no bearing or motor viscous friction), on a 500 Hz loop with one period of delay.
+ARM_TERMS = {"stiffness_cubic": [20000.0, 16000.0], "joint_damping": [1.0, 0.9], "motor_coulomb": [0.9, 0.9]}
+LOG_NOISE = {"x": 1e-3, "y": 1e-3, "qm1": 1e-4, "qm2": 1e-4, "tau1": 0.05, "tau2": 0.05}
+
+
+@pytest.fixture(scope="module")
+def lossy_log(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("lossy")
+    gains = folder / "gains.json"
+    fj.save_gains(gains, LOW_KV, "DSAC")
+    ref = reference_simulate(K, gains=fj.gains_to_dict(LOW_KV, "DSAC"), duration=30.0, control_every=2, delay=1,
+                             torque_limit=(30.0, 30.0), payload_mass=0.5, transmission=ARM_TERMS)
+    rng = np.random.default_rng(5)
+    rows = np.arange(0, len(ref["t"]), 10)
+    signals = {"x": ref["y"][:, 0], "y": ref["y"][:, 1], "qm1": ref["q_m"][:, 0], "qm2": ref["q_m"][:, 1],
+               "tau1": ref["tau"][:, 0], "tau2": ref["tau"][:, 1]}
+    columns = {c: v[rows] + LOG_NOISE[c] * rng.standard_normal(len(rows)) for c, v in signals.items()}
+    save_log(folder / "run.csv", ref["t"][rows], columns)
+    return folder
+
+
+def test_the_default_fit_finds_the_arms_terms_and_no_others(lossy_log):
+    out = lossy_log / "identify"
+    code = identify.main(["--log", str(lossy_log / "run.csv"), "--gains", str(lossy_log / "gains.json"),
+                          "--control-rate", "500", "--delay", "1", "--torque-limit", "30", "--method", "shooting",
+                          "--select", "all", "--out", str(out)])
+    assert code == 0
+    report = json.loads((out / "identification.json").read_text())
+    kept = {t["name"] for t in report["selection"]["terms"] if t["kept"]}
+    assert kept == {"stiffness_cubic1", "stiffness_cubic2", "joint_damping1", "joint_damping2", "motor_coulomb1",
+                    "motor_coulomb2"}
+    est = report["estimates"]
+    truth = {"k1": K[0], "k2": K[1], "payload": 0.5, "stiffness_cubic1": 20000.0, "stiffness_cubic2": 16000.0,
+             "joint_damping1": 1.0, "joint_damping2": 0.9, "motor_coulomb1": 0.9, "motor_coulomb2": 0.9}
+    for name, value in truth.items():
+        # Within 10 % or 3 standard errors (the issue's ±2 SE is for many seeds, not one).
+        assert abs(est[name]["value"] - value) <= max(0.1 * value, 3 * est[name]["std_error"]), name
+    for name in ("k1", "k2"):
+        assert abs(est[name]["value"] - truth[name]) <= 0.01 * truth[name], name
+    plant = fj.load_plant(out / "plant.json")
+    assert float(plant.joint_damping[0]) == pytest.approx(est["joint_damping1"]["value"])
+    assert not any("delay" in w for w in report["warnings"])  # friction is not taken for a delay
+    assert "Transmission terms tested" in (out / "identification.md").read_text()
