@@ -7,7 +7,7 @@ import jax.numpy as jnp
 from jax.ad_checkpoint import checkpoint_name
 from jax.typing import ArrayLike
 
-from .fastmath import sincos
+from .fastmath import sincos, tanh
 from .params import PlantParams
 
 #: ``checkpoint_name`` of the RK4 stage derivatives (see :func:`fjsac_jax.simulate.run_loop`).
@@ -124,7 +124,7 @@ def _transmission_losses(plant: PlantParams, state: jax.Array):
     for j in range(2):
         delta, rate, motor_rate = state[j] - state[4 + j], state[2 + j] - state[6 + j], state[6 + j]
         spring = plant.stiffness_cubic[j] * delta * delta * delta + plant.joint_damping[j] * rate
-        friction = plant.motor_viscous[j] * motor_rate + plant.motor_coulomb[j] * jnp.tanh(
+        friction = plant.motor_viscous[j] * motor_rate + plant.motor_coulomb[j] * tanh(
             motor_rate / plant.coulomb_velocity[j])
         link.append(spring + plant.link_viscous[j] * state[2 + j])
         motor.append(spring - friction)

@@ -179,3 +179,13 @@ def test_the_default_fit_finds_the_arms_terms_and_no_others(lossy_log):
     assert float(plant.joint_damping[0]) == pytest.approx(est["joint_damping1"]["value"])
     assert not any("delay" in w for w in report["warnings"])  # friction is not taken for a delay
     assert "Transmission terms tested" in (out / "identification.md").read_text()
+
+
+def test_the_vectorizable_tanh_is_numpys_to_3_ulp_and_differentiates_as_tanh():
+    from fjsac_jax.fastmath import tanh
+
+    x = np.concatenate([np.linspace(-50.0, 50.0, 20001), np.geomspace(1e-300, 1.0, 400),
+                        -np.geomspace(1e-12, 30.0, 400), [0.0]])
+    got, want = np.asarray(jax.jit(tanh)(x)), np.tanh(x)
+    assert np.max(np.abs(got - want) / np.spacing(np.maximum(np.abs(want), 1e-300))) <= 3.0
+    assert float(jax.grad(tanh)(0.3)) == pytest.approx(1.0 - np.tanh(0.3) ** 2, rel=1e-15)
