@@ -189,3 +189,26 @@ def test_the_vectorizable_tanh_is_numpys_to_3_ulp_and_differentiates_as_tanh():
     got, want = np.asarray(jax.jit(tanh)(x)), np.tanh(x)
     assert np.max(np.abs(got - want) / np.spacing(np.maximum(np.abs(want), 1e-300))) <= 3.0
     assert float(jax.grad(tanh)(0.3)) == pytest.approx(1.0 - np.tanh(0.3) ** 2, rel=1e-15)
+
+
+def test_motor_inertias_in_the_fit_keep_the_replay_on_an_ideal_loop_log(tmp_path):
+    # The whole arm's shooting fit interpolates the logged torque, which on the ideal 1 kHz loop changes
+    # between the 100 Hz samples: it is biased, so it cannot be the reference that rejects the replay.
+    inertias = (0.11, 0.095)
+    ref = reference_simulate(K, duration=20.0, payload_mass=0.5, motor_inertias=inertias)
+    rng = np.random.default_rng(3)
+    rows = np.arange(0, len(ref["t"]), 10)
+    signals = {"x": ref["y"][:, 0], "y": ref["y"][:, 1], "qm1": ref["q_m"][:, 0], "qm2": ref["q_m"][:, 1],
+               "tau1": ref["tau"][:, 0], "tau2": ref["tau"][:, 1]}
+    save_log(tmp_path / "run.csv", ref["t"][rows],
+             {c: v[rows] + LOG_NOISE[c] * rng.standard_normal(len(rows)) for c, v in signals.items()})
+    out = tmp_path / "id"
+    assert identify.main(["--log", str(tmp_path / "run.csv"), "--fit", "k1", "k2", "payload", "motor_inertia1",
+                          "motor_inertia2", "--out", str(out)]) == 0
+    report = json.loads((out / "identification.json").read_text())
+    assert report["method_used"] == "replay", report["replay_rejected"]
+    est = report["estimates"]
+    for name, value in (("k1", K[0]), ("k2", K[1])):
+        assert abs(est[name]["value"] / value - 1.0) < 5e-4, name
+    for j, value in enumerate(inertias):
+        assert abs(est[f"motor_inertia{j + 1}"]["value"] * 0.1 / value - 1.0) < 0.03

@@ -200,15 +200,20 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     check, picked = _loop_check(args, base, names, fit["values"], run_log, gains, trajectory, loop, auto)
     if method in ("auto", "shooting"):  # the replay's fits keep the delay they were fitted with
         loop = picked
-    if method == "auto" and _replay_explains(check, loop, fit):
-        log("the closed-loop replay leaves no more than the sensor noise in the positions: refining by the replay")
+    # The whole arm's shooting fit can be biased by its interpolated torque (see _consistent_estimate), and then
+    # its replay looks worse than the loop was: the replay is tried for it regardless, its residuals deciding.
+    if method == "auto" and (_replay_explains(check, loop, fit) or _subsystem(names) == "arm"):
+        log("the closed-loop replay leaves no more than the sensor noise in the positions: refining by the replay"
+            if _replay_explains(check, loop, fit) else "trying the closed-loop replay (the whole arm's fit "
+            "interpolates the logged torque)")
         shot = fit
         refined = _fit(args, "replay", names, base, run_log, gains, trajectory, loop,
                        first._replace(values=shot["values"], used=True))
         from ..loopcheck import replay_rejected
 
         plot = refined["plot"]
-        reason = replay_rejected(names, (shot["values"], shot["std_errors"]), refined["values"],
+        tested, consistent = _consistent_estimate(args, names, base, run_log, shot)
+        reason = replay_rejected(tested, consistent, np.asarray(refined["values"])[[names.index(n) for n in tested]],
                                  plot["measured"] - plot["fitted"], plot["columns"])
         if reason:
             log(f"keeping multiple shooting: {reason}")
@@ -301,6 +306,28 @@ def _select_motor(args, names, fit, base, run_log, method):
         fit["undetermined"] = list(fit["undetermined"]) + list(motor["undetermined"])
         fit["motor_side"] = {"windows": motor["windows"], "iterations": motor["iterations"]}
     return names + kept, fit
+
+
+def _consistent_estimate(args, names, base, run_log, shot):
+    """The names and ``(values, std_errors)`` of an estimate the replay's is tested against (a Hausman-type test).
+
+    The link side's shooting fit is consistent whatever the loop did; the whole arm's is not where the
+    logged torque changed between the log's samples (it interpolates its input), which biased the motor
+    inertias by a fifth on a 100 Hz log of the ideal 1 kHz loop. So for a fit that needs the whole arm
+    the test is on the link side's parameters, fitted again on the link side from the whole arm's values.
+    """
+    from ..named import PARAMETERS
+
+    if _subsystem(names) == "link":
+        return names, (shot["values"], shot["std_errors"])
+    link = [n for n in names if PARAMETERS[n].side == "link"]
+    if not link:
+        return [], (np.zeros(0), np.zeros(0))
+    start = np.asarray(shot["values"])[[names.index(n) for n in link]]
+    from ..identify import EquationErrorStart
+
+    again = _fit_shooting(args, link, base, run_log, EquationErrorStart(start, True, "the whole arm's fit", 0.0))
+    return link, (again["values"], again["std_errors"])
 
 
 def _first_estimate(args, base, names, run_log, start):
