@@ -27,3 +27,14 @@ def write_text_atomic(path: str | os.PathLike[str], text: str) -> None:
 def write_json_atomic(path: str | os.PathLike[str], data: Any) -> None:
     """Write ``data`` as indented JSON to ``path``, atomically (:func:`write_text_atomic`)."""
     write_text_atomic(path, json.dumps(data, indent=2) + "\n")
+
+
+def save_figure(fig, path) -> None:
+    """Save atomically: a temporary file in the same folder, then a rename."""
+    import matplotlib.pyplot as plt
+
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    fig.savefig(tmp, dpi=110)
+    os.replace(tmp, path)
+    plt.close(fig)

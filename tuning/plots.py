@@ -11,7 +11,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fjsac_jax.commands.common import save_figure  # noqa: E402
+from fjsac_jax.files import save_figure  # noqa: E402
 
 
 def _worst_overshoot(m: dict[str, Any]) -> np.ndarray:

@@ -11,10 +11,10 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from fjsac_jax.commands.common import versions
-from fjsac_jax.commands.flags import plant_from_option
 from fjsac_jax.loop import describe_loop
 from fjsac_jax.named import PARAMETERS
+from fjsac_jax.options import plant_from_option
+from fjsac_jax.versions import versions
 
 from .losses import LossWeights
 from .spec import DT, TuneSpec, loop_of

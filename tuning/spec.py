@@ -16,8 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from fjsac_jax.commands.flags import parse_k_list, parse_k_range, plant_from_option
 from fjsac_jax.config import SimConfig
+from fjsac_jax.options import parse_k_list, parse_k_range, plant_from_option
 from fjsac_jax.paths import RANDOM, RANDOM_SHORTEST
 from fjsac_jax.stability import sampling_limit
 
@@ -433,7 +433,7 @@ def _check_budget(settings: dict[str, Any]) -> None:
 
 def _loop_settings(args: argparse.Namespace) -> dict[str, Any] | None:
     """The realistic loop of the flags, as JSON-ready settings (None: the ideal loop)."""
-    from fjsac_jax.commands.flags import loop_from_args
+    from fjsac_jax.options import loop_from_args
 
     loop, config, _ = loop_from_args(args, DT)
     if loop is None and "control_period" not in config and not config["delay"]:

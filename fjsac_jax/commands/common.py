@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import time
 from collections.abc import Callable
@@ -14,36 +12,8 @@ from typing import Any
 import numpy as np
 
 from ..compilation import use_compilation_cache
-
-
-def versions() -> dict[str, str]:
-    """Versions of the packages and the machine, for the saved results."""
-    import jax
-    import matplotlib
-    import optax
-
-    import fjsac_jax
-
-    return {
-        "fjsac_jax": fjsac_jax.__version__, "jax": jax.__version__, "optax": optax.__version__,
-        "numpy": np.__version__, "matplotlib": matplotlib.__version__,
-        "python": platform.python_version(), "platform": platform.platform(),
-        "devices": [str(d) for d in jax.devices()],
-        **_optional_versions(),
-    }
-
-
-def _optional_versions() -> dict[str, str]:
-    """Versions of the optional packages that are installed (pycma, Optuna)."""
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {}
-    for name in ("cma", "optuna"):
-        try:
-            out[name] = version(name)
-        except PackageNotFoundError:
-            pass
-    return out
+from ..files import save_figure as save_figure
+from ..versions import versions as versions
 
 
 def run_cli(prog: str, parser, run, argv: list[str] | None, show: str | None = None,
@@ -90,17 +60,6 @@ def jsonable(value: Any) -> Any:
     if isinstance(value, np.ndarray | np.generic) or hasattr(value, "__array__"):
         return np.asarray(value).tolist()
     return value
-
-
-def save_figure(fig, path) -> None:
-    """Save atomically: a temporary file in the same folder, then a rename."""
-    import matplotlib.pyplot as plt
-
-    path = Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
-    fig.savefig(tmp, dpi=110)
-    os.replace(tmp, path)
-    plt.close(fig)
 
 
 def command_parser(prog: str, description: str, out: str | None = None) -> argparse.ArgumentParser:

@@ -6,13 +6,11 @@ raising ``ValueError`` that names the flag (the tools answer it with one line an
 
 from __future__ import annotations
 
-import math
-
-import jax
-import numpy as np
-
-from ..loop import LoopSettings, loop_settings
-from ..params import PlantParams, default_plant, load_plant
+from ..options import loop_from_args as loop_from_args
+from ..options import parse_k_list as parse_k_list
+from ..options import parse_k_range as parse_k_range
+from ..options import parse_sigmas as parse_sigmas
+from ..options import plant_from_option as plant_from_option
 from ..paths import REVERSED
 
 
@@ -42,90 +40,15 @@ def add_loop_options(parser, seed: bool = True, hold: bool = False) -> None:
                        help="seed of the random draws (loop noise and disturbance, a --log's noise; default 0)")
 
 
-def parse_sigmas(text: str, flag: str, names: tuple[str, ...]) -> dict[str, float]:
-    """``"a=S,b=S"`` → ``{"a": S, "b": S}`` for a flag of standard deviations (each name at most ``names``).
-
-    Raises:
-        ValueError: naming the flag and the item, for an unknown name or a σ that is not a number >= 0.
-    """
-    out = {}
-    for item in text.split(","):
-        name, sep, value = item.partition("=")
-        name = name.strip()
-        try:
-            sigma = float(value)
-        except ValueError:
-            sigma = float("nan")
-        if not sep or name not in names or not (math.isfinite(sigma) and sigma >= 0):
-            raise ValueError(f"{flag} item {item!r}: expected {', '.join(f'{n}=S' for n in names)} with S >= 0")
-        out[name] = sigma
-    return out
-
-
-def _positive_numbers(text: str, flag: str, count: tuple[int, ...]) -> list[float]:
-    try:
-        values = [float(v) for v in text.split(",")]
-    except ValueError:
-        values = []
-    if len(values) not in count or not all(math.isfinite(v) and v > 0 for v in values):
-        raise ValueError(f"{flag} {text!r}: expected {' or '.join(map(str, count))} numbers > 0")
-    return values
-
-
-def loop_from_args(args, dt: float) -> tuple[LoopSettings | None, dict, jax.Array]:
-    """The flags of :func:`add_loop_options` as ``(loop or None, SimConfig fields, key)``.
-
-    Raises:
-        ValueError: naming the flag, for a malformed or out-of-range value.
-    """
-    kwargs: dict = {}
-    if args.noise:
-        for name, sigma in parse_sigmas(args.noise, "--noise", ("pos", "vel", "motor_vel")).items():
-            kwargs[f"noise_{name}"] = sigma
-    if args.disturbance:
-        sigma, sep, hold = args.disturbance.partition(":")
-        try:
-            s, tc = float(sigma), float(hold)
-        except ValueError:
-            s = tc = float("nan")
-        if not sep or not (math.isfinite(s) and s >= 0 and math.isfinite(tc) and tc > 0):
-            raise ValueError(f"--disturbance {args.disturbance!r}: expected S:TAU with σ S >= 0 N·m and TAU > 0 s")
-        kwargs.update(disturbance=s, disturbance_time=tc)
-    if args.torque_limit:
-        kwargs["torque_limit"] = _positive_numbers(args.torque_limit, "--torque-limit", (1, 2))
-        if len(kwargs["torque_limit"]) == 1:
-            kwargs["torque_limit"] = kwargs["torque_limit"][0]
-    config: dict = {}
-    if args.control_rate is not None:
-        if not (math.isfinite(args.control_rate) and args.control_rate > 0):
-            raise ValueError(f"--control-rate must be a rate > 0 Hz, got {args.control_rate}")
-        config["control_period"] = 1.0 / args.control_rate
-        ratio = config["control_period"] / dt
-        if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6 * ratio:
-            raise ValueError(f"--control-rate {args.control_rate:g} Hz: 1/HZ must be a whole multiple of dt = {dt:g} s "
-                             f"(allowed: {1 / dt:g} Hz divided by a whole number)")
-        config["control_period"] = round(ratio) * dt
-    if args.delay < 0:
-        raise ValueError(f"--delay must be a whole number of control periods >= 0, got {args.delay}")
-    config["delay"] = args.delay
-    if getattr(args, "hold_command", False):
-        config["hold_command"] = True
-    loop = loop_settings(**kwargs) if kwargs else None
-    return loop, config, jax.random.PRNGKey(args.seed)
-
-
 def add_plant_option(parser) -> None:
     """``--plant FILE.json`` for a command-line tool."""
     parser.add_argument("--plant", default=None, metavar="FILE.json",
                         help="your arm: a JSON object with any of link_lengths, link_masses, motor_inertias, "
-                        "stiffness (a number or a list of 2) and payload_mass; missing fields keep the SPEC §1 "
-                        "values (6.3 m rods of 1 kg, 0.1 kg·m² motors, 500 N·m/rad, no payload); the stiffness "
-                        "ranges and --uncertain vary this arm")
-
-
-def plant_from_option(path: str | None) -> PlantParams:
-    """The ``--plant`` file's arm, or the SPEC §1 arm without one."""
-    return load_plant(path) if path else default_plant()
+                        "stiffness (a number or a list of 2) and payload_mass, and the transmission's "
+                        "stiffness_cubic, joint_damping, link_viscous, motor_viscous, motor_coulomb and "
+                        "coulomb_velocity (SPEC §1b); missing fields keep the SPEC §1 values (6.3 m rods of 1 kg, "
+                        "0.1 kg·m² motors, 500 N·m/rad, no payload, no losses); the stiffness ranges and --uncertain "
+                        "vary this arm")
 
 
 _PATH_HELP = ("the paper's square (counter-clockwise), a circle of radius 6 m at the square's speed, random:SEED (a "
@@ -145,45 +68,6 @@ def add_path_option(parser, *, multiple: bool = False, default: str | list[str] 
     else:
         parser.add_argument("--path", default=default, metavar=metavar, help=f"desired path: {_PATH_HELP} "
                             "(default square)")
-
-
-def parse_k_list(text: str) -> list[float]:
-    """``"A:B:N"`` (N values geometrically spaced in [A, B]) or ``"k1,k2,..."``.
-
-    Raises:
-        ValueError: on malformed text or non-positive values.
-    """
-    text = text.strip()
-    try:
-        if ":" in text:
-            a, b, n = text.split(":")
-            a, b, n = float(a), float(b), int(n)
-            if n < 1 or not 0 < a <= b:
-                raise ValueError
-            values = np.geomspace(a, b, n).tolist() if n > 1 else [a]
-        else:
-            values = [float(v) for v in text.replace(",", " ").split()]
-    except ValueError:
-        raise ValueError(f"stiffness list {text!r}: use 'A:B:N' (N log-spaced values) or 'k1,k2,...'") from None
-    if not values or min(values) <= 0 or not all(np.isfinite(values)):
-        raise ValueError(f"stiffness values must be finite and > 0, got {text!r}")
-    return values
-
-
-def parse_k_range(text: str) -> tuple[float, float]:
-    """``"LO:HI"`` with 0 < LO < HI.
-
-    Raises:
-        ValueError: on malformed text or a bad range.
-    """
-    lo_text, sep, hi_text = text.partition(":")
-    try:
-        lo, hi = float(lo_text), float(hi_text)
-    except ValueError:
-        lo = hi = float("nan")
-    if not sep or not (np.isfinite(lo) and np.isfinite(hi) and 0 < lo < hi):
-        raise ValueError(f"--k-range takes LO:HI with 0 < LO < HI [N·m/rad], got {text!r}")
-    return lo, hi
 
 
 def add_cpu_devices_option(parser) -> None:
