@@ -195,7 +195,7 @@ def test_motor_inertias_in_the_fit_keep_the_replay_on_an_ideal_loop_log(tmp_path
     # The whole arm's shooting fit interpolates the logged torque, which on the ideal 1 kHz loop changes
     # between the 100 Hz samples: it is biased, so it cannot be the reference that rejects the replay.
     inertias = (0.11, 0.095)
-    ref = reference_simulate(K, duration=20.0, payload_mass=0.5, motor_inertias=inertias)
+    ref = reference_simulate(K, duration=12.0, payload_mass=0.5, motor_inertias=inertias)
     rng = np.random.default_rng(3)
     rows = np.arange(0, len(ref["t"]), 10)
     signals = {"x": ref["y"][:, 0], "y": ref["y"][:, 1], "qm1": ref["q_m"][:, 0], "qm2": ref["q_m"][:, 1],
@@ -212,3 +212,36 @@ def test_motor_inertias_in_the_fit_keep_the_replay_on_an_ideal_loop_log(tmp_path
         assert abs(est[name]["value"] / value - 1.0) < 5e-4, name
     for j, value in enumerate(inertias):
         assert abs(est[f"motor_inertia{j + 1}"]["value"] * 0.1 / value - 1.0) < 0.03
+
+
+def test_sweeps_put_a_transmission_term_on_a_grid_axis_or_draw_it(tmp_path):
+    from fjsac_jax.commands import sweep as sweep_cli
+
+    out = tmp_path / "grid"
+    assert sweep_cli.main(["--grid", "k-motor_coulomb", "--loss-range", "0", "1.5", "--grid-num", "2", "--k-min",
+                           "300", "--k-max", "600", "--duration", "16", "--out", str(out)]) == 0
+    data = json.loads((out / "sweep.json").read_text())
+    assert data["axes"]["y_name"] == "motor_coulomb" and data["axes"]["y"] == [0.0, 1.5]
+    np.testing.assert_array_equal(np.asarray(data["plants"]["motor_coulomb"])[:, 0], [0.0, 1.5, 0.0, 1.5])
+    errors = np.asarray(data["gain_sets"]["paper DSAC"]["metrics"]["model_error_rms"])
+    assert errors[1] != errors[0] and errors[3] != errors[2]  # the friction changes the run
+    mc = tmp_path / "mc"
+    assert sweep_cli.main(["--samples", "3", "--sample-losses", "joint_damping=0.2:1", "--duration", "16", "--out",
+                           str(mc)]) == 0
+    damping = np.asarray(json.loads((mc / "sweep.json").read_text())["plants"]["joint_damping"])
+    assert damping.shape == (3, 2) and np.all((damping >= 0.2) & (damping <= 1.0))
+    assert sweep_cli.main(["--grid", "k-motor_coulomb", "--out", str(out)]) == 2
+    assert sweep_cli.main(["--samples", "2", "--sample-losses", "friction=0:1", "--out", str(out)]) == 2
+
+
+def test_an_uncertain_box_moves_the_losses_together_in_its_guard_corners():
+    from tuning.uncertainty import box_corners, parse_uncertain, samples
+
+    corners = box_corners(4, (2, 3))
+    assert corners.shape == (8, 4) and np.all(corners[:, 2] == corners[:, 3])
+    box = parse_uncertain(["k1=400:440", "joint_damping1=0.7:1.1", "payload=0.4:0.6", "motor_coulomb=0.8:1"])
+    guard = np.asarray(samples(box, train=6, evaluate=4, seed=0)["guard"])
+    assert guard.shape == (8, 4)
+    assert set(map(tuple, guard[:, [1, 3]])) == {(0.7, 0.8), (1.1, 1.0)}
+    with pytest.raises(ValueError, match=">= 0"):
+        parse_uncertain(["joint_damping=-0.1:1"])

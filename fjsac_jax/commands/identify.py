@@ -186,15 +186,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if auto and method in ("replay", "cmaes"):  # the replay's delay first, on the starting estimate
         loop = loop._replace(delay=_pick_delay(args, base, names, first.values, run_log, gains, trajectory, loop)[1])
     if candidates:
-        tested = names + candidates
-        names, fit = _select(args, names, candidates, base, run_log, first)
-        keep = [tested.index(n) for n in names]
-        start, first = start[keep], first._replace(values=np.asarray(first.values)[keep])
-        linked = len(names)
-        names, fit = _select_motor(args, names, fit, base, run_log, method)
-        motor = names[linked:]
-        start = np.concatenate([start, start_values(base, motor)])
-        first = first._replace(values=np.concatenate([first.values, fit["values"][linked:]]))
+        names, fit, start, first = _fit_selected(args, names, candidates, base, run_log, method, start, first)
     else:
         fit = _fit(args, method, names, base, run_log, gains, trajectory, loop, first)
     check, picked = _loop_check(args, base, names, fit["values"], run_log, gains, trajectory, loop, auto)
@@ -248,6 +240,21 @@ def _candidates(args, names: list[str], method: str, stems=LINK_TERMS) -> list[s
         return []
     return [f"{stem}{j}" for stem in stems for j in (1, 2)
             if not any(PARAMETERS[n].field == PARAMETERS[f"{stem}{j}"].field for n in names)]
+
+
+def _fit_selected(args, names, candidates, base, run_log, method, start, first):
+    """The fit with the terms the log supports: ``(names, fit, start, first)`` for the kept names."""
+    from ..identify import start_values
+
+    tested = names + candidates
+    names, fit = _select(args, names, candidates, base, run_log, first)
+    keep = [tested.index(n) for n in names]
+    start, first = start[keep], first._replace(values=np.asarray(first.values)[keep])
+    linked = len(names)
+    names, fit = _select_motor(args, names, fit, base, run_log, method)
+    start = np.concatenate([start, start_values(base, names[linked:])])
+    first = first._replace(values=np.concatenate([first.values, fit["values"][linked:]]))
+    return names, fit, start, first
 
 
 def _select(args, names, candidates, base, run_log, first):
