@@ -25,7 +25,7 @@ from .config import SimConfig
 from .dynamics import inverse_kinematics, plant_derivative, rk4_step
 from .export import ControllerSpec
 from .loop import loop_settings
-from .params import PlantParams
+from .params import PlantParams, is_lossless
 from .simulate import simulate
 from .trajectory import Trajectory, desired_state, square_trajectory
 
@@ -113,11 +113,12 @@ def closed_loop_torques(controller, plant: PlantParams, config: SimConfig, traje
     velocity instead of computing them.
     """
     m, dt = config.control_every, config.dt
+    losses = not is_lossless(plant)
 
     @jax.jit
     def advance(x, tau):
         def body(xx, _):
-            return rk4_step(lambda s: plant_derivative(plant, s, tau), xx, dt), None
+            return rk4_step(lambda s: plant_derivative(plant, s, tau, losses), xx, dt), None
 
         return jax.lax.scan(body, x, None, length=m)[0]
 
