@@ -39,7 +39,12 @@ ARMS = {
 
 def run(command: list[str]) -> subprocess.CompletedProcess:
     """A command, failing the study with its last line of stderr."""
-    done = subprocess.run(command, capture_output=True, text=True)
+    try:
+        done = subprocess.run(command, capture_output=True, text=True)
+    except FileNotFoundError:
+        print(f"transmission_identification: {command[0]} not found: install the package (pip install -e .)",
+              file=sys.stderr)
+        sys.exit(2)
     if done.returncode != 0:
         why = (done.stderr.strip().splitlines() or [f"exit {done.returncode}"])[-1]
         print(f"transmission_identification: {command[0]} failed: {why}", file=sys.stderr)
