@@ -171,7 +171,7 @@ def test_the_default_fit_finds_the_arms_terms_and_no_others(lossy_log):
     truth = {"k1": K[0], "k2": K[1], "payload": 0.5, "stiffness_cubic1": 20000.0, "stiffness_cubic2": 16000.0,
              "joint_damping1": 1.0, "joint_damping2": 0.9, "motor_coulomb1": 0.9, "motor_coulomb2": 0.9}
     for name, value in truth.items():
-        # Within 10 % or 3 standard errors (the issue's ±2 SE is for many seeds, not one).
+        # Within 10 % or 3 standard errors: a 2-SE promise holds for 95 % of seeds, not for every one.
         assert abs(est[name]["value"] - value) <= max(0.1 * value, 3 * est[name]["std_error"]), name
     for name in ("k1", "k2"):
         assert abs(est[name]["value"] - truth[name]) <= 0.01 * truth[name], name
