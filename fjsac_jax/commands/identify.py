@@ -1,6 +1,7 @@
 """``fjsac-identify``: fit the arm's uncertain parameters to a logged run.
 
-Identify your arm from a logged run: fit the named parameters (default k1, k2, payload) by multiple
+Identify your arm from a logged run: fit the named parameters (default k1, k2, payload, and the
+transmission's stiffening, damping and bearing friction where the log supports them) by multiple
 shooting on the logged signals, with standard errors that hold for a real loop's log, check the
 stated loop by replaying it, and analyse the residuals.
 
