@@ -258,11 +258,11 @@ def _fit_selected(args, names, candidates, base, run_log, method, start, first):
     return names, fit, start, first
 
 
-def _select(args, names, candidates, base, run_log, first):
-    """Backward selection of the candidate terms by multiple shooting; returns ``(names, fit)``."""
-    from ..selection import select_terms
+def _shooter(args, base, run_log, first, tested):
+    """``fit(names, start)`` for :func:`fjsac_jax.selection.select_terms`: multiple shooting on ``base``.
 
-    tested = names + candidates
+    A name the start does not give starts from ``first`` (the estimate for ``tested``, in its order).
+    """
     started = dict(zip(tested, np.asarray(first.values, float).tolist(), strict=True))
 
     def shoot(fitted, begin):
@@ -270,6 +270,14 @@ def _select(args, names, candidates, base, run_log, first):
         result = _fit_shooting(args, fitted, base, run_log, first._replace(values=values))
         return SimpleNamespace(values=result["values"], std_errors=result["std_errors"], full=result)
 
+    return shoot
+
+
+def _select(args, names, candidates, base, run_log, first):
+    """Backward selection of the candidate terms by multiple shooting; returns ``(names, fit)``."""
+    from ..selection import select_terms
+
+    shoot = _shooter(args, base, run_log, first, names + candidates)
     kept, tests, result = select_terms(shoot, names, candidates, progress=log)
     log("link-side transmission terms kept: " + (", ".join(kept) if kept else "none"))
     fit = result.full
@@ -293,13 +301,7 @@ def _select_motor(args, names, fit, base, run_log, method):
         return names, fit
     link = fj.validate_plant(fj.PlantParams(*(np.asarray(a) for a in plant_with(base, names, fit["values"]))))
     first = _first_estimate(args, link, candidates, run_log, start_values(link, candidates))
-    started = dict(zip(candidates, np.asarray(first.values, float).tolist(), strict=True))
-
-    def shoot(fitted, begin):
-        values = np.asarray([begin.get(n, started[n]) for n in fitted])
-        result = _fit_shooting(args, fitted, link, run_log, first._replace(values=values))
-        return SimpleNamespace(values=result["values"], std_errors=result["std_errors"], full=result)
-
+    shoot = _shooter(args, link, run_log, first, candidates)
     kept, tests, result = select_terms(shoot, [], candidates, progress=log)
     log("motor-side transmission terms kept: " + (", ".join(kept) if kept else "none"))
     fit["selection"] = fit["selection"] + tests
