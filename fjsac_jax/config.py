@@ -29,7 +29,9 @@ class SimConfig:
         divergence_bound: a rollout counts as diverged once any |e| exceeds this.
         dtype: ``None`` for JAX's default float, or ``"float32"`` / ``"float64"`` (which needs
             ``jax_enable_x64``; a run raises ``ValueError`` otherwise).
-        unroll: ``lax.scan`` unroll factor of the inner loop (speed only).
+        unroll: ``lax.scan`` unroll factor of the inner loop (speed only). 1 by default: unrolling 4
+            steps ran a single 10 s forward 1.25× faster but compiled 3× longer, and its gradients and
+            batches were no faster (``docs/speed.md``).
         control_period: the controller's sampling period in s, a whole multiple of ``dt``
             (``None``: every step, SPEC §6); see :mod:`fjsac_jax.loop`.
         delay: measurement delay in whole control periods (0: none).
@@ -49,7 +51,7 @@ class SimConfig:
     record_gains: bool = False
     divergence_bound: float = 50.0
     dtype: str | None = None
-    unroll: int = 4
+    unroll: int = 1
     control_period: float | None = None
     delay: int = 0
     hold_command: bool = False
