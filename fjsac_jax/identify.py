@@ -401,7 +401,7 @@ def equation_error_start(base: PlantParams, names: list[str], log: RunLog, start
         q = np.stack([cols["q1"], cols["q2"]], axis=1)
     else:
         xy = np.stack([cols["x"], cols["y"]], axis=1)
-        q = np.asarray(jax.vmap(lambda p: inverse_kinematics(base, p))(jnp.asarray(xy)))
+        q = np.asarray(jax.jit(jax.vmap(lambda p: inverse_kinematics(base, p)))(jnp.asarray(xy)))
         q = np.unwrap(q, axis=0)
     q_m = np.stack([cols["qm1"], cols["qm2"]], axis=1)
     tau = np.stack([cols["tau1"], cols["tau2"]], axis=1)
@@ -427,8 +427,9 @@ def equation_error_start(base: PlantParams, names: list[str], log: RunLog, start
         return jax.vmap(one)(*(jnp.asarray(a) for a in (q_s, qd, qdd, qm_s, qmd, qmdd, tau_s)))
 
     v0 = jnp.asarray(start, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
-    r0 = np.asarray(residual(v0), np.float64)  # (N, 4); affine in the values, so one Jacobian is exact
-    jac = np.asarray(jax.jacfwd(residual)(v0), np.float64)  # (N, 4, P)
+    # Jitted: run op by op, the residual and its Jacobian compiled some hundred small programs.
+    r0 = np.asarray(jax.jit(residual)(v0), np.float64)  # (N, 4); affine in the values, so one Jacobian is exact
+    jac = np.asarray(jax.jit(jax.jacfwd(residual))(v0), np.float64)  # (N, 4, P)
     scale = np.where(np.abs(start) > 0, np.abs(start), 1.0)
     weight = np.ones(4)
     values = np.asarray(start, float)
