@@ -6,7 +6,8 @@ of the square with ``fjsac-simulate`` on the loop of the README's section 3 with
 noise (500 Hz, one period of delay, 30 N·m limits, ``docs/log_gains.json``; 100 Hz samples, the
 README's log noise), runs ``fjsac-identify`` with the loop flags and its defaults (the terms the log
 supports are selected; ``--select all`` also tests the motors' Coulomb friction), and records the
-estimates, the terms kept, the warnings and the time. Log seeds 11, 12, ... (one per arm and seed).
+estimates, the terms kept, the warnings and the time. Log seeds 11, 12, ... (one per arm and seed;
+``--first-seed`` and ``--append`` add seeds to a saved study).
 Writes ``docs/transmission_identification.json`` and prints a Markdown table.
 """
 
@@ -95,20 +96,31 @@ def main(argv: list[str] | None = None) -> int:
     """Run the study; 0 on success."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--seeds", type=int, default=1, help="log seeds per arm (default 1)")
+    p.add_argument("--first-seed", type=int, default=11, help="the first log seed (default 11)")
+    p.add_argument("--append", action="store_true",
+                   help="add the runs to those already in --out (same select; the coverage over all of them)")
     p.add_argument("--select", default="auto", choices=("auto", "all"), help="fjsac-identify --select")
     p.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS), metavar="ARM",
                    help="which arms (default all): " + "; ".join(ARMS))
     p.add_argument("--out", default=str(HERE / "transmission_identification.json"))
     args = p.parse_args(argv)
     results = {}
+    if args.append and Path(args.out).exists():
+        before = json.loads(Path(args.out).read_text())
+        if before["select"] != args.select:
+            p.error(f"--append: {args.out} was made with --select {before['select']}")
+        results = before["results"]
     lines = ["| the arm's transmission | k1 | k2 | payload | terms kept (estimate ± SE) | the report | time |",
              "|---|---|---|---|---|---|---|"]
     with tempfile.TemporaryDirectory() as tmp:
         for i, (name, arm) in enumerate(ARMS.items()):
             if name not in args.arms:
                 continue
-            results[name] = []
-            for s in range(args.seeds):
+            results.setdefault(name, [])
+            done = {r["seed"] for r in results[name]}
+            for s in range(args.first_seed - 11, args.first_seed - 11 + args.seeds):
+                if 11 + s in done:
+                    continue
                 folder = Path(tmp) / f"{i}_{s}"
                 folder.mkdir()
                 result = identify(arm, 11 + s, folder, ["--select", args.select])
