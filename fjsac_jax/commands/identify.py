@@ -195,10 +195,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         loop = picked
     # The whole arm's shooting fit can be biased by its interpolated torque (see _consistent_estimate), and then
     # its replay looks worse than the loop was: the replay is tried for it regardless, its residuals deciding.
-    if method == "auto" and (_replay_explains(check, loop, fit) or _subsystem(names) == "arm"):
+    explains = method == "auto" and _replay_explains(check, loop, fit)
+    if method == "auto" and (explains or _subsystem(names) == "arm"):
         log("the closed-loop replay leaves no more than the sensor noise in the positions: refining by the replay"
-            if _replay_explains(check, loop, fit) else "trying the closed-loop replay (the whole arm's fit "
-            "interpolates the logged torque)")
+            if explains else "trying the closed-loop replay (the whole arm's fit interpolates the logged torque)")
         shot = fit
         refined = _fit(args, "replay", names, base, run_log, gains, trajectory, loop,
                        first._replace(values=shot["values"], used=True))
