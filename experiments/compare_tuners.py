@@ -225,10 +225,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     import jax
 
     from fjsac_jax.files import write_json_atomic
+    from tuning import tune_spec
     from tuning.losses import LossWeights
     from tuning.objective import make_objective
     from tuning.run import setup
-    from tuning.spec import tune_spec
 
     quick = args.quick
     budget_s = 1.5 if quick else args.budget_seconds
@@ -243,9 +243,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                      control_rate=args.control_rate, delay=args.delay, seed=args.seed, ideal_first="0")
     # fjsac-tune's start: the paper's gains, K_v under a sampled loop's limit.
     cfg, _, _, start, param, members = setup(spec)
-    objective = make_objective(param, members.train, cfg, guards=members.guards, alpha=spec.cvar_alpha)
+    objective = make_objective(param, members.train, cfg, guards=members.guards, alpha=spec.loss.cvar_alpha)
     n_members = len(members.table)
-    weights = LossWeights(*(jax.numpy.asarray(w, float) for w in LossWeights(**spec.weights)))
+    weights = LossWeights(*(jax.numpy.asarray(w, float) for w in LossWeights(**spec.loss.weights)))
     costs = _measure_costs(objective, weights, n_members, repeats=1 if quick else 3)
     log(f"{n_members} members; a gradient costs {costs['gradient_over_forward']:.2f} forward batches "
         f"({costs['gradient']:.1f} rollouts); a population step of {costs['chains']} chains "
@@ -258,10 +258,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     log("held-out check of every final gain set (held-out stiffness values and paths)")
     held = members.held_out
     paper_summary = _check_held_out(results, start, held, cfg.replace(save_every=1))
-    out = {"budget_seconds": budget_s, "seeds": seeds, "loss": {"paths": spec.paths,
-           "train_k": spec.train_k, "guard_k": spec.guard_k, "tie": spec.tie,
-           "weights": spec.weights, "members": n_members}, "eval_paths": held.paths,
-           "eval_k": spec.eval_k, "duration": spec.duration, "costs": costs,
+    out = {"budget_seconds": budget_s, "seeds": seeds, "loss": {"paths": spec.members.paths,
+           "train_k": spec.members.train_k, "guard_k": spec.members.guard_k, "tie": spec.parametrisation.tie,
+           "weights": spec.loss.weights, "members": n_members}, "eval_paths": held.paths,
+           "eval_k": spec.members.eval_k, "duration": spec.loss.duration, "costs": costs,
            "gradient_cost_rollouts": costs["gradient"], "gradient_over_forward": costs["gradient_over_forward"],
            "methods": results, "paper_heldout": paper_summary, "verdict": _verdict(results), "cold_caches": cold,
            "warm_cache": bool(args.warm), "versions": versions()}

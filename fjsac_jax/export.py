@@ -546,7 +546,7 @@ def provenance(gains_file: str | os.PathLike[str], run: dict[str, Any] | None) -
     out = {"gains_file": Path(gains_file).name, "sha256": hashlib.sha256(data).hexdigest()[:16],
            "fjsac_jax": __version__, "date": datetime.date.today().isoformat()}
     if run is not None:
-        settings = run.get("settings", {})
+        settings = _run_settings(run)
         loop = settings.get("loop")
         where = "ideal loop (SPEC §6)" if not loop else (
             f"sampled loop, {1.0 / loop['control_period']:.6g} Hz, {loop.get('delay', 0)} period(s) of delay, "
@@ -556,11 +556,25 @@ def provenance(gains_file: str | os.PathLike[str], run: dict[str, Any] | None) -
     return out
 
 
+def _run_settings(run: dict[str, Any]) -> dict[str, Any]:
+    """A ``run.json``'s settings by field name: its sections' fields (``loss``, ``members``, ...) lifted to the top.
+
+    An older run.json kept them flat, which this reads as it is.
+    """
+    settings = run.get("settings", {})
+    flat = dict(settings)
+    for section in ("members", "tasks", "loss", "parametrisation", "optimiser", "curriculum"):
+        part = settings.get(section)
+        if isinstance(part, dict):
+            flat.update(part)
+    return flat
+
+
 def spec_defaults_from_run(run: dict[str, Any] | None) -> dict[str, Any]:
     """Control period, delay, torque limit and β of the tuning run a ``run.json`` describes (empty if none)."""
     if not run:
         return {}
-    settings = run.get("settings", {})
+    settings = _run_settings(run)
     out: dict[str, Any] = {}
     if "beta" in settings:
         out["beta"] = float(settings["beta"])

@@ -115,3 +115,15 @@ def test_export_takes_the_tuning_runs_loop(tmp_path, capsys):
     assert "{12.0, 12.0}" in source and "0.004," in source
     readme = (out / "README.md").read_text()
     assert "250 Hz" in readme and "1 period(s) of delay" in readme
+
+
+def test_the_runs_loop_is_read_from_what_a_tune_writes_and_from_an_older_flat_run_json():
+    from fjsac_jax.export import spec_defaults_from_run
+    from tuning import tune_spec
+
+    nested = {"settings": tune_spec(control_rate=250.0, delay=1, torque_limit="12", beta=1.0).to_json()}
+    loop = {"settings": {"torque_limit": 12.0}, "control_period": 0.004, "delay": 1}
+    flat = {"settings": {"beta": 1.0, "loop": loop, "paths": ["square"]}}
+    expected = {"beta": 1.0, "control_period": 0.004, "delay": 1, "torque_limit": (12.0, 12.0)}
+    assert spec_defaults_from_run(nested) == expected
+    assert spec_defaults_from_run(flat) == expected

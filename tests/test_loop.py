@@ -13,7 +13,6 @@ from fjsac_jax.numpy_reference import reference_simulate
 from fjsac_jax.simulate import _rollout_jit, prepare, static_config
 from fjsac_jax.stability import sampling_limit
 from tuning.run import stable_start
-from tuning.spec import spec_from_args
 
 from .conftest import EXACT_TOL, REFERENCE_TOL
 
@@ -247,12 +246,12 @@ def test_sweep_at_500_hz_finds_the_paper_dsac_gains_unstable_and_dmsac_stable(tm
 def test_tuning_members_on_a_noisy_loop_use_fixed_train_keys_and_fresh_held_out_keys():
     import argparse
 
-    from tuning import cli as tune
+    from fjsac_jax.commands import tune
     from tuning.members import build_members
 
     args = tune.build_parser().parse_args(["--quick", "--control-rate", "500", "--delay", "1", "--noise",
                                            "pos=1e-3", "--torque-limit", "30"])
-    settings = spec_from_args(args)
+    settings = tune.spec_from_args(args)
     loop = settings.loop
     assert loop["noise_samples"] == 2 and loop["control_period"] == pytest.approx(2e-3)
     # One period of delay halves the sampled damping loop's limit: K_v h / J_m < 1, so K_v < 0.1 / 0.002 = 50.
@@ -264,14 +263,14 @@ def test_tuning_members_on_a_noisy_loop_use_fixed_train_keys_and_fresh_held_out_
     members = build_members(settings)
     train_keys = {tuple(k) for k in np.asarray(members.train.key)}
     held_keys = {tuple(k) for k in np.asarray(members.held_out.members.key)}
-    n_train = len(settings.train_k)
+    n_train = len(settings.members.train_k)
     assert len(train_keys) == 2 * n_train  # each train member on two fixed keys of its own
     assert not train_keys & held_keys  # the held-out draws are fresh
     assert float(np.asarray(members.train.loop.noise_pos)[0]) == 1e-3
     # The same settings give the same keys (a deterministic loss), another seed others.
-    again = build_members(spec_from_args(args))
+    again = build_members(tune.spec_from_args(args))
     np.testing.assert_array_equal(np.asarray(again.train.key), np.asarray(members.train.key))
-    other = build_members(spec_from_args(argparse.Namespace(**{**vars(args), "seed": 1})))
+    other = build_members(tune.spec_from_args(argparse.Namespace(**{**vars(args), "seed": 1})))
     assert not {tuple(k) for k in np.asarray(other.train.key)} & train_keys
 
 

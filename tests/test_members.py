@@ -5,13 +5,18 @@ import numpy as np
 import pytest
 
 import fjsac_jax as fj
-from tuning import cli as tune
+from fjsac_jax.commands import tune
 from tuning.evaluate import check_requirements, parse_requirements, stable_edge
 from tuning.members import default_held_out_paths, held_out_stiffness, train_stiffness
 from tuning.parametrization import make_parametrization
 from tuning.run import build_parametrization
-from tuning.spec import spec_from_args
+from tuning.spec import SECTION_OF
 from tuning.uncertainty import latin_hypercube
+
+
+def pick(spec, *names):
+    """The named fields of a tuning spec, wherever its sections keep them."""
+    return tuple(getattr(getattr(spec, SECTION_OF[n]) if n in SECTION_OF else spec, n) for n in names)
 
 
 def test_train_values_span_the_range_and_held_out_values_lie_between_them():
@@ -24,17 +29,17 @@ def test_train_values_span_the_range_and_held_out_values_lie_between_them():
 
 
 def test_default_run_trains_on_the_ends_of_the_stated_range():
-    settings = spec_from_args(tune.build_parser().parse_args(["--k-range", "100:400"]))
-    assert settings.train_k[0] == 100.0 and settings.train_k[-1] == pytest.approx(400.0)
-    assert min(settings.eval_k) > 100.0 and max(settings.eval_k) < 400.0
-    assert settings.guard_k == pytest.approx([80.0, 560.0])  # with the random tasks: 0.8x and 1.4x the ends
-    alone = spec_from_args(tune.build_parser().parse_args(["--k-range", "100:400", "--random-paths", "0"]))
-    assert alone.guard_k == pytest.approx([60.0, 560.0])  # without them: 0.6x (the K_v floor guards)
-    dmsac = spec_from_args(tune.build_parser().parse_args(["--k-range", "100:400", "--controller", "DMSAC"]))
-    assert dmsac.guard_k == pytest.approx([60.0, 560.0])
+    settings = tune.spec_from_args(tune.build_parser().parse_args(["--k-range", "100:400"]))
+    assert settings.members.train_k[0] == 100.0 and settings.members.train_k[-1] == pytest.approx(400.0)
+    assert min(settings.members.eval_k) > 100.0 and max(settings.members.eval_k) < 400.0
+    assert settings.members.guard_k == pytest.approx([80.0, 560.0])  # with the random tasks: 0.8x and 1.4x the ends
+    alone = tune.spec_from_args(tune.build_parser().parse_args(["--k-range", "100:400", "--random-paths", "0"]))
+    assert alone.members.guard_k == pytest.approx([60.0, 560.0])  # without them: 0.6x (the K_v floor guards)
+    dmsac = tune.spec_from_args(tune.build_parser().parse_args(["--k-range", "100:400", "--controller", "DMSAC"]))
+    assert dmsac.members.guard_k == pytest.approx([60.0, 560.0])
     for bad in ("400:100", "x:3", "100", "0:5"):
         with pytest.raises(ValueError, match="--k-range"):
-            spec_from_args(tune.build_parser().parse_args(["--k-range", bad]))
+            tune.spec_from_args(tune.build_parser().parse_args(["--k-range", bad]))
 
 
 def test_held_out_paths_are_the_tuned_ones_reversed_then_the_square_the_circle_and_two_random_paths():
@@ -119,7 +124,7 @@ def test_the_k_v_floor_is_off_where_random_tasks_guard_and_on_without_them():
     base = fj.default_plant()
 
     def kv_lower(args, controller="DSAC"):
-        settings = spec_from_args(parse(["--controller", controller, *args]))
+        settings = tune.spec_from_args(parse(["--controller", controller, *args]))
         param = build_parametrization(settings, fj.paper_gains(controller), base, 1e-3)
         lo, _ = param.theta_bounds()
         return float(np.exp(lo[param.names.index("k_v[0,1]")]))
@@ -131,26 +136,26 @@ def test_the_k_v_floor_is_off_where_random_tasks_guard_and_on_without_them():
     assert kv_lower(["--uncertain", "k1=200:500", "--random-paths", "0"]) == pytest.approx(15.0)
     assert kv_lower(["--kv-floor", "40"]) == pytest.approx(40.0)
     with pytest.raises(ValueError, match="--kv-floor"):
-        spec_from_args(parse(["--kv-floor", "-3"]))
-    default = spec_from_args(parse([]))
-    assert default.random_paths == 4 and default.validation_tasks == 0 and default.guard_k == [120.0, 1260.0]
-    box = spec_from_args(parse(["--uncertain", "k1=200:500"]))
-    assert box.random_paths == 4 and box.kv_floor is None and box.ideal_first == 0
+        tune.spec_from_args(parse(["--kv-floor", "-3"]))
+    default = tune.spec_from_args(parse([]))
+    assert pick(default, "random_paths", "validation_tasks", "guard_k") == (4, 0, [120.0, 1260.0])
+    box = tune.spec_from_args(parse(["--uncertain", "k1=200:500"]))
+    assert pick(box, "random_paths", "kv_floor", "ideal_first") == (4, None, 0)
     # On a sampled loop a box stays one stage, without tasks and with the floor.
-    box_loop = spec_from_args(parse(["--uncertain", "k1=200:500", "--control-rate", "500"]))
-    assert box_loop.random_paths == 0 and box_loop.ideal_first == 0 and box_loop.kv_floor == "auto"
-    short = spec_from_args(parse(["--duration", "10"]))  # no random path fits in 10 s: none trained or checked on
-    assert short.random_paths == 0 and not [p for p in short.eval_paths if p.startswith("random:")]
+    box_loop = tune.spec_from_args(parse(["--uncertain", "k1=200:500", "--control-rate", "500"]))
+    assert pick(box_loop, "random_paths", "ideal_first", "kv_floor") == (0, 0, "auto")
+    short = tune.spec_from_args(parse(["--duration", "10"]))  # no random path fits in 10 s: none trained or checked on
+    assert short.tasks.random_paths == 0 and not [p for p in short.members.eval_paths if p.startswith("random:")]
     with pytest.raises(ValueError, match="at least 15 s"):
-        build_members(spec_from_args(parse(["--duration", "10", "--random-paths", "1"])))
-    realistic = spec_from_args(parse(["--control-rate", "500"]))
+        build_members(tune.spec_from_args(parse(["--duration", "10", "--random-paths", "1"])))
+    realistic = tune.spec_from_args(parse(["--control-rate", "500"]))
     # A sampled loop keeps the floor, with the curriculum's tasks on it as without them.
-    assert realistic.random_paths == 4 and realistic.kv_floor == "auto"
-    assert spec_from_args(parse(["--control-rate", "500", "--ideal-first", "0"])).random_paths == 0
-    assert spec_from_args(parse(["--random-paths", "0"])).kv_floor == "auto"
-    dmsac = spec_from_args(parse(["--controller", "DMSAC"]))
-    assert dmsac.random_paths == 0 and dmsac.kv_floor == "auto"  # DMSAC keeps its floor
-    assert spec_from_args(parse(["--control-rate", "500", "--random-paths", "2"])).kv_floor == "auto"
+    assert realistic.tasks.random_paths == 4 and realistic.parametrisation.kv_floor == "auto"
+    assert tune.spec_from_args(parse(["--control-rate", "500", "--ideal-first", "0"])).tasks.random_paths == 0
+    assert tune.spec_from_args(parse(["--random-paths", "0"])).parametrisation.kv_floor == "auto"
+    dmsac = tune.spec_from_args(parse(["--controller", "DMSAC"]))
+    assert dmsac.tasks.random_paths == 0 and dmsac.parametrisation.kv_floor == "auto"  # DMSAC keeps its floor
+    assert pick(tune.spec_from_args(parse(["--control-rate", "500", "--random-paths", "2"])), "kv_floor") == ("auto",)
 
 
 def test_a_tune_spec_survives_its_json_round_trip_and_matches_the_flags():
@@ -165,9 +170,9 @@ def test_a_tune_spec_survives_its_json_round_trip_and_matches_the_flags():
         spec = tune_spec(**options)
         assert TuneSpec.from_json(json.loads(json.dumps(spec.to_json()))) == spec
     flags = ["--controller", "DMSAC", "--path", "square", "--path", "circle", "--k-range", "200:800"]
-    assert spec_from_args(tune.build_parser().parse_args(flags)) == tune_spec(
+    assert tune.spec_from_args(tune.build_parser().parse_args(flags)) == tune_spec(
         controller="DMSAC", path=["square", "circle"], k_range="200:800")
-    assert tune_spec(controller="DMSAC").method == "population"  # the default runs on the core dependencies
+    assert tune_spec(controller="DMSAC").optimiser.method == "population"  # the default runs on the core dependencies
     with pytest.raises(ValueError, match="unknown tuning options"):
         tune_spec(stifness="1:2")
     with pytest.raises(ValueError, match="unknown settings"):
@@ -182,29 +187,30 @@ def test_an_ideal_loop_stage_goes_only_before_a_realistic_loop_and_auto_halves_t
     # the random tasks, their closer guards and the K_v floor on the stated loop, the ideal stage without
     # tasks and with the plain guards.
     spec = tune_spec(**loop)
-    assert (spec.ideal_first, spec.iterations, spec.random_paths, spec.kv_floor) == (30, 30, 4, "auto")
-    assert spec.guard_k == [120.0, 1260.0] and spec.ideal_stage == {"random_paths": 0, "guard_k": [90.0, 1260.0]}
+    assert pick(spec, "ideal_first", "iterations", "random_paths", "kv_floor") == (30, 30, 4, "auto")
+    assert pick(spec, "guard_k", "ideal_stage") == ([120.0, 1260.0], {"random_paths": 0, "guard_k": [90.0, 1260.0]})
     assert TuneSpec.from_json(spec.to_json()) == spec
     assert tune_spec(**loop, ideal_first="auto") == spec
     from tuning.run import ideal_stage_spec
 
     stage = ideal_stage_spec(spec)
-    assert (stage.loop, stage.iterations, stage.ideal_first, stage.random_paths, stage.kv_floor, stage.guard_k) == (
+    assert pick(stage, "loop", "iterations", "ideal_first", "random_paths", "kv_floor", "guard_k") == (
         None, 30, 0, 0, "auto", [90.0, 1260.0])
     one = tune_spec(**loop, ideal_first="0")  # one stage: no tasks (as before the curriculum was the default)
-    assert (one.ideal_first, one.iterations, one.random_paths, one.guard_k, one.ideal_stage) == (
+    assert pick(one, "ideal_first", "iterations", "random_paths", "guard_k", "ideal_stage") == (
         0, 60, 0, [90.0, 1260.0], None)
     dmsac = tune_spec(**loop, controller="DMSAC")  # the curriculum did not help DMSAC: one stage
-    assert (dmsac.ideal_first, dmsac.random_paths) == (0, 0)
-    assert tune_spec(**loop, uncertain=["k1=150:900"]).ideal_first == 0
-    assert tune_spec(**loop, ideal_first="auto", controller="DMSAC").ideal_stage is None  # nothing to take off
-    assert tune_spec(**loop, ideal_first="auto", quick=True).ideal_first == 2
-    assert tune_spec(**loop, ideal_first="auto", iterations=50).iterations == 50
-    assert (tune_spec(**loop, ideal_first="12").ideal_first, tune_spec(**loop, ideal_first="12").iterations) == (12, 60)
-    assert tune_spec(ideal_first="auto").ideal_first == 0  # the ideal loop needs no first stage
+    assert (dmsac.curriculum.ideal_first, dmsac.tasks.random_paths) == (0, 0)
+    assert tune_spec(**loop, uncertain=["k1=150:900"]).curriculum.ideal_first == 0
+    dmsac_auto = tune_spec(**loop, ideal_first="auto", controller="DMSAC")
+    assert pick(dmsac_auto, "ideal_stage") == (None,)  # nothing to take off
+    assert tune_spec(**loop, ideal_first="auto", quick=True).curriculum.ideal_first == 2
+    assert tune_spec(**loop, ideal_first="auto", iterations=50).optimiser.iterations == 50
+    assert pick(tune_spec(**loop, ideal_first="12"), "ideal_first", "iterations") == (12, 60)
+    assert tune_spec(ideal_first="auto").curriculum.ideal_first == 0  # the ideal loop needs no first stage
     gains = tmp_path / "g.json"
     fj.save_gains(gains, fj.paper_gains(), "DSAC")
-    assert tune_spec(**loop, ideal_first="auto", init_gains=str(gains)).ideal_first == 0  # the user's start is kept
+    assert pick(tune_spec(**loop, ideal_first="auto", init_gains=str(gains)), "ideal_first") == (0,)  # the user's start
     with pytest.raises(ValueError, match="--ideal-first is a stage before a realistic loop"):
         tune_spec(ideal_first="5")
     with pytest.raises(ValueError, match="--ideal-first takes auto or a number"):
@@ -212,11 +218,11 @@ def test_an_ideal_loop_stage_goes_only_before_a_realistic_loop_and_auto_halves_t
 
 
 def test_random_tasks_and_validation_tasks_are_drawn_apart_from_the_range_and_listed():
+    from tuning import tune_spec
     from tuning.members import build_members
-    from tuning.spec import tune_spec
 
     spec = tune_spec(k_range="200:600", random_paths=3, validation=2, quick=True)
-    assert (spec.random_paths, spec.validation_tasks) == (3, 2)
+    assert (spec.tasks.random_paths, spec.tasks.validation_tasks) == (3, 2)
     members = build_members(spec)
     table = members.table
     train = [r for r in table if r["role"] == "train"]
@@ -243,8 +249,8 @@ def test_random_tasks_and_validation_tasks_are_drawn_apart_from_the_range_and_li
 
 
 def test_random_tasks_over_a_box_sit_inside_it_and_its_corners_alone_guard():
+    from tuning import tune_spec
     from tuning.members import build_members
-    from tuning.spec import tune_spec
 
     spec = tune_spec(uncertain=["k1=200:500", "payload=0:2"], random_paths=3, eval_path=["none"])
     table = build_members(spec).table
@@ -259,8 +265,8 @@ def test_random_tasks_over_a_box_sit_inside_it_and_its_corners_alone_guard():
 
 
 def test_random_guards_are_constraint_members_on_paths_no_train_task_takes():
+    from tuning import tune_spec
     from tuning.members import build_members
-    from tuning.spec import tune_spec
 
     spec = tune_spec(k_range="200:600", random_paths=2, random_guards=3, eval_path=["none"])
     members = build_members(spec)
@@ -277,11 +283,11 @@ def test_random_guards_are_constraint_members_on_paths_no_train_task_takes():
 
 
 def test_a_task_pool_keeps_its_tasks_and_their_guards_out_of_the_fixed_members():
+    from tuning import tune_spec
     from tuning.members import build_members
-    from tuning.spec import tune_spec
 
     spec = tune_spec(k_range="200:600", random_paths=2, task_pool=5, eval_path=["none"])
-    assert (spec.random_paths, spec.task_pool) == (2, 5)
+    assert (spec.tasks.random_paths, spec.tasks.task_pool) == (2, 5)
     members = build_members(spec)
     pool = [r for r in members.table if r["role"] == "task pool"]
     pool_guards = [r for r in members.table if r["role"] == "task pool guard"]
@@ -303,7 +309,7 @@ def test_a_task_pool_keeps_its_tasks_and_their_guards_out_of_the_fixed_members()
                                               ({"random_guards": -2}, "--random-guards"),
                                               ({"random_guards": 1, "uncertain": ["k1=150:900"]}, "--uncertain")])
 def test_task_options_are_checked(options, message):
-    from tuning.spec import tune_spec
+    from tuning import tune_spec
 
     with pytest.raises(ValueError, match=message):
         tune_spec(**options)
@@ -321,8 +327,8 @@ def test_the_report_says_whether_the_tasks_were_fixed_or_drawn_from_a_pool(pool,
 
 
 def test_random_tasks_the_start_diverges_on_are_replaced_by_further_draws():
+    from tuning import tune_spec
     from tuning.members import build_members
-    from tuning.spec import tune_spec
 
     # Joints this soft (10-100 N·m/rad) break the paper's gains on some random paths and not on others.
     spec = tune_spec(k_range="10:100", random_paths=4, guard_k="none", duration=20.0, eval_path=["none"])
@@ -348,9 +354,26 @@ def test_random_tasks_the_start_diverges_on_are_replaced_by_further_draws():
 
 
 def test_a_start_that_holds_on_no_random_task_is_refused_by_name(monkeypatch):
-    from tuning import members
-    from tuning.spec import tune_spec
+    from tuning import members, tune_spec
 
     monkeypatch.setattr(members, "_start_holds", lambda spec, base, start, labels, *_: np.zeros(len(labels), bool))
     with pytest.raises(ValueError, match="diverge on the random tasks of all 8 draws"):
         members.build_members(tune_spec(random_paths=2, eval_path=["none"]), start=fj.paper_gains())
+
+
+def test_an_older_flat_run_json_loads_as_the_nested_spec_of_the_same_flags():
+    import json
+    from pathlib import Path
+
+    from tuning import TuneSpec, tune_spec
+
+    # run.json of the realistic-loop default, written by a release whose settings were one flat object.
+    saved = json.loads((Path(__file__).parent / "data" / "run_flat.json").read_text())["settings"]
+    spec = tune_spec(control_rate=500.0, delay=1, torque_limit="30", noise="pos=1e-3,vel=1e-2,motor_vel=1e-2",
+                     disturbance="0.5:0.05")
+    assert TuneSpec.from_json(saved) == spec
+    assert "iterations" not in spec.to_json() and spec.to_json()["optimiser"]["iterations"] == 30
+    with pytest.raises(ValueError, match="lack controller"):
+        TuneSpec.from_json({k: v for k, v in saved.items() if k != "controller"})
+    with pytest.raises(ValueError, match="unknown tuning setting"):
+        spec.replace(colour="red")

@@ -101,7 +101,7 @@ def test_resume_refuses_a_corrupted_chunk_by_name(tmp_path, capsys):
 
 
 def test_corrupted_tuning_files_are_refused_and_left_untouched(tmp_path, capsys):
-    from tuning import cli as tune
+    from fjsac_jax.commands import tune
 
     out = tmp_path / "tune"
     out.mkdir()

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import fjsac_jax as fj
+from fjsac_jax.commands import tune
 from fjsac_jax.commands.flags import parse_k_list
-from tuning import cli as tune
 from tuning.aggregate import aggregate
 from tuning.losses import LossWeights, soft_corner_overshoots
 from tuning.objective import make_objective

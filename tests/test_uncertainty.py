@@ -6,8 +6,7 @@ import numpy as np
 import pytest
 
 import fjsac_jax as fj
-from tuning import cli as tune
-from tuning.spec import spec_from_args
+from fjsac_jax.commands import tune
 from tuning.uncertainty import box_corners, latin_hypercube, parse_uncertain, plants_at, samples
 
 
@@ -64,10 +63,10 @@ def test_cli_refuses_uncertain_with_train_k(capsys, tmp_path):
 
 def test_uncertain_tuning_weighs_the_overshoot_twice_unless_the_user_sets_it():
     parse = tune.build_parser().parse_args
-    assert spec_from_args(parse(["--uncertain", "payload=0:2"])).weights["overshoot"] == 2.0
-    mine = spec_from_args(parse(["--uncertain", "payload=0:2", "--loss", "overshoot=0.5"])).weights
+    assert tune.spec_from_args(parse(["--uncertain", "payload=0:2"])).loss.weights["overshoot"] == 2.0
+    mine = tune.spec_from_args(parse(["--uncertain", "payload=0:2", "--loss", "overshoot=0.5"])).loss.weights
     assert mine["overshoot"] == 0.5 and mine["tracking"] == 1.0
-    assert spec_from_args(parse([])).weights["overshoot"] == 1.0  # stiffness-only tuning is unchanged
+    assert tune.spec_from_args(parse([])).loss.weights["overshoot"] == 1.0  # stiffness-only tuning is unchanged
 
 
 def test_quick_uncertain_run_on_the_circle_records_samples_and_writes_markdown(tmp_path):
@@ -78,14 +77,15 @@ def test_quick_uncertain_run_on_the_circle_records_samples_and_writes_markdown(t
     assert tune.main(args) == 0
     saved = json.loads((out / "run.json").read_text())
     run, loss = saved["settings"], saved["loss"]
+    members = run["members"]
     ev = json.loads((out / "evaluation.json").read_text())
-    assert run["seed"] == 3 and run["paths"] == ["circle"]
-    assert len(run["samples"]["train"]) == 2 and len(run["samples"]["guard"]) == 4
+    assert run["seed"] == 3 and members["paths"] == ["circle"]
+    assert len(members["samples"]["train"]) == 2 and len(members["samples"]["guard"]) == 4
     # The two train plants sit on opposite faces of the box (a Latin hypercube touching every face).
-    train = np.asarray(run["samples"]["train"])
+    train = np.asarray(members["samples"]["train"])
     assert sorted(train[:, 0]) == [200.0, 500.0] and sorted(train[:, 1]) == [0.0, 1.0]
     assert [m["role"] for m in loss["members"]] == ["train"] * 2 + ["guard"] * 4
-    assert ev["samples"] == run["samples"]
+    assert ev["samples"] == members["samples"]
     assert len(ev["tuned"]["metrics"]["model_error_rms"]) == 3 + 4  # fresh sample + box corners
     assert ev["tuned"]["metrics"]["corner_overshoots"][0] == []  # the circle has no corners
     circle = ev["held_out"]["paths"][0]

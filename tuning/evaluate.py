@@ -24,6 +24,8 @@ from fjsac_jax.scenario import Scenario, concat_scenarios, scenario_grid, scenar
 from fjsac_jax.sweep import sweep
 from fjsac_jax.trajectory import Trajectory
 
+from .spec import EDGE_SWEEP
+
 #: Summary metrics a requirement (``--require NAME=...``) can name: key, label, display unit and scale.
 REQUIREMENTS = {
     "overshoot": ("worst_overshoot", "worst corner overshoot", "mm", 1e3),
@@ -33,8 +35,6 @@ REQUIREMENTS = {
     "torque": ("torque_peak", "peak joint torque", "N·m", 1.0),
     "deflection": ("deflection_peak", "peak joint deflection", "mrad", 1e3),
 }
-#: The log sweep of the stable stiffness edge: range [N·m/rad] and points.
-EDGE_SWEEP = (10.0, 10000.0, 31)
 
 
 def _shown_stiffness(plants: PlantParams) -> list:

@@ -116,13 +116,13 @@ def draw_tasks(spec: TuneSpec, base: PlantParams, count: int, stream: int) -> tu
     rng = np.random.default_rng([int(spec.seed), int(stream)])
     seeds = [int(seed) for seed in rng.choice(10**6, size=count, replace=False)]
     labels = [f"random:{seed + 50000 if seed in _TEST_SEEDS else seed}" for seed in seeds]
-    if spec.uncertain:
+    if spec.members.uncertain:
         from .uncertainty import plants_at
 
-        box = {k: tuple(v) for k, v in spec.uncertain.items()}
+        box = {k: tuple(v) for k, v in spec.members.uncertain.items()}
         points = np.stack([rng.uniform(lo, hi, count) for lo, hi in box.values()], axis=1)
         return labels, plants_at(base, box, points)
-    lo, hi = spec.k_range or (min(spec.train_k), max(spec.train_k))
+    lo, hi = spec.members.k_range or (min(spec.members.train_k), max(spec.members.train_k))
     return labels, plant_batch(base, stiffness=np.exp(rng.uniform(np.log(lo), np.log(hi), count)).tolist())
 
 
@@ -144,35 +144,35 @@ def build_members(spec: TuneSpec, base: PlantParams | None = None, start=None) -
             holds.
     """
     base = base if base is not None else default_plant()
-    duration = spec.duration
-    tuned = list(spec.paths)
-    labels = tuned + [p for p in spec.eval_paths if p not in tuned]
+    duration = spec.loss.duration
+    tuned = list(spec.members.paths)
+    labels = tuned + [p for p in spec.members.eval_paths if p not in tuned]
     paths = {label: path_from_option(label, duration, base) for label in labels}
     train_paths = [paths[p] for p in tuned]
-    if spec.uncertain:
+    if spec.members.uncertain:
         from .uncertainty import plants_at
 
-        box = {k: tuple(v) for k, v in spec.uncertain.items()}
-        drawn = spec.samples
+        box = {k: tuple(v) for k, v in spec.members.uncertain.items()}
+        drawn = spec.members.samples
         train_plants = plants_at(base, box, drawn["train"])
         guard_plants = plants_at(base, box, drawn["guard"])
         eval_plants = plants_at(base, box, drawn["eval"])
-        what = (f"uncertain {spec.uncertain}: {len(drawn['train'])} train plants (Latin hypercube touching "
+        what = (f"uncertain {spec.members.uncertain}: {len(drawn['train'])} train plants (Latin hypercube touching "
                 f"every face of the box), {len(drawn['guard'])} box-corner guards")
     else:
-        train_plants = plant_batch(base, stiffness=spec.train_k)
-        guard_plants = plant_batch(base, stiffness=spec.guard_k) if spec.guard_k else None
-        eval_plants = plant_batch(base, stiffness=spec.eval_k)
-        what = f"train k = {_fmt(spec.train_k)}, guard k = {_fmt(spec.guard_k)}"
+        train_plants = plant_batch(base, stiffness=spec.members.train_k)
+        guard_plants = plant_batch(base, stiffness=spec.members.guard_k) if spec.members.guard_k else None
+        eval_plants = plant_batch(base, stiffness=spec.members.eval_k)
+        what = f"train k = {_fmt(spec.members.train_k)}, guard k = {_fmt(spec.members.guard_k)}"
     train = scenario_grid(train_plants, train_paths)
     guards = scenario_grid(guard_plants, train_paths) if guard_plants is not None else None
-    edge = spec.edge_sweep
+    edge = spec.members.edge_sweep
     held = held_out_set(paths, tuned, eval_plants, base, tuple(edge))
     table = _rows("train", tuned, train_plants) + ([] if guard_plants is None else _rows("guard", tuned, guard_plants))
     (tasks, task_labels), (validation, _) = _tasks(spec, base, table, start)
     task_guards = _task_guards(spec, tasks, task_labels, table)
     random_guards = _random_guards(spec, base, table)
-    pooled = tasks is not None and bool(spec.task_pool)
+    pooled = tasks is not None and bool(spec.tasks.task_pool)
     loop = spec.loop
     if loop is not None:
         train, guards, held = _on_loop(loop, train, guards, held)
@@ -181,24 +181,24 @@ def build_members(spec: TuneSpec, base: PlantParams | None = None, start=None) -
             (random_guards, RANDOM_GUARD_KEY_STREAM)))
         what += f", {loop['noise_samples']} noise key(s) per train member"
     if pooled:
-        what += (f", {spec.random_paths} random tasks a step drawn afresh from a pool of {spec.task_pool} "
+        what += (f", {spec.tasks.random_paths} random tasks a step drawn afresh from a pool of {spec.tasks.task_pool} "
                  "(a random path at a drawn plant each)")
     elif tasks is not None:
         train = concat_scenarios([train, tasks])
-        what += f", {spec.random_paths} random tasks (a random path at a drawn plant each)"
+        what += f", {spec.tasks.random_paths} random tasks (a random path at a drawn plant each)"
     if random_guards is not None:
-        what += f", {spec.random_guards} random guard paths at k = {min(spec.guard_k):.0f}"
+        what += f", {spec.tasks.random_guards} random guard paths at k = {min(spec.members.guard_k):.0f}"
     for extra in (None if pooled else task_guards, random_guards):
         if extra is not None:
             guards = extra if guards is None else concat_scenarios([guards, extra])
     n_train, n_guard = scenario_size(train), 0 if guards is None else scenario_size(guards)
     if pooled:  # a step's members: the fixed ones and the draw (each drawn task with its guard)
-        n_train += spec.random_paths
-        n_guard += spec.random_paths if task_guards is not None else 0
+        n_train += spec.tasks.random_paths
+        n_guard += spec.tasks.random_paths if task_guards is not None else 0
     description = (f"{what}, on {len(tuned)} path{'s' if len(tuned) > 1 else ''} ({', '.join(tuned)}): "
                    f"{n_train} train and {n_guard} guard members" + (" a step" if pooled else ""))
     if validation is not None:
-        description += f"; {spec.validation_tasks} validation tasks"
+        description += f"; {spec.tasks.validation_tasks} validation tasks"
     return Members(train, guards, held, paths, description, table, validation,
                    (tasks, task_guards) if pooled else None)
 
@@ -206,14 +206,15 @@ def build_members(spec: TuneSpec, base: PlantParams | None = None, start=None) -
 def _tasks(spec: TuneSpec, base: PlantParams, table: list[dict[str, Any]], start=None):
     """``(scenario, labels)`` of the random train tasks and of the validation tasks (None, [] where none)."""
     out = []
-    train = ("task pool", spec.task_pool) if spec.task_pool and spec.random_paths else ("train", spec.random_paths)
-    for role, count, stream in ((*train, TASK_STREAM), ("validation", spec.validation_tasks, VALIDATION_STREAM)):
+    tasks = spec.tasks
+    train = ("task pool", tasks.task_pool) if tasks.task_pool and tasks.random_paths else ("train", tasks.random_paths)
+    for role, count, stream in ((*train, TASK_STREAM), ("validation", tasks.validation_tasks, VALIDATION_STREAM)):
         if not count:
             out.append((None, []))
             continue
         labels, plants = _stable_draw(spec, base, count, stream, start, guarded=role != "validation")
         table.extend(_rows(role, labels, plants, paired=True))
-        out.append((task_scenario(labels, plants, spec.duration, base), labels))
+        out.append((task_scenario(labels, plants, spec.loss.duration, base), labels))
     return out
 
 
@@ -229,15 +230,15 @@ def _task_guards(spec: TuneSpec, tasks: Scenario | None, labels: list[str],
     if plants is None:
         return None
     guards = tasks._replace(plant=plants)
-    table.extend(_rows("task pool guard" if spec.task_pool else "guard", labels, plants, paired=True))
+    table.extend(_rows("task pool guard" if spec.tasks.task_pool else "guard", labels, plants, paired=True))
     return guards
 
 
 def _soft_copy(spec: TuneSpec, plants: PlantParams) -> PlantParams | None:
     """``plants`` at the softest guard stiffness (a task's guard copy), or None where tasks have none."""
-    if not spec.guard_k or spec.uncertain:
+    if not spec.members.guard_k or spec.members.uncertain:
         return None
-    return plants._replace(stiffness=np.full(np.shape(plants.stiffness), min(spec.guard_k), dtype=float))
+    return plants._replace(stiffness=np.full(np.shape(plants.stiffness), min(spec.members.guard_k), dtype=float))
 
 
 def _stable_draw(spec: TuneSpec, base: PlantParams, count: int, stream: int, start, guarded: bool):
@@ -275,7 +276,7 @@ def _start_holds(spec: TuneSpec, base: PlantParams, start, labels: list[str], pl
     import fjsac_jax as fj
 
     soft = _soft_copy(spec, plants) if guarded else None
-    every = task_scenario(labels, plants, spec.duration, base)
+    every = task_scenario(labels, plants, spec.loss.duration, base)
     if soft is not None:
         every = concat_scenarios([every, every._replace(plant=soft)])
     if spec.loop is not None:
@@ -290,14 +291,14 @@ def _random_guards(spec: TuneSpec, base: PlantParams, table: list[dict[str, Any]
     Constraints only: they keep a margin against divergence and torque peaks on corners the tuned paths
     lack without pulling the performance towards them (as random train tasks do).
     """
-    if not spec.random_guards:
+    if not spec.tasks.random_guards:
         return None
-    if not spec.guard_k:
+    if not spec.members.guard_k:
         raise ValueError("--random-guards sits at the softest guard stiffness: give guard values (--guard-k)")
-    labels, _ = draw_tasks(spec, base, spec.random_guards, RANDOM_GUARD_STREAM)
-    plants = plant_batch(base, stiffness=[min(spec.guard_k)] * len(labels))
+    labels, _ = draw_tasks(spec, base, spec.tasks.random_guards, RANDOM_GUARD_STREAM)
+    plants = plant_batch(base, stiffness=[min(spec.members.guard_k)] * len(labels))
     table.extend(_rows("guard", labels, plants, paired=True))
-    return task_scenario(labels, plants, spec.duration, base)
+    return task_scenario(labels, plants, spec.loss.duration, base)
 
 
 def _task_keys(loop: dict[str, Any], tasks: Scenario | None, stream: int) -> Scenario | None:

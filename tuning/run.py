@@ -24,21 +24,21 @@ def build_parametrization(spec: TuneSpec, init, base, dt: float):
     """The tuned gain entries of ``spec``: free, frozen and tied entries, span and K_v floor."""
     from .parametrization import make_parametrization
 
-    return make_parametrization(init, spec.controller, tune=spec.tune, freeze=spec.freeze,
-                                span=spec.span, tie=spec.tie, floors=_floors(spec, base),
-                                motor_inertias=base.motor_inertias, dt=dt)
+    p = spec.parametrisation
+    return make_parametrization(init, spec.controller, tune=p.tune, freeze=p.freeze, span=p.span, tie=p.tie,
+                                floors=_floors(spec, base), motor_inertias=base.motor_inertias, dt=dt)
 
 
 def _floors(spec: TuneSpec, base) -> dict[str, float]:
     """The K_v floor of the run per joint (empty with ``--kv-floor none``)."""
     from .parametrization import joint_damping_floor
 
-    floor = spec.kv_floor
+    floor = spec.parametrisation.kv_floor
     if floor is None:
         return {}
     if floor == "auto":
         inertia = np.asarray(base.motor_inertias, float)
-        box = spec.uncertain or {}
+        box = spec.members.uncertain or {}
         for name, (lo, _) in box.items():  # the lightest motor of an uncertain box sets it
             if PARAMETERS[name].field == "motor_inertias":
                 for joint in PARAMETERS[name].joints:
@@ -55,19 +55,19 @@ def loss_definition(spec: TuneSpec, members, param, objective) -> dict[str, Any]
     return {
         "members": members.table,
         "train_members": int(objective.num_train),
-        "aggregate": spec.aggregate, "cvar_alpha": spec.cvar_alpha,
-        "softmax_temperature": spec.softmax_temperature,
-        "weights": spec.weights,
+        "aggregate": spec.loss.aggregate, "cvar_alpha": spec.loss.cvar_alpha,
+        "softmax_temperature": spec.loss.softmax_temperature,
+        "weights": spec.loss.weights,
         "normalisation": "each performance term divided by the starting gains' value on the same member",
         "performance": "aggregate over the train members of the weighted normalised terms "
                        "(overshoot, tracking, path, oscillation, effort)",
         "constraints": "on every member (train and guard): peak_torque weight x relu(peak torque / the starting "
                        "gains' peak on that member - torque_limit)^2, plus the divergence weight per diverged member",
         "start_peak_torque": np.asarray(objective.reference.peak_torque).tolist(),
-        "parametrisation": {"free": param.names, "tie": spec.tie, "span": spec.span,
-                            "kv_floor": spec.kv_floor, "log_bounds": [lower.tolist(), upper.tolist()]},
-        "simulation": {"duration": spec.duration, "save_every": spec.save_every,
-                       "beta": spec.beta, "dt": DT},
+        "parametrisation": {"free": param.names, "tie": spec.parametrisation.tie, "span": spec.parametrisation.span,
+                            "kv_floor": spec.parametrisation.kv_floor, "log_bounds": [lower.tolist(), upper.tolist()]},
+        "simulation": {"duration": spec.loss.duration, "save_every": spec.loss.save_every,
+                       "beta": spec.loss.beta, "dt": DT},
         "loop": spec.loop or "ideal (SPEC §6)",
     }
 
@@ -92,7 +92,7 @@ def setup(spec: TuneSpec, start=None) -> TuneSetup:
     from .members import build_members
 
     config = spec.sim_config()
-    base = plant_from_option(spec.plant)
+    base = plant_from_option(spec.members.plant)
     paper = _start_gains(spec)
     init = stable_start(paper if start is None else start, spec, config)
     param = build_parametrization(spec, init, base, config.dt)
@@ -126,14 +126,14 @@ def tune(spec: TuneSpec, out: str | Path, resume: bool = False, started: float |
 
     out = Path(out)
     started = time.perf_counter() if started is None else started
-    s = setup(spec, _ideal_stage(spec, out, resume, started) if spec.ideal_first else None)
+    s = setup(spec, _ideal_stage(spec, out, resume, started) if spec.curriculum.ideal_first else None)
+    method, steps = spec.optimiser.method, spec.optimiser.iterations
     print(f"fjsac-tune: {spec.controller}, {s.param.size} free gains, {s.members.description}, method "
-          f"{spec.method}, {spec.iterations} {'generations' if spec.method == 'cmaes' else 'iterations'} -> {out}",
-          file=sys.stderr)
+          f"{method}, {steps} {'generations' if method == 'cmaes' else 'iterations'} -> {out}", file=sys.stderr)
     t0 = time.perf_counter()
     objective = train_objective(spec, s)
     out.mkdir(parents=True, exist_ok=True)
-    arm = {"file": spec.plant, "values": fj.plant_to_dict(s.base)}
+    arm = {"file": spec.members.plant, "values": fj.plant_to_dict(s.base)}
     write_json_atomic(out / "run.json", {"settings": spec.to_json(), "plant": arm,
                                          "loss": loss_definition(spec, s.members, s.param, objective),
                                          "versions": versions(), "started": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
@@ -150,8 +150,8 @@ def tune(spec: TuneSpec, out: str | Path, resume: bool = False, started: float |
     write_evaluation_markdown(out / "evaluation.md", evaluation, s.init, tuned)
     eval_config = s.config.replace(save_every=1)
     _plot(out, spec, s.members, evaluation, result, s.init, tuned, eval_config)
-    if spec.pareto:
-        _pareto(out, spec, objective, s.param, LossWeights(**spec.weights), s.members, s.init, eval_config)
+    if spec.optimiser.pareto:
+        _pareto(out, spec, objective, s.param, LossWeights(**spec.loss.weights), s.members, s.init, eval_config)
     return TuneOutcome(spec, tuned, evaluation, result, out)
 
 
@@ -159,9 +159,11 @@ def train_objective(spec: TuneSpec, s: TuneSetup):
     """The loss of ``spec`` over its train and guard members (and its task pool, drawn afresh every step)."""
     from .objective import TaskPool, make_objective
 
-    pool = None if s.members.pool is None else TaskPool(*s.members.pool, per_step=spec.random_paths, seed=spec.seed)
-    return make_objective(s.param, s.members.train, s.config, aggregate_method=spec.aggregate,
-                          temperature=spec.softmax_temperature, alpha=spec.cvar_alpha, guards=s.members.guards,
+    pool = None if s.members.pool is None else TaskPool(*s.members.pool, per_step=spec.tasks.random_paths,
+                                                        seed=spec.seed)
+    loss = spec.loss
+    return make_objective(s.param, s.members.train, s.config, aggregate_method=loss.aggregate,
+                          temperature=loss.softmax_temperature, alpha=loss.cvar_alpha, guards=s.members.guards,
                           pool=pool)
 
 
@@ -170,17 +172,17 @@ IDEAL_STAGE = "ideal_stage"
 
 
 def ideal_stage_spec(spec: TuneSpec) -> TuneSpec:
-    """The curriculum's first stage of ``spec``: the ideal loop for ``spec.ideal_first`` steps.
+    """The curriculum's first stage of ``spec``: the ideal loop for ``spec.curriculum.ideal_first`` steps.
 
-    It takes the fields ``spec.ideal_stage`` sets (by default the tuned paths alone, the K_v floor and the
-    plain guards).
+    It takes the fields ``spec.curriculum.ideal_stage`` sets (by default the tuned paths alone, the K_v floor
+    and the plain guards).
     """
-    return spec.replace(loop=None, iterations=spec.ideal_first, ideal_first=0, pareto=0, time_budget=None,
-                        ideal_stage=None, **(spec.ideal_stage or {}))
+    return spec.replace(loop=None, iterations=spec.curriculum.ideal_first, ideal_first=0, pareto=0, time_budget=None,
+                        ideal_stage=None, **(spec.curriculum.ideal_stage or {}))
 
 
 def _ideal_stage(spec: TuneSpec, out: Path, resume: bool, started: float):
-    """The curriculum's first stage: ``spec`` on the ideal loop for ``spec.ideal_first`` steps; its best gains.
+    """The curriculum's first stage: ``spec`` on the ideal loop for its ``ideal_first`` steps; its best gains.
 
     Its gains, history and checkpoint go to ``out/ideal_stage``; a resumed run continues (or reuses) it.
     """
@@ -189,7 +191,7 @@ def _ideal_stage(spec: TuneSpec, out: Path, resume: bool, started: float):
     stage = ideal_stage_spec(spec)
     folder = out / IDEAL_STAGE
     s = setup(stage)
-    print(f"fjsac-tune: stage 1 of 2, the ideal loop, {stage.iterations} steps -> {folder}", file=sys.stderr)
+    print(f"fjsac-tune: stage 1 of 2, the ideal loop, {stage.optimiser.iterations} steps -> {folder}", file=sys.stderr)
     objective = train_objective(stage, s)
     folder.mkdir(parents=True, exist_ok=True)
     result, _ = _optimise(stage, s, objective, folder, resume and (folder / CHECKPOINT_NAME).exists(), started)
@@ -216,12 +218,13 @@ def _optimise(spec: TuneSpec, s: TuneSetup, objective, out: Path, resume: bool, 
             first_step.append(time.perf_counter() - started)
             print(f"first step done {first_step[0]:.1f} s after the command started", file=sys.stderr)
 
-    result = run_tuning(objective, iterations=spec.iterations, lr=spec.lr, weights=LossWeights(**spec.weights),
-                        method=spec.method, chains=spec.chains, seed=spec.seed,
-                        checkpoint_dir=out, checkpoint_every=spec.checkpoint_every, resume=resume,
-                        on_checkpoint=write_progress, time_budget=spec.time_budget,
+    opt = spec.optimiser
+    result = run_tuning(objective, iterations=opt.iterations, lr=opt.lr, weights=LossWeights(**spec.loss.weights),
+                        method=opt.method, chains=opt.chains, seed=spec.seed,
+                        checkpoint_dir=out, checkpoint_every=opt.checkpoint_every, resume=resume,
+                        on_checkpoint=write_progress, time_budget=opt.time_budget,
                         on_iteration=on_iteration, validation=_validation(spec, s),
-                        validate_every=spec.validate_every)
+                        validate_every=opt.validate_every)
     if result.interrupted:
         raise KeyboardInterrupt
     return result, first_step
@@ -242,13 +245,14 @@ def _validation(spec: TuneSpec, s: TuneSetup):
     from .optimizer import Validation
 
     try:
-        objective = make_objective(s.param, s.members.validation, s.config, aggregate_method=spec.aggregate,
-                                   temperature=spec.softmax_temperature, alpha=spec.cvar_alpha)
+        objective = make_objective(s.param, s.members.validation, s.config, aggregate_method=spec.loss.aggregate,
+                                   temperature=spec.loss.softmax_temperature, alpha=spec.loss.cvar_alpha)
     except ValueError as exc:
         raise ValueError(f"validation tasks: {exc}".replace("a train or guard member", "a validation task")) from None
     dtype = np.asarray(s.param.init()).dtype
-    weights = LossWeights(*(np.asarray(w, dtype) for w in LossWeights(**spec.weights)))
-    return Validation(lambda theta: float(objective.loss_jit(np.asarray(theta, dtype), weights)[0]), spec.patience)
+    weights = LossWeights(*(np.asarray(w, dtype) for w in LossWeights(**spec.loss.weights)))
+    return Validation(lambda theta: float(objective.loss_jit(np.asarray(theta, dtype), weights)[0]),
+                      spec.optimiser.patience)
 
 
 def _check(spec: TuneSpec, s: TuneSetup, tuned, result, tune_seconds: float, out: Path) -> dict[str, Any]:
@@ -258,7 +262,7 @@ def _check(spec: TuneSpec, s: TuneSetup, tuned, result, tune_seconds: float, out
     print("checking paper vs tuned gains on held-out stiffness values and paths ...", file=sys.stderr)
     eval_config = s.config.replace(save_every=1)
     realistic = spec.loop is not None
-    held = evaluate_held_out(s.paper, tuned, s.members.held_out, eval_config, spec.require,
+    held = evaluate_held_out(s.paper, tuned, s.members.held_out, eval_config, spec.loss.require,
                              reference_config=eval_config.replace(control_period=None, delay=0) if realistic
                              else None)
     return _evaluation(spec, held, tune_seconds, result)
@@ -274,11 +278,11 @@ def _start_gains(spec: TuneSpec):
     import fjsac_jax as fj
 
     controller = spec.controller
-    if not spec.init_gains:
+    if not spec.parametrisation.init_gains:
         return fj.paper_gains(controller)
-    init, file_controller = fj.load_gains(spec.init_gains)
+    init, file_controller = fj.load_gains(spec.parametrisation.init_gains)
     if file_controller != controller:
-        raise ValueError(f"{spec.init_gains} holds {file_controller} gains, not {controller}")
+        raise ValueError(f"{spec.parametrisation.init_gains} holds {file_controller} gains, not {controller}")
     return init
 
 
@@ -301,12 +305,12 @@ def _evaluation(spec: TuneSpec, held: dict[str, Any], tune_seconds: float, resul
     tuned_paths = [p for p in held["paths"] if p["tuned_on"]]
     first = tuned_paths[0]
     return {
-        "controller": spec.controller, "method": spec.method, "path": spec.paths[0],
-        "paths": spec.paths, "eval_paths": spec.eval_paths, "stiffness": first["stiffness"],
-        "k_range": spec.k_range, "train_k": spec.train_k, "uncertain": spec.uncertain,
-        "samples": spec.samples, "seed": spec.seed,
-        "start_gains": spec.init_gains or "paper",
-        "ideal_first": spec.ideal_first,
+        "controller": spec.controller, "method": spec.optimiser.method, "path": spec.members.paths[0],
+        "paths": spec.members.paths, "eval_paths": spec.members.eval_paths, "stiffness": first["stiffness"],
+        "k_range": spec.members.k_range, "train_k": spec.members.train_k, "uncertain": spec.members.uncertain,
+        "samples": spec.members.samples, "seed": spec.seed,
+        "start_gains": spec.parametrisation.init_gains or "paper",
+        "ideal_first": spec.curriculum.ideal_first,
         "paper": first["paper"], "tuned": first["tuned"], "ratios": first["ratios"],
         "held_out": held, "tune_seconds": tune_seconds, "iterations_done": len(result.history),
         "loop": _loop_summary(spec),
@@ -321,8 +325,10 @@ def _task_summary(spec: TuneSpec, result) -> dict[str, Any]:
         best = min((r for r in result.validation if r["validation_loss"] is not None),
                    key=lambda r: r["validation_loss"], default=None)
         chosen = None if best is None else best["iteration"]
-    return {"random_paths": spec.random_paths, "task_pool": spec.task_pool, "validation_tasks": spec.validation_tasks,
-            "validate_every": spec.validate_every, "patience": spec.patience,
+    tasks = spec.tasks
+    return {"random_paths": tasks.random_paths, "task_pool": tasks.task_pool,
+            "validation_tasks": tasks.validation_tasks,
+            "validate_every": spec.optimiser.validate_every, "patience": spec.optimiser.patience,
             "validation": result.validation, "selected_iteration": chosen,
             "stopped_early": bool(result.stopped_early)}
 
@@ -357,7 +363,7 @@ def _plot(out: Path, spec: TuneSpec, members, evaluation, result, init, tuned, e
     shown_paper = fj.simulate(show_plant, init, show_config, trajectory=path)
     k = np.asarray(show_plant.stiffness)
     where = f"k = {k[0]:.0f} N·m/rad" if k[0] == k[1] else f"k = {k[0]:.0f}, {k[1]:.0f} N·m/rad"
-    if spec.uncertain:
+    if spec.members.uncertain:
         where += f", payload {float(show_plant.payload_mass):.2f} kg"
     evaluation["trajectory_title"] = f"{first['path']} at {where} (the paper gains' worst held-out plant)"
     plot_tuning(out / "tuning.png", result.history, evaluation, shown, paper_rollout=shown_paper)
@@ -378,13 +384,14 @@ def _pareto(out: Path, spec: TuneSpec, objective, param, weights, members, init,
     paper_per = held_out_metrics(init, held, eval_config)  # the same compiled sweep as the main check
     paper_eval = None
     points = []
-    n = spec.pareto
+    n = spec.optimiser.pareto
     torque_weights = np.geomspace(1.0, 500.0, n) if n > 1 else [weights.peak_torque]
     for i, w in enumerate(torque_weights):
         print(f"pareto run {i + 1}/{len(torque_weights)}: peak_torque weight {w:g}", file=sys.stderr)
         sub = out / "pareto" / f"run_{i:02d}"
-        r = run_tuning(objective, iterations=spec.iterations, lr=spec.lr, method=spec.method,
-                       chains=spec.chains, seed=spec.seed,
+        opt = spec.optimiser
+        r = run_tuning(objective, iterations=opt.iterations, lr=opt.lr, method=opt.method, chains=opt.chains,
+                       seed=spec.seed,
                        weights=weights._replace(peak_torque=float(w)), checkpoint_dir=None)
         g = param.to_gains(jax.numpy.asarray(r.best_theta))
         sub.mkdir(parents=True, exist_ok=True)
@@ -421,6 +428,6 @@ def check_resumable(out: Path, spec: TuneSpec) -> None:
             raise ValueError(f"--resume: {history} is not a valid history file ({type(exc).__name__}: {exc}); "
                              f"delete {out} (or choose another --out) to start again") from None
     meta = inspect_checkpoint(out / CHECKPOINT_NAME)
-    if meta.get("method") != spec.method:
+    if meta.get("method") != spec.optimiser.method:
         raise ValueError(f"--resume: {out / CHECKPOINT_NAME} holds a {meta.get('method')!r} run, run.json a "
-                         f"{spec.method!r} one; delete {out} to start again")
+                         f"{spec.optimiser.method!r} one; delete {out} to start again")

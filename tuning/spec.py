@@ -1,458 +1,284 @@
-"""What a tuning run is: :class:`TuneSpec`, its JSON form (``run.json``'s settings), and how flags become one.
+"""What a tuning run is: :class:`TuneSpec`, nested by concern, and its JSON form (``run.json``'s settings).
 
-A spec names the members (the stiffness values or the uncertainty box, the paths, the loop), the loss
-(weights, aggregation, requirements), the parametrisation and its bounds (tied and frozen entries,
-span, K_v floor) and the method with its budget. :func:`tuning.run.tune` runs one; ``fjsac-tune`` only
-turns its flags into one (:func:`spec_from_args`), and :func:`tune_spec` builds one in Python from the
-same options with the same defaults.
+A spec holds the controller and six sections, each a frozen dataclass with its defaults declared on
+it: the members the gains must hold on (:class:`MemberSpec`), the random tasks beside them
+(:class:`TaskSpec`), the loss (:class:`LossSpec`), the tuned gain entries and their bounds
+(:class:`ParamSpec`), the optimiser and its budget (:class:`OptimiserSpec`) and the curriculum
+(:class:`Curriculum`); the loop is ``loop`` (JSON-ready settings, None: the ideal loop).
+:func:`tuning.run.tune` runs one; :func:`tuning.options.tune_spec` builds one from ``fjsac-tune``'s
+options with their defaults and checks every value.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
-import importlib.util
 from typing import Any
 
-import numpy as np
-
 from fjsac_jax.config import SimConfig
-from fjsac_jax.options import parse_k_list, parse_k_range, plant_from_option
-from fjsac_jax.paths import RANDOM, RANDOM_SHORTEST
-from fjsac_jax.stability import sampling_limit
 
-from .members import GUARD_FACTORS, TASK_GUARD_FACTORS, default_held_out_paths, held_out_stiffness, train_stiffness
 from .optimizer import DEFAULT_LR
-
-#: The stiffness range tuned for unless ``--k-range`` says otherwise [N·m/rad].
-DEFAULT_K_RANGE = (150.0, 900.0)
-#: Train stiffness values over the range, its two ends included.
-DEFAULT_TRAIN_POINTS = 4
-#: Held-out stiffness values (centres of equal log bins of the range, so never a train value).
-DEFAULT_EVAL_POINTS = 25
-#: The paths tuned on unless ``--path`` is given.
-DEFAULT_PATHS = ["square"]
-#: Gain entries tied together unless ``--tie`` says otherwise: the x and y entries of every gain
-#: (as the paper's are) and the two joints' K_v. Untied, the tuner fits the tuned path's geometry
-#: (entries 80× apart) and the gains diverge on other paths (``docs/tuner_research.md``).
-DEFAULT_TIE = ["axes", "joints"]
-#: Default method per controller: the population of Adam chains on the simulator's gradient, which runs on
-#: the core dependencies. In ``fjsac-compare`` (median final loss, 3 seeds, 180 s each) it won for DSAC
-#: (19 tied gains) by 4 % over CMA-ES and tied it for DMSAC (7 gains, 0.02 % behind).
-DEFAULT_METHOD = {"DSAC": "population", "DMSAC": "population"}
-#: Default optimiser steps per method (CMA-ES: generations).
-DEFAULT_ITERATIONS = {"population": 60, "adam": 120, "cmaes": 150}
-#: Random train tasks of a stiffness-range tune on the ideal loop unless ``--random-paths`` says otherwise
-#: (``docs/tuning.md``): for DSAC they keep the gains stable on other paths, the job the K_v floor did
-#: before, and track better; DMSAC diverged on random paths without its floor, so it keeps the floor.
-DEFAULT_RANDOM_PATHS = {"DSAC": 4, "DMSAC": 0}
-#: With ``--uncertain``, the overshoot weight unless ``--loss`` sets it: over a box that
-#: includes the payload the worst overshoot (at the heaviest corners) is the binding goal
-#: (see ``docs/tuner_research.md``).
-UNCERTAIN_OVERSHOOT_WEIGHT = 2.0
 
 #: The integration step of every tune (SPEC §6; fjsac-tune has no --dt).
 DT = SimConfig().dt
 #: Key streams of a noisy loop's draws (see fjsac_jax.loop.member_keys): train sample s, guards, held-out.
 TRAIN_KEY_STREAM, GUARD_KEY_STREAM, HELD_OUT_KEY_STREAM = 100, 200, 300
-#: Fields a ``run.json`` of an older version may lack, with the value they then had.
-_ADDED_FIELDS = {"time_budget": None, "require": {}, "tie": [], "kv_floor": None, "plant": None, "ideal_first": 0,
-                 "random_paths": 0, "validation_tasks": 0, "validate_every": 5, "patience": 0, "random_guards": 0,
-                 "ideal_stage": None, "task_pool": 0}
-#: Fields every ``run.json`` has.
-_REQUIRED_FIELDS = ("controller", "train_k", "eval_k", "iterations", "weights", "paths", "eval_paths", "method")
+#: Default optimiser steps per method (CMA-ES: generations).
+DEFAULT_ITERATIONS = {"population": 60, "adam": 120, "cmaes": 150}
+#: The log sweep of the stable stiffness edge of the held-out check: range [N·m/rad] and points.
+EDGE_SWEEP = (10.0, 10000.0, 31)
 
 
 @dataclasses.dataclass(frozen=True)
-class TuneSpec:
-    """One tuning run, complete: members, loss, parametrisation, method and budget.
-
-    Its JSON form (:meth:`to_json`) is the ``settings`` object of ``run.json``; :meth:`from_json`
-    reads it back (``TuneSpec.from_json(spec.to_json()) == spec``). Build one with
-    :func:`tune_spec` or :func:`spec_from_args`, which fill in the defaults and check every value.
+class MemberSpec:
+    """What the gains must hold on: stiffness values or an uncertainty box, the paths, the arm.
 
     Attributes:
-        controller: ``"DSAC"`` or ``"DMSAC"``.
         k_range: the stiffness range tuned for [N·m/rad] (None with ``uncertain``).
         train_k: train stiffness values; eval_k: held-out values; guard_k: constraint-only members.
         paths: the paths tuned on (``--path`` values); eval_paths: the held-out paths.
         plant: the ``--plant`` file of the arm (None: SPEC §1's).
         edge_sweep: ``[lo, hi, n]`` of the stable-stiffness-edge sweep.
-        require: the user's requirements (``--require``), checked on every path.
-        weights: the loss weights (:class:`tuning.LossWeights` fields).
-        aggregate: how the members' losses combine (``cvar``, ``softmax``, ``mean``, ``max``).
-        cvar_alpha: CVaR level; softmax_temperature: softmax sharpness.
-        method: ``population``, ``adam`` or ``cmaes``; chains: Adam chains of the population.
-        seed: seed of the jitter, CMA-ES, the samples and the loop's keys.
-        iterations: optimiser steps (CMA-ES: generations); time_budget: seconds, or None.
-        lr: peak learning rate in log-gain units (CMA-ES: initial σ).
-        init_gains: the start's gains file (None: the paper's).
-        tune: the tuned gain entries (None: all); freeze: entries kept; tie: entries tied together.
-        kv_floor: ``"auto"``, None or a K_v floor [N·m·s/rad]; span: the box around the start (×/÷).
-        save_every: rows recorded for the loss; duration: the horizon [s]; beta: reference feed-in.
-        checkpoint_every: steps between checkpoints; pareto: torque-weight runs of ``--pareto``.
-        quick: the tiny run of the tests.
         uncertain: the box of ``--uncertain`` (None: stiffness only); uncertain_from: its source.
         train_samples, eval_samples: plants drawn from the box; samples: the drawn plants.
-        loop: the realistic loop (settings, control period, delay, noise keys), None: the ideal loop.
-        ideal_first: on a realistic loop, the steps of a first stage on the ideal loop whose gains
-            start the tune on the stated loop (a curriculum; 0: none).
-        random_paths: train tasks besides the grid: random polylines of the square's family, each at a
-            plant drawn from the range (or the box), with its own noise keys on a noisy loop.
-        validation_tasks: tasks drawn the same way from streams of their own, on which the returned
-            gains are selected (0: the best train loss is returned); validate_every: steps between
-            checks; patience: checks without improvement before the run stops (0: never).
-        random_guards: random paths at the softest guard stiffness that enter only the constraints
-            (divergence, peak torque): a margin on paths of other corners without training on them.
-        ideal_stage: the fields the curriculum's ideal-loop stage sets otherwise than this spec (it
-            trains on the tuned paths alone, with the K_v floor and the plain guards), None: none.
-        task_pool: a pool of this many random tasks from which ``random_paths`` are drawn afresh every
-            step (0: the ``random_paths`` tasks are fixed for the run).
     """
 
-    controller: str
-    k_range: list[float] | None
-    train_k: list[float] | None
-    eval_k: list[float] | None
-    guard_k: list[float] | None
-    paths: list[str]
-    eval_paths: list[str]
-    plant: str | None
-    edge_sweep: list[float]
-    require: dict[str, Any]
-    weights: dict[str, float]
-    aggregate: str
-    cvar_alpha: float
-    softmax_temperature: float
-    method: str
-    chains: int
-    seed: int
-    iterations: int
-    time_budget: float | None
-    lr: float
-    init_gains: str | None
-    tune: list[str] | None
-    freeze: list[str]
-    tie: list[str]
-    kv_floor: str | float | None
-    span: float
-    save_every: int
-    duration: float
-    beta: float
-    checkpoint_every: int
-    pareto: int
-    quick: bool
-    uncertain: dict[str, list[float]] | None
+    k_range: list[float] | None = None
+    train_k: list[float] | None = None
+    eval_k: list[float] | None = None
+    guard_k: list[float] | None = None
+    paths: list[str] = dataclasses.field(default_factory=lambda: ["square"])
+    eval_paths: list[str] = dataclasses.field(default_factory=list)
+    plant: str | None = None
+    edge_sweep: list[float] = dataclasses.field(default_factory=lambda: list(EDGE_SWEEP))
+    uncertain: dict[str, list[float]] | None = None
     uncertain_from: dict[str, Any] | None = None
     train_samples: int | None = None
     eval_samples: int | None = None
     samples: dict[str, Any] | None = None
-    loop: dict[str, Any] | None = None
-    ideal_first: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskSpec:
+    """Random tasks besides the members: random polylines of the square's family, each at a drawn plant.
+
+    Attributes:
+        random_paths: train tasks (a random path at a plant drawn from the range or the box, with its
+            own noise keys on a noisy loop).
+        random_guards: random paths at the softest guard stiffness that enter only the constraints
+            (divergence, peak torque): a margin on paths of other corners without training on them.
+        task_pool: a pool of this many random tasks from which ``random_paths`` are drawn afresh every
+            step (0: the ``random_paths`` tasks are fixed for the run).
+        validation_tasks: tasks drawn the same way from streams of their own, on which the returned
+            gains are selected (0: the best train loss is returned).
+    """
+
     random_paths: int = 0
+    random_guards: int = 0
+    task_pool: int = 0
     validation_tasks: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class LossSpec:
+    """The loss: its weights, how the members' losses combine, the requirements, the simulated horizon.
+
+    Attributes:
+        weights: the loss weights (:class:`tuning.LossWeights` fields).
+        aggregate: how the members' losses combine (``cvar``, ``softmax``, ``mean``, ``max``).
+        cvar_alpha: CVaR level; softmax_temperature: softmax sharpness.
+        require: the user's requirements (``--require``), checked on every path.
+        duration: the horizon [s]; save_every: rows recorded for the loss; beta: reference feed-in.
+    """
+
+    weights: dict[str, float] = dataclasses.field(default_factory=lambda: _default_weights())
+    aggregate: str = "cvar"
+    cvar_alpha: float = 0.6
+    softmax_temperature: float = 10.0
+    require: dict[str, Any] = dataclasses.field(default_factory=dict)
+    duration: float = 60.0
+    save_every: int = 10
+    beta: float = 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamSpec:
+    """The tuned gain entries and their box.
+
+    Attributes:
+        init_gains: the start's gains file (None: the paper's).
+        tune: the tuned gain entries (None: all); freeze: entries kept; tie: entries tied together
+            (by default the x and y entries of every gain, as the paper's are, and the two joints' K_v:
+            untied, the tuner fits the tuned path's geometry, ``docs/tuner_research.md``).
+        kv_floor: ``"auto"``, None or a K_v floor [N·m·s/rad]; span: the box around the start (×/÷).
+    """
+
+    init_gains: str | None = None
+    tune: list[str] | None = None
+    freeze: list[str] = dataclasses.field(default_factory=list)
+    tie: list[str] = dataclasses.field(default_factory=lambda: ["axes", "joints"])
+    kv_floor: str | float | None = "auto"
+    span: float = 20.0
+
+
+@dataclasses.dataclass(frozen=True)
+class OptimiserSpec:
+    """The optimiser and its budget.
+
+    Attributes:
+        method: ``population``, ``adam`` or ``cmaes``; chains: Adam chains of the population.
+        iterations: optimiser steps (CMA-ES: generations); time_budget: seconds, or None.
+        lr: peak learning rate in log-gain units (CMA-ES: initial σ).
+        checkpoint_every: steps between checkpoints.
+        validate_every: steps between validation checks; patience: checks without improvement
+            before the run stops (0: never).
+        pareto: torque-weight runs of ``--pareto``.
+    """
+
+    method: str = "population"
+    chains: int = 4
+    iterations: int = DEFAULT_ITERATIONS["population"]
+    time_budget: float | None = None
+    lr: float = DEFAULT_LR["population"]
+    checkpoint_every: int = 5
     validate_every: int = 5
     patience: int = 0
-    random_guards: int = 0
+    pareto: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class Curriculum:
+    """On a sampled loop, a first stage on the ideal loop whose gains start the tune on the stated loop.
+
+    Attributes:
+        ideal_first: the first stage's steps (0: no curriculum).
+        ideal_stage: the fields the first stage sets otherwise than the spec, by name (it trains on the
+            tuned paths alone, with the K_v floor and the plain guards), None: none.
+    """
+
+    ideal_first: int = 0
     ideal_stage: dict[str, Any] | None = None
-    task_pool: int = 0
+
+
+#: The sections of a spec and their classes.
+SECTIONS = {"members": MemberSpec, "tasks": TaskSpec, "loss": LossSpec, "parametrisation": ParamSpec,
+            "optimiser": OptimiserSpec, "curriculum": Curriculum}
+#: The section each section field lives in (field names are unique across sections).
+SECTION_OF = {f.name: section for section, cls in SECTIONS.items() for f in dataclasses.fields(cls)}
+#: The spec's own fields besides its sections.
+_TOP = ("controller", "seed", "loop", "quick")
+#: Fields every older, flat ``run.json`` has; the fields it may lack, with the value they then had.
+_FLAT_REQUIRED = ("controller", "train_k", "eval_k", "iterations", "weights", "paths", "eval_paths", "method")
+_FLAT_ADDED = {"time_budget": None, "require": {}, "tie": [], "kv_floor": None, "plant": None, "ideal_first": 0,
+               "random_paths": 0, "validation_tasks": 0, "validate_every": 5, "patience": 0, "random_guards": 0,
+               "ideal_stage": None, "task_pool": 0, "loop": None, "uncertain_from": None, "train_samples": None,
+               "eval_samples": None, "samples": None}
+
+
+@dataclasses.dataclass(frozen=True)
+class TuneSpec:
+    """One tuning run, complete: the controller, the loop and the six sections.
+
+    Its JSON form (:meth:`to_json`) is the ``settings`` object of ``run.json``; :meth:`from_json`
+    reads it back (``TuneSpec.from_json(spec.to_json()) == spec``), and reads an older, flat one.
+    Build one with :func:`tuning.tune_spec`, which fills in the defaults and checks every value.
+
+    Attributes:
+        controller: ``"DSAC"`` or ``"DMSAC"``.
+        seed: seed of the jitter, CMA-ES, the samples, the random tasks and the loop's keys.
+        loop: the sampled loop (settings, control period, delay, noise keys), None: the ideal loop.
+        quick: the tiny run of the tests.
+    """
+
+    controller: str = "DSAC"
+    seed: int = 0
+    members: MemberSpec = dataclasses.field(default_factory=MemberSpec)
+    tasks: TaskSpec = dataclasses.field(default_factory=TaskSpec)
+    loss: LossSpec = dataclasses.field(default_factory=LossSpec)
+    parametrisation: ParamSpec = dataclasses.field(default_factory=ParamSpec)
+    optimiser: OptimiserSpec = dataclasses.field(default_factory=OptimiserSpec)
+    curriculum: Curriculum = dataclasses.field(default_factory=Curriculum)
+    loop: dict[str, Any] | None = None
+    quick: bool = False
 
     def to_json(self) -> dict[str, Any]:
-        """The JSON-ready settings (``run.json``'s ``settings``)."""
+        """The JSON-ready settings (``run.json``'s ``settings``), one object per section."""
         return dataclasses.asdict(self)
 
     @classmethod
     def from_json(cls, data: Any) -> TuneSpec:
-        """A spec from :meth:`to_json`'s form (or an older ``run.json``'s settings).
+        """A spec from :meth:`to_json`'s form, or from an older ``run.json``'s flat settings.
 
         Raises:
             ValueError: naming what is missing or unknown.
         """
         if not isinstance(data, dict):
             raise ValueError(f"settings must be a JSON object, got {type(data).__name__}")
-        missing = sorted(set(_REQUIRED_FIELDS) - set(data))
-        if missing:
-            raise ValueError(f"settings lack {', '.join(missing)}")
-        names = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - names)
+        if "members" not in data:
+            return cls.from_fields(**_flat(data))
+        unknown = sorted(set(data) - set(_TOP) - set(SECTIONS))
         if unknown:
             raise ValueError(f"unknown settings {', '.join(unknown)}")
-        return cls(**{**_ADDED_FIELDS, **data})
+        parts = {}
+        for section, part in SECTIONS.items():
+            values = data.get(section, {})
+            if not isinstance(values, dict):
+                raise ValueError(f"settings {section} must be a JSON object, got {type(values).__name__}")
+            names = {f.name for f in dataclasses.fields(part)}
+            unknown = sorted(set(values) - names)
+            if unknown:
+                raise ValueError(f"unknown settings {section}.{', '.join(unknown)}")
+            parts[section] = part(**values)
+        return cls(**{k: data[k] for k in _TOP if k in data}, **parts)
+
+    @classmethod
+    def from_fields(cls, **fields: Any) -> TuneSpec:
+        """A spec from its fields by name, each put into its section (the rest at the sections' defaults).
+
+        Raises:
+            ValueError: for a name that is no field of a spec.
+        """
+        return cls().replace(**fields)
 
     def replace(self, **changes: Any) -> TuneSpec:
-        """A copy with some fields changed."""
-        return dataclasses.replace(self, **changes)
+        """A copy with some fields changed, by name (``spec.replace(iterations=10, loop=None)``).
 
-    def sim_config(self):
+        Raises:
+            ValueError: for a name that is no field of a spec.
+        """
+        top: dict[str, Any] = {}
+        parts: dict[str, dict[str, Any]] = {}
+        for name, value in changes.items():
+            if name in SECTION_OF:
+                parts.setdefault(SECTION_OF[name], {})[name] = value
+            elif name in _TOP:
+                top[name] = value
+            else:
+                raise ValueError(f"unknown tuning setting {name!r}; allowed: {sorted([*_TOP, *SECTION_OF])}")
+        sections = {s: dataclasses.replace(getattr(self, s), **v) for s, v in parts.items()}
+        return dataclasses.replace(self, **top, **sections)
+
+    def sim_config(self) -> SimConfig:
         """The :class:`fjsac_jax.SimConfig` of the tuning loss (the loop's control period and delay included)."""
-        import fjsac_jax as fj
-
         loop = self.loop or {}
-        return fj.SimConfig(duration=self.duration, controller=self.controller, save_every=self.save_every,
-                            beta=self.beta, control_period=loop.get("control_period"), delay=loop.get("delay", 0))
+        return SimConfig(duration=self.loss.duration, controller=self.controller, save_every=self.loss.save_every,
+                         beta=self.loss.beta, control_period=loop.get("control_period"), delay=loop.get("delay", 0))
 
 
-def tune_spec(**options: Any) -> TuneSpec:
-    """A :class:`TuneSpec` from ``fjsac-tune``'s options by their Python names, the rest at their defaults.
-
-    ``tune_spec(controller="DMSAC", path=["square", "circle"], k_range="200:800")`` is the spec of
-    ``fjsac-tune --controller DMSAC --path square --path circle --k-range 200:800``.
-
-    Raises:
-        ValueError: for an unknown option or a bad value (naming it).
-    """
-    from .cli import build_parser
-
-    args = build_parser().parse_args([])
-    unknown = sorted(set(options) - set(vars(args)))
-    if unknown:
-        raise ValueError(f"unknown tuning options {unknown}; allowed: {sorted(vars(args))}")
-    return spec_from_args(argparse.Namespace(**{**vars(args), **options}))
-
-
-def parse_weights(items: list[str], defaults: dict[str, float] | None = None):
-    """``["overshoot=1", "peak_torque=20"]`` → :class:`LossWeights` (unnamed ones: ``defaults``, else the class's)."""
+def _default_weights() -> dict[str, float]:
     from .losses import LossWeights
 
-    values = LossWeights(**(defaults or {}))._asdict()
-    for item in items or []:
-        for part in item.split(","):
-            if not part:
-                continue
-            name, _, value = part.partition("=")
-            if name not in values:
-                raise ValueError(f"unknown loss weight {name!r}; allowed: {list(values)}")
-            try:
-                values[name] = float(value)
-            except ValueError:
-                raise ValueError(f"loss weight {name} needs a number, got {value!r}") from None
-            if not np.isfinite(values[name]) or values[name] < 0:
-                raise ValueError(f"loss weight {name} must be a finite number >= 0, got {value}")
-    return LossWeights(**values)
+    return LossWeights()._asdict()
 
 
-def spec_from_args(args: argparse.Namespace) -> TuneSpec:
-    """The :class:`TuneSpec` of ``fjsac-tune``'s flags, validated (``ValueError`` naming the flag)."""
-    from .evaluate import EDGE_SWEEP, parse_requirements
-
-    quick = args.quick
-    method = args.method or DEFAULT_METHOD[args.controller]
-    if method == "cmaes" and importlib.util.find_spec("cma") is None:
-        raise ValueError("--method cmaes needs pycma, which is not installed: pip install -e '.[compare]', "
-                         "or use --method population (the default) or adam")
-    settings = {
-        "controller": args.controller,
-        **_stiffness_members(args),
-        **_paths(args),
-        "plant": args.plant,
-        "edge_sweep": [10.0, 10000.0, 7] if quick else list(EDGE_SWEEP),
-        "require": parse_requirements(args.require),
-        "weights": parse_weights(args.loss, {"overshoot": UNCERTAIN_OVERSHOOT_WEIGHT}
-                                 if args.uncertain or args.uncertain_from else None)._asdict(),
-        "aggregate": args.aggregate,
-        "cvar_alpha": args.cvar_alpha,
-        "softmax_temperature": args.softmax_temperature,
-        "method": method,
-        "chains": args.chains if method == "population" else 1,
-        "seed": args.seed,
-        "iterations": args.iterations if args.iterations is not None else (4 if quick else DEFAULT_ITERATIONS[method]),
-        "time_budget": args.time_budget,
-        "lr": args.lr if args.lr is not None else DEFAULT_LR[method],
-        "init_gains": args.init_gains,
-        "tune": args.tune,
-        "freeze": args.freeze,
-        "tie": list(DEFAULT_TIE if args.tie is None else args.tie),
-        "kv_floor": None,  # below: off where random tasks guard the other paths
-        "span": args.span,
-        "save_every": args.save_every,
-        "duration": 20.0 if quick and args.duration == 60.0 else args.duration,
-        "beta": args.beta,
-        "checkpoint_every": args.checkpoint_every,
-        "pareto": args.pareto,
-        "quick": quick,
-        "uncertain": None,
-    }
-    settings.update(_uncertain_members(args))
-    settings["loop"] = _loop_settings(args)
-    settings["ideal_first"] = _ideal_first(args, settings)
-    settings.update(_tasks(args, settings["loop"], settings["ideal_first"]))
-    # The K_v floor is off where random tasks guard the other paths on the ideal loop; a sampled loop
-    # keeps it (the ideal loop's floor-free gains lean on a K_v its delay and noise punish).
-    floor_off = settings["random_paths"] and settings["loop"] is None
-    settings["kv_floor"] = _kv_floor(args.kv_floor or ("none" if floor_off else "auto"))
-    plain_guards = settings["guard_k"]
-    if settings["random_paths"] and settings["train_k"] and args.guard_k == "auto":
-        settings["guard_k"] = _guard_k("auto", settings["train_k"], quick, TASK_GUARD_FACTORS)
-    if settings["ideal_first"]:  # the ideal stage: the tuned paths alone, the floor, the plain guards
-        stage = {"random_paths": 0, "task_pool": 0, "kv_floor": _kv_floor(args.kv_floor or "auto"),
-                 "guard_k": plain_guards}
-        settings["ideal_stage"] = {k: v for k, v in stage.items() if v != settings[k]} or None
-    _check_budget(settings)
-    return TuneSpec(**settings)
-
-
-def _ideal_first(args: argparse.Namespace, settings: dict[str, Any]) -> int:
-    """``--ideal-first N|auto``: steps on the ideal loop before a realistic-loop tune (a curriculum; 0: none).
-
-    ``auto``: on a realistic loop without ``--init-gains``, half the method's default steps (the rest
-    of them, unless ``--iterations`` says otherwise, on the stated loop); otherwise none. Unset:
-    ``auto`` for DSAC over a stiffness range (where the curriculum with random tasks on the stated
-    loop was measured to win), else none (an ``--uncertain`` box included).
-    """
-    text = getattr(args, "ideal_first", None)
-    if text is None:  # the default: a curriculum where it was measured to win (docs/loop.md)
-        box = args.uncertain or args.uncertain_from
-        text = "auto" if _random_by_default(args) and not box else "0"
-    if text == "auto":
-        if settings["loop"] is None or settings["init_gains"]:
-            return 0
-        if args.iterations is None:
-            settings["iterations"] = 2 if settings["quick"] else DEFAULT_ITERATIONS[settings["method"]] // 2
-        return 2 if settings["quick"] else DEFAULT_ITERATIONS[settings["method"]] // 2
-    try:
-        steps = int(text)
-    except (TypeError, ValueError):
-        steps = -1
-    if steps < 0:
-        raise ValueError(f"--ideal-first takes auto or a number of steps >= 0, got {text!r}")
-    if steps and settings["loop"] is None:
-        raise ValueError("--ideal-first is a stage before a realistic loop: give the loop flags (--control-rate, ...)")
-    return steps
-
-
-def _random_by_default(args: argparse.Namespace) -> int:
-    """The default number of random tasks of a tune on the ideal loop (0 for quick runs and short horizons)."""
-    if args.quick or args.duration < RANDOM_SHORTEST:
-        return 0
-    return DEFAULT_RANDOM_PATHS[args.controller]
-
-
-def _tasks(args: argparse.Namespace, loop: dict[str, Any] | None, ideal_first: int = 0) -> dict[str, int]:
-    """``--random-paths``, ``--validation``, ``--validate-every``, ``--patience``, checked.
-
-    The random tasks are on by default where they were measured to win: DSAC on the ideal loop, over a
-    stiffness range or an ``--uncertain`` box (``docs/tuning.md``), and, on a realistic loop, in the
-    curriculum's second stage (``docs/loop.md``; its ideal stage trains without them). A one-stage
-    realistic tune (an ``--uncertain`` box's default there) runs without them.
-    """
-    random = getattr(args, "random_paths", None)
-    if random is None:
-        random = _random_by_default(args) if loop is None or ideal_first else 0
-    out = {"random_paths": random, "validation_tasks": getattr(args, "validation", 0),
-           "validate_every": getattr(args, "validate_every", 5), "patience": getattr(args, "patience", 0),
-           "random_guards": getattr(args, "random_guards", 0), "task_pool": getattr(args, "task_pool", 0)}
-    for name, flag, least in (("random_paths", "--random-paths", 0), ("validation_tasks", "--validation", 0),
-                              ("validate_every", "--validate-every", 1), ("patience", "--patience", 0),
-                              ("random_guards", "--random-guards", 0), ("task_pool", "--task-pool", 0)):
-        if isinstance(out[name], bool) or not isinstance(out[name], int) or out[name] < least:
-            raise ValueError(f"{flag} must be an integer >= {least}, got {out[name]!r}")
-    if out["patience"] and not out["validation_tasks"]:
-        raise ValueError("--patience stops on the validation tasks: give --validation N as well")
-    if out["task_pool"] and not out["task_pool"] > out["random_paths"] > 0:
-        raise ValueError(f"--task-pool {out['task_pool']} draws the --random-paths tasks from a larger pool: give "
-                         f"--random-paths N >= 1 and a pool P > N (N is {out['random_paths']})")
-    if out["task_pool"] and (args.method or DEFAULT_METHOD[args.controller]) == "adam":
-        raise ValueError("--task-pool needs --method population or cmaes (the single Adam chain's backtracking "
-                         "compares losses of one fixed member set)")
-    if out["random_guards"] and (args.uncertain or args.uncertain_from):
-        raise ValueError("--random-guards sits at the softest guard stiffness: it takes a stiffness range, "
-                         "not --uncertain (whose guards are the box's corners)")
-    return out
-
-
-def _stiffness_members(args: argparse.Namespace) -> dict[str, Any]:
-    """The stiffness range and its train, held-out and guard values (``--k-range``, ``--train-k``, ...)."""
-    quick = args.quick
-    k_range = parse_k_range(args.k_range) if args.k_range else ((200.0, 500.0) if quick else DEFAULT_K_RANGE)
-    if args.train_points < 1:
-        raise ValueError(f"--train-points must be >= 1, got {args.train_points}")
-    train_k = parse_k_list(args.train_k) if args.train_k else train_stiffness(k_range, 2 if quick else
-                                                                              args.train_points)
-    eval_k = parse_k_list(args.eval_k) if args.eval_k else held_out_stiffness(k_range, 3 if quick else
-                                                                              DEFAULT_EVAL_POINTS)
-    return {"k_range": list(k_range), "train_k": train_k, "eval_k": eval_k,
-            "guard_k": _guard_k(args.guard_k, train_k, quick)}
-
-
-def _paths(args: argparse.Namespace) -> dict[str, list[str]]:
-    """The tuned paths and the held-out ones (by default each tuned path reversed, and the circle both ways)."""
-    paths = list(args.path or DEFAULT_PATHS)
-    if len(set(paths)) != len(paths):
-        raise ValueError(f"--path names a path twice: {paths}")
-    eval_paths = args.eval_path if args.eval_path is not None else default_held_out_paths(paths)
-    if args.eval_path is None and args.duration < RANDOM_SHORTEST:  # too short a horizon for a random path
-        eval_paths = [p for p in eval_paths if not p.startswith(RANDOM)]
-    eval_paths = [] if eval_paths == ["none"] else [p for p in eval_paths if p not in paths]
-    if args.quick and args.eval_path is None:
-        eval_paths = eval_paths[:1]
-    return {"paths": paths, "eval_paths": eval_paths}
-
-
-def _uncertain_members(args: argparse.Namespace) -> dict[str, Any]:
-    """With ``--uncertain`` or ``--uncertain-from``: the box and its drawn plants, replacing the stiffness lists."""
-    if args.uncertain and args.uncertain_from:
-        raise ValueError("give --uncertain or --uncertain-from, not both")
-    if not (args.uncertain or args.uncertain_from):
-        return {}
-    from .uncertainty import box_from_identification, parse_uncertain, samples
-
-    if args.train_k or args.eval_k or args.k_range or args.guard_k != "auto":
-        raise ValueError("--uncertain sets the train, guard and held-out members itself; "
-                         "drop --k-range, --train-k, --guard-k and --eval-k")
-    for name in ("train_samples", "eval_samples"):
-        if getattr(args, name) < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    out: dict[str, Any] = {}
-    if args.uncertain_from:
-        if not args.sigmas > 0:
-            raise ValueError(f"--sigmas must be > 0, got {args.sigmas}")
-        box = box_from_identification(args.uncertain_from, plant_from_option(args.plant), args.sigmas)
-        out["uncertain_from"] = {"file": args.uncertain_from, "sigmas": args.sigmas}
-    else:
-        box = parse_uncertain(args.uncertain)
-    out.update(uncertain={k: list(v) for k, v in box.items()}, train_samples=args.train_samples,
-               eval_samples=args.eval_samples, samples=samples(box, args.train_samples, args.eval_samples, args.seed),
-               train_k=None, eval_k=None, guard_k=None, k_range=None)
-    return out
-
-
-def _check_budget(settings: dict[str, Any]) -> None:
-    """The optimiser's numbers: a positive step size, budget and counts."""
-    if not settings["lr"] > 0:
-        raise ValueError(f"--lr must be > 0, got {settings['lr']}")
-    if settings["time_budget"] is not None and not settings["time_budget"] > 0:
-        raise ValueError(f"--time-budget must be > 0 seconds, got {settings['time_budget']}")
-    if not 0.0 <= settings["cvar_alpha"] < 1.0:
-        raise ValueError(f"--cvar-alpha must be in [0, 1), got {settings['cvar_alpha']}")
-    for name in ("iterations", "save_every", "checkpoint_every", "chains"):
-        if settings[name] < 1:
-            raise ValueError(f"--{name.replace('_', '-')} must be >= 1")
-    if settings["pareto"] < 0:
-        raise ValueError("--pareto must be >= 0")
-
-
-def _loop_settings(args: argparse.Namespace) -> dict[str, Any] | None:
-    """The realistic loop of the flags, as JSON-ready settings (None: the ideal loop)."""
-    from fjsac_jax.options import loop_from_args
-
-    loop, config, _ = loop_from_args(args, DT)
-    if loop is None and "control_period" not in config and not config["delay"]:
-        if args.noise_samples is not None:
-            raise ValueError("--noise-samples needs a noisy loop (--noise or --disturbance)")
-        return None
-    noisy = loop is not None and any(float(getattr(loop, n)) > 0 for n in
-                                     ("noise_pos", "noise_vel", "noise_motor_vel", "disturbance"))
-    samples = args.noise_samples if args.noise_samples is not None else (2 if noisy else 1)
-    if samples < 1:
-        raise ValueError(f"--noise-samples must be >= 1, got {samples}")
-    h = config.get("control_period") or DT
-    inertia = float(np.min(np.asarray(plant_from_option(args.plant).motor_inertias)))
-    return {"settings": None if loop is None else {k: np.asarray(v).tolist() for k, v in loop._asdict().items()},
-            "control_period": config.get("control_period"), "delay": config["delay"], "noise_samples": samples,
-            # The start's K_v: at most half the sampled motor-damping loop's limit (see _stable_start).
-            "k_v_sampling_limit": sampling_limit(config["delay"]) * inertia / h,
-            "seed": args.seed, "key_streams": {"train": [TRAIN_KEY_STREAM + i for i in range(samples)],
-                                               "guard": GUARD_KEY_STREAM, "held_out": HELD_OUT_KEY_STREAM}}
+def _flat(data: dict[str, Any]) -> dict[str, Any]:
+    """The fields of an older, flat ``run.json``'s settings, checked and completed."""
+    missing = sorted(set(_FLAT_REQUIRED) - set(data))
+    if missing:
+        raise ValueError(f"settings lack {', '.join(missing)}")
+    unknown = sorted(set(data) - set(SECTION_OF) - set(_TOP))
+    if unknown:
+        raise ValueError(f"unknown settings {', '.join(unknown)}")
+    return {**_FLAT_ADDED, **data}
 
 
 def loop_of(spec: TuneSpec):
@@ -463,23 +289,3 @@ def loop_of(spec: TuneSpec):
     if loop is None:
         return None
     return fj.loop_settings(**loop["settings"]) if loop["settings"] else fj.ideal_loop()
-
-
-def _kv_floor(text: str) -> str | float | None:
-    if text in ("auto", "none"):
-        return None if text == "none" else "auto"
-    try:
-        value = float(text)
-    except ValueError:
-        value = float("nan")
-    if not np.isfinite(value) or value <= 0:
-        raise ValueError(f"--kv-floor takes auto, none or a value > 0 [N·m·s/rad], got {text!r}")
-    return value
-
-
-def _guard_k(text: str, train: list[float], quick: bool, factors: tuple[float, float] = GUARD_FACTORS) -> list[float]:
-    if text == "none":
-        return []
-    if text != "auto":
-        return parse_k_list(text)
-    return [] if quick else [factors[0] * min(train), factors[1] * max(train)]

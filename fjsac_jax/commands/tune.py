@@ -15,25 +15,25 @@ from typing import Any
 
 import numpy as np
 
-from fjsac_jax.commands.common import command_parser, help_text
-from fjsac_jax.commands.flags import add_loop_options, add_path_option, add_plant_option
-from fjsac_jax.compilation import use_compilation_cache
-from fjsac_jax.devices import use_cpu_cores
-
-from .members import GUARD_FACTORS, TASK_GUARD_FACTORS
-from .optimizer import METHODS
-from .run import check_resumable, read_spec, tune
-from .spec import (
+from tuning.members import GUARD_FACTORS, TASK_GUARD_FACTORS
+from tuning.optimizer import METHODS
+from tuning.options import (
     DEFAULT_EVAL_POINTS,
     DEFAULT_K_RANGE,
     DEFAULT_METHOD,
-    DEFAULT_PATHS,
     DEFAULT_RANDOM_PATHS,
-    DEFAULT_TIE,
-    DEFAULT_TRAIN_POINTS,
+    OPTION_NAMES,
     UNCERTAIN_OVERSHOOT_WEIGHT,
-    spec_from_args,
+    option_default,
+    tune_spec,
 )
+from tuning.run import check_resumable, read_spec, tune
+from tuning.spec import DEFAULT_ITERATIONS, MemberSpec, ParamSpec
+
+from ..compilation import use_compilation_cache
+from ..devices import use_cpu_cores
+from .common import command_parser, help_text
+from .flags import add_loop_options, add_path_option, add_plant_option
 
 #: When this module was imported (the command's start): the first step's latency is measured from it.
 PROCESS_START = time.perf_counter()
@@ -47,80 +47,92 @@ def build_parser() -> argparse.ArgumentParser:
     _add_loss_options(p)
     _add_method_options(p)
     _add_run_options(p)
+    p.set_defaults(**{name: option_default(name) for name in OPTION_NAMES})  # declared once, on the options
     return p
+
+
+def spec_from_args(args: argparse.Namespace):
+    """The :class:`~tuning.TuneSpec` of the parsed flags (``ValueError`` naming a bad one)."""
+    return tune_spec(**{name: getattr(args, name) for name in OPTION_NAMES})
+
+
+def _d(name: str):
+    """An option's default, for its help text."""
+    return option_default(name)
 
 
 def _add_member_options(p: argparse.ArgumentParser) -> None:
     """What the gains must hold on: stiffness values or an uncertainty box, paths, the arm, the loop."""
-    p.add_argument("--controller", choices=("DSAC", "DMSAC"), default="DSAC")
-    p.add_argument("--k-range", default=None, metavar="LO:HI",
+    p.add_argument("--controller", choices=("DSAC", "DMSAC"))
+    p.add_argument("--k-range", metavar="LO:HI",
                    help=f"joint stiffness range of your arm [N·m/rad] (default {DEFAULT_K_RANGE[0]:g}:"
                    f"{DEFAULT_K_RANGE[1]:g}); the train values span it, ends included, the held-out values lie "
                    "between them")
-    p.add_argument("--train-points", type=int, default=DEFAULT_TRAIN_POINTS,
-                   help=f"train stiffness values over --k-range (default {DEFAULT_TRAIN_POINTS}, log-spaced)")
-    p.add_argument("--train-k", default=None,
+    p.add_argument("--train-points", type=int,
+                   help=f"train stiffness values over --k-range (default {_d('train_points')}, log-spaced)")
+    p.add_argument("--train-k",
                    help="explicit train stiffness values instead, 'k1,k2,...' or 'A:B:N'")
-    p.add_argument("--eval-k", default=None,
+    p.add_argument("--eval-k",
                    help=f"explicit held-out stiffness values (default: {DEFAULT_EVAL_POINTS} log-bin centres of "
                    "--k-range)")
-    add_path_option(p, multiple=True, default=DEFAULT_PATHS)
+    add_path_option(p, multiple=True, default=MemberSpec().paths)
     add_plant_option(p)
-    p.add_argument("--eval-path", action="append", default=None, metavar="PATH",
+    p.add_argument("--eval-path", action="append", metavar="PATH",
                    help="held-out path to check the gains on (repeatable; default: each tuned path reversed, the "
                    "square and the circle both ways, random:900001 and random:900002); 'none' checks the tuned "
                    "paths only")
-    p.add_argument("--guard-k", default="auto",
+    p.add_argument("--guard-k",
                    help=f"constraint-only guard stiffness values (peak torque, divergence): 'auto' = "
                    f"{GUARD_FACTORS[0]:g}*min and {GUARD_FACTORS[1]:g}*max of the train values (a stability "
                    f"margin around the range; {TASK_GUARD_FACTORS[0]:g}*min with random tasks, on their paths too), "
                    "'none', or a list")
-    p.add_argument("--uncertain", nargs="+", default=None, metavar="NAME=LO:HI",
+    p.add_argument("--uncertain", nargs="+", metavar="NAME=LO:HI",
                    help="tune robustly over several parameters at once instead of stiffness alone, e.g. "
                    "k1=150:900 k2=150:900 payload=0:2 motor_inertia=0.8:1.2 (names: k, k1, k2, payload [kg], "
                    "motor_inertia, motor_inertia1, motor_inertia2 [factor on the default]); train members by a "
                    "seeded Latin hypercube that touches every face of the box, guard members at its corners; the "
                    f"overshoot weight defaults to {UNCERTAIN_OVERSHOOT_WEIGHT:g} (--loss overshoot=W sets it)")
-    p.add_argument("--uncertain-from", default=None, metavar="identification.json",
+    p.add_argument("--uncertain-from", metavar="identification.json",
                    help="tune over what a fjsac-identify fit left uncertain: each estimate ± --sigmas standard "
                    "errors (clipped to physical values) is a range of --uncertain; use with --plant plant.json")
-    p.add_argument("--sigmas", type=float, default=3.0, help="half-width of --uncertain-from's ranges in standard "
-                   "errors (default 3)")
-    p.add_argument("--train-samples", type=int, default=8,
-                   help="train plants of --uncertain (Latin hypercube, default 8)")
-    p.add_argument("--eval-samples", type=int, default=64,
-                   help="held-out plants of --uncertain (fresh uniform sample, default 64; plus the box corners)")
-    p.add_argument("--noise-samples", type=int, default=None, metavar="N",
+    p.add_argument("--sigmas", type=float, help="half-width of --uncertain-from's ranges in standard "
+                   f"errors (default {_d('sigmas'):g})")
+    p.add_argument("--train-samples", type=int,
+                   help=f"train plants of --uncertain (Latin hypercube, default {_d('train_samples')})")
+    p.add_argument("--eval-samples", type=int,
+                   help=f"held-out plants of --uncertain (fresh uniform sample, default {_d('eval_samples')}; plus "
+                   "the box corners)")
+    p.add_argument("--noise-samples", type=int, metavar="N",
                    help="noise keys per train member on a noisy loop (common random numbers: fixed keys, so the "
                    "loss is a deterministic function of the gains; default 2 with noise or a disturbance, else 1); "
                    "the held-out check draws fresh keys")
     add_loop_options(p, seed=False)
-    p.add_argument("--ideal-first", default=None, metavar="N|auto", help=IDEAL_FIRST_HELP)
+    p.add_argument("--ideal-first", metavar="N|auto", help=IDEAL_FIRST_HELP)
 
 
 def _add_task_options(p: argparse.ArgumentParser) -> None:
     """Random tasks besides the grid: train tasks, constraint-only guards, validation tasks."""
-    p.add_argument("--random-paths", type=int, default=None, metavar="N",
+    p.add_argument("--random-paths", type=int, metavar="N",
                    help="train also on N random tasks: random polylines of the square's family (random:SEED, "
                    "3-5 corners of 20-160 degrees either way over 60 s, at the square's speed) each at a stiffness "
                    "drawn from --k-range, with a guard copy at the softer guard stiffness (with --uncertain: a point "
                    f"of the box, no guard copy); default {DEFAULT_RANDOM_PATHS['DSAC']} for DSAC on the ideal loop (a "
                    "stiffness range or a box) and in a realistic loop's curriculum (its stage on the loop), else 0")
-    p.add_argument("--random-guards", type=int, default=0, metavar="N",
+    p.add_argument("--random-guards", type=int, metavar="N",
                    help="N random paths (drawn as --random-paths draws them) at the softest guard stiffness that "
                    "enter only the constraints (divergence, peak torque): a margin on other corners without "
                    "training on them (default 0)")
     pool = ("draw the --random-paths tasks afresh every step from a pool of P tasks (P > N; a stochastic loss, "
             "each step on another draw; with --validation the validation tasks choose the returned step, else the "
             "last step's best point is returned); default 0: the N tasks are fixed for the whole run")
-    p.add_argument("--task-pool", type=int, default=0, metavar="P", help=pool)
-    p.add_argument("--validation", type=int, default=0, metavar="N",
+    p.add_argument("--task-pool", type=int, metavar="P", help=pool)
+    p.add_argument("--validation", type=int, metavar="N",
                    help="select the returned gains on N validation tasks drawn the same way from streams of their "
                    "own (never a train or held-out task), checked every --validate-every steps; default 0: the "
                    "best train loss is returned")
-    p.add_argument("--validate-every", type=int, default=5, metavar="STEPS",
-                   help="steps between validation checks (default 5)")
-    p.add_argument("--patience", type=int, default=0, metavar="CHECKS",
+    p.add_argument("--validate-every", type=int, metavar="STEPS",
+                   help=f"steps between validation checks (default {_d('validate_every')})")
+    p.add_argument("--patience", type=int, metavar="CHECKS",
                    help="stop after this many validation checks without improvement (default 0: never)")
 
 
@@ -133,45 +145,49 @@ IDEAL_FIRST_HELP = ("on a realistic loop, tune N steps on the ideal loop first (
 
 def _add_loss_options(p: argparse.ArgumentParser) -> None:
     """The loss: requirements, weights and the aggregation over the members."""
-    p.add_argument("--require", action="append", default=[], metavar="NAME=LIMIT",
+    p.add_argument("--require", action="append", metavar="NAME=LIMIT",
                    help="your requirements, checked on every path: NAME=0.1x (a ratio to the paper gains) or "
                    "NAME=VALUE (mm; N·m for torque; mrad for deflection); names: overshoot model_error "
                    "path_error oscillation torque deflection, e.g. --require overshoot=0.1x,torque=30")
-    p.add_argument("--loss", action="append", default=[], metavar="NAME=W",
+    p.add_argument("--loss", action="append", metavar="NAME=W",
                    help="loss weights, e.g. --loss overshoot=1,peak_torque=50 (repeatable); names: "
                    "overshoot tracking path oscillation effort peak_torque divergence torque_limit")
-    p.add_argument("--aggregate", choices=("mean", "softmax", "cvar"), default="cvar",
-                   help="robust aggregation over the train members (default cvar)")
-    p.add_argument("--cvar-alpha", type=float, default=0.6,
-                   help="CVaR level (default 0.6: the mean of the worst 40 %% of the train members)")
-    p.add_argument("--softmax-temperature", type=float, default=10.0)
+    p.add_argument("--aggregate", choices=("mean", "softmax", "cvar"),
+                   help=f"robust aggregation over the train members (default {_d('aggregate')})")
+    p.add_argument("--cvar-alpha", type=float,
+                   help=f"CVaR level (default {_d('cvar_alpha'):g}: the mean of the worst "
+                   f"{100 * (1 - _d('cvar_alpha')):.0f} %% of the train members)")
+    p.add_argument("--softmax-temperature", type=float, help="sharpness of --aggregate softmax (default %(default)s)")
 
 
 def _add_method_options(p: argparse.ArgumentParser) -> None:
     """The optimiser, its budget and the gains it may move (parametrisation and bounds)."""
-    p.add_argument("--method", choices=METHODS, default=None,
+    p.add_argument("--method", choices=METHODS,
                    help="'population': Adam chains on gradients through the simulator, vmapped in one update; "
                    "'adam': one chain with backtracking; 'cmaes': pycma's CMA-ES, each generation one vmapped "
                    "batch (needs the compare extra); default: "
                    f"{', '.join(f'{c}: {m}' for c, m in DEFAULT_METHOD.items())}")
-    p.add_argument("--chains", type=int, default=4, help="chains of the population method (default 4)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the population's jitter, CMA-ES and the samples")
-    p.add_argument("--iterations", type=int, default=None,
-                   help="optimiser steps (default: population 60, adam 120, cmaes 150 generations)")
-    p.add_argument("--time-budget", type=float, default=None, metavar="SECONDS",
+    p.add_argument("--chains", type=int, help=f"chains of the population method (default {_d('chains')})")
+    p.add_argument("--seed", type=int, 
+                   help="seed of the population's jitter, CMA-ES, the samples, the random tasks and the loop's "
+                   "draws (default %(default)s)")
+    p.add_argument("--iterations", type=int,
+                   help="optimiser steps (default: " + ", ".join(f"{m} {n}" for m, n in DEFAULT_ITERATIONS.items())
+                   + " generations)")
+    p.add_argument("--time-budget", type=float, metavar="SECONDS",
                    help="stop tuning after this many seconds (compilation included)")
-    p.add_argument("--lr", type=float, default=None,
+    p.add_argument("--lr", type=float,
                    help="peak learning rate in log-gain units (population 0.6, adam 0.2); CMA-ES: initial σ (0.3)")
     p.add_argument("--init-gains", help="start from this gains JSON (default: the paper's)")
-    p.add_argument("--tune", nargs="*", default=None,
+    p.add_argument("--tune", nargs="*",
                    help="gain fields/entries to tune (default all), e.g. gamma_pe sigma_e k_v")
-    p.add_argument("--freeze", nargs="*", default=[], help="gain fields/entries to keep fixed")
-    p.add_argument("--tie", nargs="*", default=None, choices=("axes", "joints"),
+    p.add_argument("--freeze", nargs="*", help="gain fields/entries to keep fixed")
+    p.add_argument("--tie", nargs="*", choices=("axes", "joints"),
                    help="tie the x and y entries of every gain ('axes', as the paper's gains are) and/or the two "
-                   f"joints' K_v ('joints'); default: {' '.join(DEFAULT_TIE) or 'none'}; --tie with no value "
+                   f"joints' K_v ('joints'); default: {' '.join(ParamSpec().tie) or 'none'}; --tie with no value "
                    "ties nothing")
-    p.add_argument("--span", type=float, default=20.0, help="bounds [start/span, start*span] per gain")
-    p.add_argument("--kv-floor", default=None, metavar="auto|none|K",
+    p.add_argument("--span", type=float, help="bounds [start/span, start*span] per gain (default %(default)s)")
+    p.add_argument("--kv-floor", metavar="auto|none|K",
                    help="lowest joint damping K_v the tuner may reach [N·m·s/rad]: 'auto' keeps the motor-damping "
                    "rate K_v/J_m >= 150 1/s for DSAC, 80 1/s for DMSAC (K_v >= 15 and 8 on the SPEC arm), 'none' "
                    "leaves only --span, or a value; default: none with random tasks on the ideal loop (--random-paths: "
@@ -180,11 +196,11 @@ def _add_method_options(p: argparse.ArgumentParser) -> None:
 
 def _add_run_options(p: argparse.ArgumentParser) -> None:
     """The horizon, checkpoints, outputs and devices."""
-    p.add_argument("--save-every", type=int, default=10, help="loss sampling: every n-th step (default 10)")
-    p.add_argument("--duration", type=float, default=60.0, help="horizon in s")
-    p.add_argument("--beta", type=float, default=0.0, help="reference-model velocity feed-in")
-    p.add_argument("--checkpoint-every", type=int, default=5)
-    p.add_argument("--pareto", type=int, default=0, metavar="N",
+    p.add_argument("--save-every", type=int, help=f"loss sampling: every n-th step (default {_d('save_every')})")
+    p.add_argument("--duration", type=float, help="horizon in s (default %(default)s)")
+    p.add_argument("--beta", type=float, help="reference-model velocity feed-in (default %(default)s)")
+    p.add_argument("--checkpoint-every", type=int, help="steps between checkpoints (default %(default)s)")
+    p.add_argument("--pareto", type=int, metavar="N",
                    help="run N tunings over the torque-penalty weight and plot the front")
     p.add_argument("--resume", action="store_true", help="continue the run saved in --out")
     p.add_argument("--cpu-devices", type=int, default=0, metavar="N",
@@ -204,7 +220,7 @@ _PRINTED = (("worst_overshoot", "worst corner overshoot", 1e3, "mm"),
 
 
 def _print_summary(evaluation: dict[str, Any]) -> None:
-    from .evaluate import requirement_text
+    from tuning.evaluate import requirement_text
 
     held = evaluation["held_out"]
     n = len(evaluation["stiffness"])
