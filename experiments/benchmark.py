@@ -300,7 +300,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     import fjsac_jax as fj
     from fjsac_jax.files import write_json_atomic
     from fjsac_jax.numpy_reference import reference_simulate
-    from fjsac_jax.simulate import TRACE_COUNT  # noqa: F401  (imported to warm the module)
 
     quick = args.quick
     duration = 3.0 if quick else 60.0  # 3 s: a whole number of steps for every dt in the accuracy table

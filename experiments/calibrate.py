@@ -62,7 +62,8 @@ def make_residuals(duration: float, window: float, fit_beta: bool, save_every: i
 
     import fjsac_jax as fj
     from fjsac_jax.reference_model import ReferenceModel
-    from fjsac_jax.simulate import rollout_batch, static_config
+    from fjsac_jax.simulate import rollout_batch
+    from fjsac_jax.system import System, static_config
     from tuning.losses import soft_corner_overshoots
 
     traj = fj.square_trajectory()
@@ -86,8 +87,9 @@ def make_residuals(duration: float, window: float, fit_beta: bool, save_every: i
             ks = jnp.array([[k, k] for _, k in members])
             plants = jax.tree_util.tree_map(lambda a: jnp.broadcast_to(a, (len(members), *jnp.shape(a))),
                                             base._replace(link_masses=masses, motor_inertias=inertias))
-            r = rollout_batch(plants._replace(stiffness=ks), fj.paper_gains(controller), ref, traj, cfg.dt,
-                              cfg.divergence_bound, static_config(cfg, remat=True, plant=base))
+            system = System(plants._replace(stiffness=ks), fj.paper_gains(controller), ref, traj, cfg.dt,
+                            cfg.divergence_bound)
+            r = rollout_batch(system, static_config(cfg, remat=True, plant=base))
             over = jax.vmap(lambda r: soft_corner_overshoots(r, overshoot_window=window))(r)
             for i, (row, _) in enumerate(members):
                 rows[row] = over[i]

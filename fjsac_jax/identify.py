@@ -55,7 +55,8 @@ from .named import (
 )
 from .params import PlantParams, validate_plant
 from .reference_model import reference_from_config
-from .simulate import prepare, rollout, static_config
+from .simulate import prepare, rollout
+from .system import System, static_config
 from .trajectory import Trajectory
 
 #: What ``--fit`` can name: what it is and its unit in the results (:data:`fjsac_jax.named.PARAMETERS`).
@@ -176,7 +177,7 @@ def make_problem(base: PlantParams, names: list[str], log: RunLog, gains: Gains,
 
     def columns(u):
         plant = plant_with(base, names, from_internal(names, u))
-        r = rollout(plant, gains, reference, trajectory, config.dt, config.divergence_bound, static, settings)
+        r = rollout(System(plant, gains, reference, trajectory, config.dt, config.divergence_bound, settings), static)
         return simulated_columns(r, replay), r.diverged
 
     return Problem(names, base, replay, jax.jit(columns), jax.jit(_forward_jacobian(columns)),

@@ -10,7 +10,6 @@ global devices of several hosts after ``jax.distributed.initialize()``.
 
 from __future__ import annotations
 
-import functools
 import time
 from collections.abc import Callable, Mapping
 from typing import NamedTuple
@@ -26,8 +25,11 @@ from .loop import LoopSettings, ideal_loop, is_ideal, validate_loop
 from .metrics import Metrics, empty_stats, finalize_stats, merge_stats, metric_stats
 from .params import PlantParams
 from .reference_model import ReferenceModel
+from .scan import run_loop
 from .scenario import Scenario, as_scenario
-from .simulate import _loop_inputs, prepare, prepare_batch, row_field, run_loop, static_config
+from .simulate import _loop_inputs, prepare, prepare_batch
+from .steps import row_field
+from .system import Layout, System, static_config
 from .trajectory import Trajectory, is_batched
 
 
@@ -52,38 +54,24 @@ def _time_chunk(num_steps: int, requested: int, multiple: int = 1) -> int:
     return next(size for size in range(largest, 0, -multiple) if num_steps % size == 0)  # ends at `multiple`
 
 
-def sweep_batch(
-    plants: PlantParams,
-    gains: Gains,
-    reference: ReferenceModel,
-    trajectory: Trajectory,
-    dt: jax.Array,
-    bound: jax.Array,
-    static,
-    time_chunk: int,
-    num_chunks: int,
-    gains_batched: bool = False,
-    loop=None,
-    key=None,
-):
+def sweep_batch(system: System, static, time_chunk: int, num_chunks: int, gains_batched: bool = False, key=None):
     """Metrics of a batch of closed-loop runs, reduced chunk by chunk inside the scan.
 
-    The batch runs batch-last inside the scan (see :func:`fjsac_jax.simulate.run_loop`);
-    the metrics of each time chunk are vmapped over the members and merged.
+    The batch (``system``'s plants leading with B, and its gains, path and loop where batched)
+    runs batch-last inside the scan (see :func:`fjsac_jax.simulate.run_loop`); the metrics of
+    each time chunk are vmapped over the members and merged.
     """
-    paths = -1 if is_batched(trajectory) else None
-    plants, gains, reference, trajectory, dt, bound, states = prepare_batch(
-        plants, gains, reference, trajectory, dt, bound, static, gains_batched
-    )
+    paths = -1 if is_batched(system.trajectory) else None
+    system, states = prepare_batch(system, static, gains_batched)
+    trajectory = system.trajectory
     stats_of = jax.vmap(metric_stats, in_axes=(None, -1, -1, paths, -1, -1, paths), out_axes=-1)
-    loop, key = _loop_inputs(loop, key, static, states.diverged.shape[-1])
+    loop, key = _loop_inputs(system.loop, key, static, states.diverged.shape[-1])
+    system = system._replace(loop=loop)
+    layout = Layout(True, gains_batched, paths is not None)
 
     def chunk(carry, index):
         states, stats = carry
-        states, t, u_m, packed = run_loop(
-            plants, gains, reference, trajectory, dt, bound, states, static, time_chunk, index * time_chunk,
-            batched=True, gains_batched=gains_batched, paths_batched=paths is not None, loop=loop, key=key,
-        )
+        states, t, u_m, packed = run_loop(system, states, static, time_chunk, index * time_chunk, layout, key)
         y, y_m = row_field(packed, "y")[:, :2], row_field(packed, "y_m")[:, :2]
         deflection = row_field(packed, "q") - row_field(packed, "q_m")
         block = stats_of(t, y, y_m, u_m[:, :2], row_field(packed, "tau"), deflection, trajectory)
@@ -98,11 +86,7 @@ def sweep_batch(
     return metrics, final.diverged_time
 
 
-@functools.partial(jax.jit, static_argnames=("static", "time_chunk", "num_chunks", "gains_batched"))
-def _sweep_chunk(plants, gains, reference, trajectory, dt, bound, static, time_chunk, num_chunks, gains_batched,
-                 loop=None, key=None):
-    return sweep_batch(plants, gains, reference, trajectory, dt, bound, static, time_chunk, num_chunks,
-                       gains_batched, loop, key)
+_sweep_chunk = jax.jit(sweep_batch, static_argnames=("static", "time_chunk", "num_chunks", "gains_batched"))
 
 
 def device_mesh(devices=None) -> Mesh:
@@ -226,9 +210,9 @@ def sweep(
             chunk_loop = chunk_key = None
             if static.realistic:  # per-member loops and keys (a Scenario's), or the ideal loop's
                 chunk_loop, chunk_key = _chunk_loop(loop, key, total, idx, shard)
-            m, dtime = _sweep_chunk(chunk_plants, chunk_gains, reference, chunk_paths, config.dt,
-                                    config.divergence_bound, static, tc, config.num_steps // tc, gains_batched,
-                                    chunk_loop, chunk_key)
+            system = System(chunk_plants, chunk_gains, reference, chunk_paths, config.dt, config.divergence_bound,
+                            chunk_loop)
+            m, dtime = _sweep_chunk(system, static, tc, config.num_steps // tc, gains_batched, chunk_key)
             m, dtime = _gather((m, dtime))
             keep = chunk.stop - chunk.start
             m, dtime = _take(m, slice(0, keep)), np.asarray(dtime[:keep])

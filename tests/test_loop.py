@@ -10,8 +10,9 @@ import pytest
 import fjsac_jax as fj
 from fjsac_jax.loop import LoopSettings
 from fjsac_jax.numpy_reference import reference_simulate
-from fjsac_jax.simulate import _rollout_jit, prepare, static_config
+from fjsac_jax.simulate import _rollout_jit, prepare
 from fjsac_jax.stability import sampling_limit
+from fjsac_jax.system import System, static_config
 from tuning.run import stable_start
 
 from .conftest import EXACT_TOL, REFERENCE_TOL
@@ -99,8 +100,8 @@ def test_the_realistic_step_with_everything_off_is_the_ideal_step():
     for name in ("y", "y_m", "tau", "q", "q_m"):
         np.testing.assert_array_equal(np.asarray(getattr(off, name)), np.asarray(getattr(ideal, name)), name)
     fj_plant, fj_gains, trajectory, reference = prepare(plant, gains, config, None, None)
-    forced = _rollout_jit(fj_plant, fj_gains, reference, trajectory, config.dt, config.divergence_bound,
-                          static_config(config, realistic=True), fj.ideal_loop(), jax.random.PRNGKey(0))
+    system = System(fj_plant, fj_gains, reference, trajectory, config.dt, config.divergence_bound, fj.ideal_loop())
+    forced = _rollout_jit(system, static_config(config, realistic=True), jax.random.PRNGKey(0))
     for name in ("y", "y_m", "tau", "q", "q_m"):
         np.testing.assert_allclose(np.asarray(getattr(forced, name)), np.asarray(getattr(ideal, name)),
                                    atol=EXACT_TOL, rtol=0, err_msg=name)
@@ -306,6 +307,7 @@ def test_the_draws_are_standard_normal_independent_and_held():
 def test_recording_and_batching_do_not_change_a_sampled_run(monkeypatch):
     """Rows every 7th step (control every 2nd, a horizon that ends mid-period), small draw chunks, a batch."""
     sim = importlib.import_module("fjsac_jax.simulate")  # the module (fj.simulate is the function)
+    scan = importlib.import_module("fjsac_jax.scan")
 
     settings = fj.loop_settings(**NOISE, **DIST, torque_limit=[4.0, 2.0])
     gains = fj.paper_gains()._replace(k_v=40.0)
@@ -313,11 +315,11 @@ def test_recording_and_batching_do_not_change_a_sampled_run(monkeypatch):
     sparse = every.replace(save_every=7)
     keys = jnp.stack([jax.random.PRNGKey(5), jax.random.PRNGKey(6)])
     full = fj.simulate(fj.default_plant(K), gains, every, loop=settings, key=keys[0])
-    monkeypatch.setattr(sim, "DRAW_BUDGET", 6)  # draws made 6 steps at a time: a fresh program
+    monkeypatch.setattr(scan, "DRAW_BUDGET", 6)  # draws made 6 steps at a time: a fresh program
     p, g, trajectory, reference = prepare(fj.default_plant(K), gains, sparse, None, None)
     fresh = jax.jit(sim.rollout, static_argnames=("static",))
-    decimated = fresh(p, g, reference, trajectory, sparse.dt, sparse.divergence_bound, static_config(sparse),
-                      settings, keys[0])
+    decimated = fresh(System(p, g, reference, trajectory, sparse.dt, sparse.divergence_bound, settings),
+                      static_config(sparse), keys[0])
     monkeypatch.undo()
     batch = fj.simulate_batch(fj.plant_batch(stiffness=[K, 2 * K]), gains, sparse, loop=settings, key=keys)
     assert full.y.shape == (301, 4) and decimated.y.shape == (43, 4)

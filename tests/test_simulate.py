@@ -2,8 +2,8 @@ import numpy as np
 import pytest
 
 import fjsac_jax as fj
+from fjsac_jax.compilation import count_compilations
 from fjsac_jax.numpy_reference import reference_overshoots, reference_simulate
-from fjsac_jax.simulate import TRACE_COUNT
 
 from .conftest import REFERENCE_TOL
 
@@ -77,12 +77,13 @@ def test_vmap_batch_equals_loop_of_single_runs():
 def test_changing_numbers_does_not_retrace():
     g = fj.paper_gains()
     fj.simulate(fj.default_plant(500.0), g, SHORT)
-    before = TRACE_COUNT[0]
-    fj.simulate(fj.default_plant(321.0), g._replace(gamma_pe=g.gamma_pe * 1.1), SHORT)
-    fj.simulate(fj.default_plant([250.0, 600.0]), g._replace(k_v=np.array([90.0, 100.0])), SHORT.replace(beta=1.0))
-    assert TRACE_COUNT[0] == before
-    fj.simulate(fj.default_plant(500.0), g, SHORT.replace(duration=2.0))  # new shape: must trace
-    assert TRACE_COUNT[0] == before + 1
+    with count_compilations() as counts:
+        fj.simulate(fj.default_plant(321.0), g._replace(gamma_pe=g.gamma_pe * 1.1), SHORT)
+        fj.simulate(fj.default_plant([250.0, 600.0]), g._replace(k_v=np.array([90.0, 100.0])), SHORT.replace(beta=1.0))
+    assert counts["rollout"] == 0
+    with count_compilations() as counts:
+        fj.simulate(fj.default_plant(500.0), g, SHORT.replace(duration=2.0))  # new shape: must trace
+    assert counts["rollout"] == 1
 
 
 def test_diverging_member_is_flagged_and_does_not_poison_batch():

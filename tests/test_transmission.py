@@ -16,7 +16,8 @@ from fjsac_jax.dynamics import plant_derivative, rk4_step, total_energy
 from fjsac_jax.logs import save_log
 from fjsac_jax.numpy_reference import reference_simulate
 from fjsac_jax.params import is_lossless
-from fjsac_jax.simulate import _rollout_jit, prepare, static_config
+from fjsac_jax.simulate import _rollout_jit, prepare
+from fjsac_jax.system import System, static_config
 
 from .conftest import REFERENCE_TOL
 
@@ -56,10 +57,9 @@ def test_zero_terms_are_spec_1_exactly_with_or_without_the_terms_in_the_program(
     assert is_lossless(plant) and not is_lossless(_arm())
     config = fj.SimConfig(duration=1.0)
     plant_, gains, trajectory, reference = prepare(plant, fj.paper_gains(), config, None, None)
-    without = _rollout_jit(plant_, gains, reference, trajectory, config.dt, config.divergence_bound,
-                           static_config(config, plant=plant_))
-    kept = _rollout_jit(plant_, gains, reference, trajectory, config.dt, config.divergence_bound,
-                        static_config(config))
+    system = System(plant_, gains, reference, trajectory, config.dt, config.divergence_bound)
+    without = _rollout_jit(system, static_config(config, plant=plant_))
+    kept = _rollout_jit(system, static_config(config))
     assert not static_config(config, plant=plant_).losses and static_config(config).losses
     for name in ("y", "q_m", "tau"):
         np.testing.assert_array_equal(np.asarray(getattr(without, name)), np.asarray(getattr(kept, name)))

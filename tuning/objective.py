@@ -16,8 +16,9 @@ from fjsac_jax.loop import is_ideal
 from fjsac_jax.params import PlantParams, validate_plant
 from fjsac_jax.reference_model import reference_from_config
 from fjsac_jax.scenario import Scenario, as_scenario, concat_scenarios, scenario_size, take_members
-from fjsac_jax.simulate import rollout_batch, static_config
+from fjsac_jax.simulate import rollout_batch
 from fjsac_jax.sweep import device_mesh
+from fjsac_jax.system import System, static_config
 from fjsac_jax.trajectory import Trajectory, is_batched, validate_trajectory
 
 from .aggregate import aggregate
@@ -252,8 +253,9 @@ def _batch_terms(parametrization: GainParametrization, every: Scenario, static, 
     paths_batched = is_batched(every.trajectory)
 
     def local_terms(gains, members_, torque_scale_):
-        r = rollout_batch(members_.plant, gains, ref_model, members_.trajectory, config.dt,
-                          config.divergence_bound, static, loop=members_.loop, key=members_.key)
+        system = System(members_.plant, gains, ref_model, members_.trajectory, config.dt, config.divergence_bound,
+                        members_.loop)
+        r = rollout_batch(system, static, key=members_.key)
         return jax.vmap(loss_terms)(r, torque_scale_)
 
     if n_dev > 1:
