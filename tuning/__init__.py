@@ -1,6 +1,7 @@
 """Gradient-based tuning of the DSAC / DMSAC adaptation gains (Optax).
 
-``tuning.tune(tuning.tune_spec(...), out)`` is what ``fjsac-tune`` runs; :class:`TuneSpec` is one run, complete.
+``tuning.tune(tuning.tune_spec(...), out)`` and ``tuning.write_report`` are what ``fjsac-tune`` runs;
+:class:`TuneSpec` is one run, complete.
 """
 
 from .aggregate import aggregate as aggregate
@@ -21,6 +22,7 @@ from .parametrization import joint_damping_floor as joint_damping_floor
 from .parametrization import make_parametrization as make_parametrization
 from .run import TuneOutcome as TuneOutcome
 from .run import tune as tune
+from .run import write_report as write_report
 from .spec import Curriculum as Curriculum
 from .spec import LossSpec as LossSpec
 from .spec import MemberSpec as MemberSpec

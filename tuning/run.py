@@ -107,16 +107,16 @@ class TuneOutcome(NamedTuple):
     evaluation: dict[str, Any]  # evaluation.json
     result: Any  # tuning.TuneResult (history, best loss)
     out: Path
+    setup: TuneSetup  # the members, the start and the parametrisation it was tuned with
 
 
 def tune(spec: TuneSpec, out: str | Path, resume: bool = False, started: float | None = None) -> TuneOutcome:
-    """Run ``spec``: tune, check the gains held out, write every output file into ``out``.
+    """Run ``spec``: tune and check the gains held out; :func:`write_report` then writes the report.
 
-    Writes ``run.json`` first (``spec.to_json()`` and the whole loss), then ``gains.json``,
-    ``history.json`` and a checkpoint as it goes, and at the end ``evaluation.json``,
-    ``evaluation.md`` and ``tuning.png`` (and the Pareto runs). ``resume`` continues from the
-    checkpoint in ``out``; ``started`` is the ``time.perf_counter()`` the first step's latency
-    is reported from (default: now).
+    What a run must not lose is saved in ``out`` as it goes: ``run.json`` first (``spec.to_json()``
+    and the whole loss), then ``gains.json``, ``history.json`` and a checkpoint, at the end
+    ``evaluation.json`` (and the Pareto runs). ``resume`` continues from the checkpoint in ``out``;
+    ``started`` is the ``time.perf_counter()`` the first step's latency is reported from (default: now).
 
     Raises:
         KeyboardInterrupt: after saving the best gains so far (continue with ``resume=True``).
@@ -145,14 +145,20 @@ def tune(spec: TuneSpec, out: str | Path, resume: bool = False, started: float |
     evaluation["plant"] = arm
     evaluation["compilation_cache"] = _cache_dir()
     write_json_atomic(out / "evaluation.json", evaluation)
+    if spec.optimiser.pareto:
+        _pareto(out, spec, objective, s.param, LossWeights(**spec.loss.weights), s.members, s.init,
+                s.config.replace(save_every=1))
+    return TuneOutcome(spec, tuned, evaluation, result, out, s)
+
+
+def write_report(outcome: TuneOutcome) -> None:
+    """The report of a finished run for people: ``evaluation.md`` and ``tuning.png`` in its folder."""
     from .evaluate import write_evaluation_markdown
 
-    write_evaluation_markdown(out / "evaluation.md", evaluation, s.init, tuned)
-    eval_config = s.config.replace(save_every=1)
-    _plot(out, spec, s.members, evaluation, result, s.init, tuned, eval_config)
-    if spec.optimiser.pareto:
-        _pareto(out, spec, objective, s.param, LossWeights(**spec.loss.weights), s.members, s.init, eval_config)
-    return TuneOutcome(spec, tuned, evaluation, result, out)
+    s = outcome.setup
+    write_evaluation_markdown(outcome.out / "evaluation.md", outcome.evaluation, s.init, outcome.gains)
+    _plot(outcome.out, outcome.spec, s.members, outcome.evaluation, outcome.result, s.init, outcome.gains,
+          s.config.replace(save_every=1))
 
 
 def train_objective(spec: TuneSpec, s: TuneSetup):

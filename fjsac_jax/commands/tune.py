@@ -27,7 +27,7 @@ from tuning.options import (
     option_default,
     tune_spec,
 )
-from tuning.run import check_resumable, read_spec, tune
+from tuning.run import check_resumable, read_spec, tune, write_report
 from tuning.spec import DEFAULT_ITERATIONS, MemberSpec, ParamSpec
 
 from ..compilation import use_compilation_cache
@@ -277,7 +277,9 @@ def main(argv: list[str] | None = None) -> int:
             check_resumable(out, spec)
             if args.iterations is not None:
                 spec = spec.replace(iterations=args.iterations)
-        evaluation = tune(spec, out, args.resume, started=PROCESS_START).evaluation
+        outcome = tune(spec, out, args.resume, started=PROCESS_START)
+        write_report(outcome)
+        evaluation = outcome.evaluation
     except ValueError as exc:
         print(f"fjsac-tune: error: {exc}", file=sys.stderr)
         return 2
