@@ -24,7 +24,6 @@ jax.config.update("jax_enable_x64", True)
 import fjsac_jax as fj  # noqa: E402
 from fjsac_jax.commands.simulate import controller_positions  # noqa: E402
 from fjsac_jax.identify import (  # noqa: E402
-    ReplayLoop,
     equation_error_start,
     fit,
     make_problem,
@@ -82,7 +81,8 @@ def shoot(log, window_s=WINDOW_S):
 
 def _replay_loop(loop):
     period, delay, settings = loop
-    return ReplayLoop(period, delay, None if settings is None else (settings["torque_limit"],) * 2)
+    return fj.LoopSpec(period, delay, settings=None if settings is None else
+                       fj.loop_settings(torque_limit=settings["torque_limit"]))
 
 
 def replay(log, gains, loop, start=None):

@@ -21,7 +21,6 @@ from fjsac_jax.commands.flags import (
     loop_from_args,
     plant_from_option,
 )
-from fjsac_jax.loop import describe_loop
 
 from .common import PAPER_CASES, PAPER_OVERSHOOTS
 
@@ -41,23 +40,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run_cases(
     beta: float, dt: float, duration: float, record_gains: bool = True, plant=None, trajectory=None,
-    loop=None, loop_config: dict | None = None, key=None,
+    loop=None, key=None,
 ) -> dict[str, Any]:
     """Simulate the four cases; returns ``{stem: (rollout, metrics dict)}``.
 
     ``plant`` (default: the SPEC §1 defaults) has its stiffness replaced per case;
-    ``trajectory`` is the desired path (default: the paper's square); ``loop``, ``loop_config``
-    (``control_period``, ``delay``) and ``key`` put the cases on a realistic loop.
+    ``trajectory`` is the desired path (default: the paper's square); ``loop`` (a
+    :class:`fjsac_jax.LoopSpec`) and ``key`` put the cases on a realistic loop.
     """
     import fjsac_jax as fj
 
     base = plant if plant is not None else fj.default_plant()
+    loop = loop if loop is not None else fj.LoopSpec()
     out = {}
     for _fig, controller, k, stem in PAPER_CASES:
-        cfg = fj.SimConfig(dt=dt, duration=duration, beta=beta, controller=controller, record_gains=record_gains,
-                           **(loop_config or {}))
+        cfg = loop.config(fj.SimConfig(dt=dt, duration=duration, beta=beta, controller=controller,
+                                       record_gains=record_gains))
         case_plant = base._replace(stiffness=np.array([k, k]))
-        r = fj.simulate(case_plant, fj.paper_gains(controller), cfg, trajectory=trajectory, loop=loop, key=key)
+        r = fj.simulate(case_plant, fj.paper_gains(controller), cfg, trajectory=trajectory, loop=loop.settings,
+                        key=key)
         out[stem] = (r, fj.metrics_to_dict(fj.compute_metrics(r)))
     return out
 
@@ -217,12 +218,12 @@ def run(out: Path, beta: float, dt: float, duration: float, beta_one: bool,
 
     plant = plant_from_option(plant_file)
     trajectory = fj.path_from_option(path, duration, plant)
-    loop, loop_config, key = loop_from_args(loop_args, dt) if loop_args is not None else (None, {}, None)
-    loop_text = describe_loop(loop, loop_config.get("control_period"), loop_config.get("delay", 0), dt)
+    loop, key = loop_from_args(loop_args, dt) if loop_args is not None else (fj.LoopSpec(), None)
+    loop_text = loop.describe(dt)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     log(f"four paper cases, beta = {beta:g}, path = {path}, {loop_text}")
-    kw = dict(plant=plant, trajectory=trajectory, loop=loop, loop_config=loop_config, key=key)
+    kw = dict(plant=plant, trajectory=trajectory, loop=loop, key=key)
     main = run_cases(beta, dt, duration, **kw)
     second = None
     if beta_one and beta != 1.0:

@@ -21,6 +21,7 @@ from .gains import paper_gains as paper_gains
 from .gains import save_gains as save_gains
 from .gains import validate_gains as validate_gains
 from .loop import LoopSettings as LoopSettings
+from .loop import LoopSpec as LoopSpec
 from .loop import ideal_loop as ideal_loop
 from .loop import loop_draws as loop_draws
 from .loop import loop_settings as loop_settings

@@ -26,8 +26,10 @@ from typing import Any
 
 import numpy as np
 
+from .config import SimConfig
 from .files import write_text_atomic
 from .gains import FEEDFORWARD_FIELDS, Gains, check_controller
+from .loop import LoopSpec
 from .params import PlantParams
 from .stability import sampling_limit
 
@@ -547,10 +549,10 @@ def provenance(gains_file: str | os.PathLike[str], run: dict[str, Any] | None) -
            "fjsac_jax": __version__, "date": datetime.date.today().isoformat()}
     if run is not None:
         settings = _run_settings(run)
-        loop = settings.get("loop")
-        where = "ideal loop (SPEC §6)" if not loop else (
-            f"sampled loop, {1.0 / loop['control_period']:.6g} Hz, {loop.get('delay', 0)} period(s) of delay, "
-            f"noise and limits {json.dumps(loop.get('settings', {}))}")
+        loop = LoopSpec.from_json(settings.get("loop"))
+        where = "ideal loop (SPEC §6)" if loop.ideal else (
+            f"sampled loop, {1.0 / (loop.control_period or SimConfig().dt):.6g} Hz, {loop.delay} period(s) of "
+            f"delay, noise and limits {json.dumps(loop.to_json()['settings'] or {})}")
         paths = ", ".join(settings.get("paths", []) or [])
         out["tuned_on"] = f"{where}; paths {paths or 'square'} (run.json next to the gains)"
     return out
@@ -578,11 +580,11 @@ def spec_defaults_from_run(run: dict[str, Any] | None) -> dict[str, Any]:
     out: dict[str, Any] = {}
     if "beta" in settings:
         out["beta"] = float(settings["beta"])
-    loop = settings.get("loop")
-    if loop:
-        out["control_period"] = float(loop["control_period"])
-        out["delay"] = int(loop.get("delay", 0))
-        limit = loop.get("settings", {}).get("torque_limit")
-        if limit is not None:
-            out["torque_limit"] = tuple(float(v) for v in np.broadcast_to(np.asarray(limit, float), (2,)))
+    loop = LoopSpec.from_json(settings.get("loop"))
+    if not loop.ideal:
+        if loop.control_period is not None:
+            out["control_period"] = float(loop.control_period)
+        out["delay"] = loop.delay
+        if loop.torque_limit is not None:
+            out["torque_limit"] = loop.torque_limit
     return out

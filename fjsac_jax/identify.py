@@ -18,7 +18,7 @@ from the residuals after each stage; the standard errors are cluster-robust over
 blocks of the log (:func:`cluster_covariance`), with ``(JᵀJ)⁻¹ s²`` reported
 beside them.
 
-The replay runs the loop the log states (:class:`ReplayLoop`) but without its
+The replay runs the loop the log states (a :class:`~fjsac_jax.LoopSpec`) but without its
 noise and disturbances, so it is consistent only for a log from a loop without
 them; :mod:`fjsac_jax.shooting` is the fit for a real loop's log.
 """
@@ -39,7 +39,7 @@ from .config import SimConfig
 from .dynamics import coriolis_matrix, inverse_kinematics, mass_matrix, transmission_torque
 from .gains import Gains
 from .logs import LOG_COLUMNS, RunLog
-from .loop import loop_settings
+from .loop import LoopSpec, loop_settings
 from .named import (
     PARAMETERS,
     base_values,
@@ -106,12 +106,12 @@ class Replay(NamedTuple):
     weight: np.ndarray  # (N,) interpolation weight of the next row
 
 
-def make_replay(log: RunLog, dt: float, log_start: float = 0.0) -> Replay:
+def make_replay(log: RunLog, dt: float) -> Replay:
     """Sample indices and interpolation weights of the log's times on the simulator's rows.
 
-    ``log_start``: where on the run (and the desired path) the log's first sample sits [s].
+    The log's first sample sits at ``log.start`` on the run (and the desired path).
     """
-    pos = (log.t + log_start) / dt
+    pos = (log.t + log.start) / dt
     lower = np.floor(pos + 1e-9).astype(np.int64)
     weight = np.clip(pos - lower, 0.0, 1.0)
     weight[weight < 1e-9] = 0.0
@@ -144,36 +144,27 @@ class Problem:
     batch_columns: Callable  # (B, P) u -> ((B, N, C), (B,) diverged), for black-box methods
 
 
-class ReplayLoop(NamedTuple):
-    """The loop the logged run ran, as the closed-loop replay needs it (the ideal loop by default)."""
-
-    control_period: float | None = None  # the controller's period [s]; None: every step
-    delay: int = 0  # measurement delay in control periods
-    torque_limit: tuple[float, float] | None = None  # the motors' limits [N·m]; None: none
-    log_start: float = 0.0  # where on the run the log's first sample sits [s] (the run starts at rest at 0)
-
-
 def make_problem(base: PlantParams, names: list[str], log: RunLog, gains: Gains, controller: str,
                  trajectory: Trajectory, beta: float = 0.0, dt: float = 1e-3,
-                 loop: ReplayLoop = ReplayLoop()) -> Problem:
+                 loop: LoopSpec = LoopSpec()) -> Problem:
     """The output-error problem of ``log`` replayed with ``gains`` on ``trajectory`` in closed loop.
 
     The replay runs the loop the arm ran (``loop``: the control period, the delay, the
     torque limits), without noise or disturbances, from rest at t = 0; the log's samples
-    sit at ``loop.log_start`` on.
+    sit at ``log.start`` on.
 
     Raises:
         ValueError: for bad names or inputs (as :func:`fjsac_jax.simulate`).
     """
     names = check_fit_names(names)
     base = validate_plant(base)
-    steps = int(math.floor((loop.log_start + log.t[-1]) / dt + 1e-9)) + 2  # rows up to and past the last sample
-    config = SimConfig(dt=dt, duration=steps * dt, controller=controller, beta=beta,
-                       control_period=loop.control_period, delay=loop.delay)
+    steps = int(math.floor((log.start + log.t[-1]) / dt + 1e-9)) + 2  # rows up to and past the last sample
+    config = loop.replace(hold_command=False).config(SimConfig(dt=dt, duration=steps * dt, controller=controller,
+                                                               beta=beta))
     base, gains, trajectory, reference = prepare(base, gains, config, trajectory, reference_from_config(config))
     settings = None if loop.torque_limit is None else loop_settings(torque_limit=jnp.asarray(loop.torque_limit))
     static = static_config(config, realistic=settings is not None, plant=None if sets_losses(names) else base)
-    replay = make_replay(log, dt, loop.log_start)
+    replay = make_replay(log, dt)
 
     def columns(u):
         plant = plant_with(base, names, from_internal(names, u))

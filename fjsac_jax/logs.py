@@ -38,6 +38,7 @@ class RunLog(NamedTuple):
     t: np.ndarray  # (N,) sample times [s], from 0, strictly increasing
     columns: dict[str, np.ndarray]  # name -> (N,) values, in LOG_COLUMNS order
     source: str  # the file it came from
+    start: float = 0.0  # where on the run (which starts at rest at 0) the first sample sits [s]
 
 
 def load_log(path: str | Path, dt: float = 1e-3) -> RunLog:

@@ -32,8 +32,9 @@ draws a rollout uses, for checking against an independent implementation.
 
 from __future__ import annotations
 
+import dataclasses
 import math
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -108,6 +109,84 @@ def is_ideal(loop: LoopSettings | None) -> bool:
     return bool(all(np.all(np.asarray(getattr(loop, n)) == 0)
                     for n in ("noise_pos", "noise_vel", "noise_motor_vel", "disturbance"))
                 and np.all(np.isinf(np.asarray(loop.torque_limit))))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LoopSpec:
+    """The loop around the controller, whole: the ideal loop of SPEC §6 is ``LoopSpec()``.
+
+    The control period, the delay and the held command shape the compiled program and go into
+    :class:`fjsac_jax.SimConfig` (:meth:`config`); the noise, disturbance and limits are traced
+    and go to ``simulate(..., loop=spec.settings)``.
+
+    Attributes:
+        control_period: the controller's period [s], a whole number of integration steps longer
+            than one; None: every step.
+        delay: measurement delay in control periods.
+        hold_command: the reference model given the path at the control instants only.
+        settings: noise, disturbance and torque limits (None: none).
+    """
+
+    control_period: float | None = None
+    delay: int = 0
+    hold_command: bool = False
+    settings: LoopSettings | None = None
+
+    def __eq__(self, other: object) -> bool:
+        """Equal loops: the same rate, delay, command and settings' values (concrete ones)."""
+        return isinstance(other, LoopSpec) and self.to_json() == other.to_json()
+
+    __hash__ = None
+
+    @property
+    def ideal(self) -> bool:
+        """Whether this is the ideal loop: the controller every step on the exact output, the motors unlimited."""
+        return self.control_period is None and not self.delay and is_ideal(self.settings)
+
+    @property
+    def torque_limit(self) -> tuple[float, float] | None:
+        """The motors' limits [N·m], None where they have none."""
+        if self.settings is None or np.all(np.isinf(np.asarray(self.settings.torque_limit, float))):
+            return None
+        return tuple(float(v) for v in np.asarray(self.settings.torque_limit, float))
+
+    def config(self, config):
+        """``config`` (a :class:`fjsac_jax.SimConfig`) with this loop's control period, delay and held command."""
+        return config.replace(control_period=self.control_period, delay=self.delay, hold_command=self.hold_command)
+
+    def replace(self, **changes: Any) -> LoopSpec:
+        """A copy with some fields changed."""
+        return dataclasses.replace(self, **changes)
+
+    def describe(self, dt: float) -> str:
+        """One line for a summary: the loop's rate, delay, noise and limits, or "ideal"."""
+        if self.ideal:
+            return "ideal loop (SPEC §6)"
+        parts = [f"control every {(self.control_period or dt) * 1e3:g} ms", f"delay {self.delay} period(s)"]
+        loop = self.settings
+        if loop is not None:
+            parts.append(f"noise pos {float(loop.noise_pos):g} m, vel {float(loop.noise_vel):g} m/s, motor vel "
+                         f"{float(loop.noise_motor_vel):g} rad/s")
+            parts.append(f"disturbance {float(loop.disturbance):g} N·m held {float(loop.disturbance_time):g} s")
+            limit = self.torque_limit
+            parts.append("no torque limit" if limit is None else f"torque limit {list(limit)} N·m")
+        return ", ".join(parts)
+
+    def to_json(self) -> dict[str, Any]:
+        """JSON-ready: ``settings`` (the :class:`LoopSettings` fields, or None), ``control_period``, ``delay``."""
+        out = {"settings": None if self.settings is None else
+               {k: np.asarray(v).tolist() for k, v in self.settings._asdict().items()},
+               "control_period": self.control_period, "delay": self.delay}
+        return {**out, "hold_command": True} if self.hold_command else out
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any] | None) -> LoopSpec:
+        """The loop of :meth:`to_json`'s form (other keys ignored; None: the ideal loop)."""
+        if not data:
+            return cls()
+        settings = data.get("settings")
+        return cls(data.get("control_period"), int(data.get("delay", 0)), bool(data.get("hold_command", False)),
+                   None if settings is None else loop_settings(**settings))
 
 
 def split_key(key: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -195,19 +274,3 @@ def member_keys(seed: int, count: int, stream: int = 0) -> np.ndarray:
     """
     base = jax.random.fold_in(jax.random.PRNGKey(seed), stream)
     return np.asarray(jax.vmap(lambda i: jax.random.fold_in(base, i))(jnp.arange(count)))
-
-
-def describe_loop(loop: LoopSettings | None, control_period: float | None, delay: int, dt: float) -> str:
-    """One line for a summary: the loop's settings, or "ideal"."""
-    if loop is None and (control_period is None or control_period == dt) and not delay:
-        return "ideal loop (SPEC §6)"
-    parts = [f"control every {(control_period or dt) * 1e3:g} ms", f"delay {delay} period(s)"]
-    if loop is not None:
-        parts.append(f"noise pos {float(loop.noise_pos):g} m, vel {float(loop.noise_vel):g} m/s, motor vel "
-                     f"{float(loop.noise_motor_vel):g} rad/s")
-        parts.append(f"disturbance {float(loop.disturbance):g} N·m held {float(loop.disturbance_time):g} s")
-        lim = np.asarray(loop.torque_limit, float)
-        parts.append("no torque limit" if np.all(np.isinf(lim)) else f"torque limit {lim.tolist()} N·m")
-    return ", ".join(parts)
-
-

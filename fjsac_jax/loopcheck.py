@@ -23,8 +23,9 @@ from typing import Any
 import numpy as np
 
 from .gains import Gains
-from .identify import ReplayLoop, make_problem, to_internal
+from .identify import make_problem, to_internal
 from .logs import RunLog
+from .loop import LoopSpec
 from .params import PlantParams
 from .trajectory import Trajectory
 
@@ -70,7 +71,7 @@ def _whole(x: float) -> bool:
 
 
 def replay_check(base: PlantParams, names: list[str], values: np.ndarray, log: RunLog, gains: Gains,
-                 controller: str, trajectory: Trajectory, beta: float, loop: ReplayLoop,
+                 controller: str, trajectory: Trajectory, beta: float, loop: LoopSpec,
                  delays: tuple[int, ...] | None = None, dt: float = 1e-3) -> dict[str, Any]:
     """The closed-loop replay's residual per column on the plant ``values``, for the stated delay or each of ``delays``.
 
@@ -81,7 +82,7 @@ def replay_check(base: PlantParams, names: list[str], values: np.ndarray, log: R
     u = to_internal(names, np.asarray(values, float))
     for delay in (delays if delays is not None else (loop.delay,)):
         problem = make_problem(base, names, log, gains, controller, trajectory, beta, dt,
-                               loop._replace(delay=delay))
+                               loop.replace(delay=delay))
         sim, diverged = (np.asarray(a) for a in problem.columns(u))
         res = sim - problem.replay.measured
         rms = np.sqrt(np.mean(res**2, axis=0))

@@ -12,7 +12,7 @@ import math
 import jax
 import numpy as np
 
-from .loop import LoopSettings, loop_settings
+from .loop import LoopSpec, loop_settings
 from .params import PlantParams, default_plant, load_plant
 
 
@@ -46,8 +46,8 @@ def _positive_numbers(text: str, flag: str, count: tuple[int, ...]) -> list[floa
     return values
 
 
-def loop_from_args(args, dt: float) -> tuple[LoopSettings | None, dict, jax.Array]:
-    """The flags of :func:`add_loop_options` as ``(loop or None, SimConfig fields, key)``.
+def loop_from_args(args, dt: float) -> tuple[LoopSpec, jax.Array]:
+    """The flags of :func:`add_loop_options` as ``(loop, key)`` (a control rate of one step per dt: the ideal rate).
 
     Raises:
         ValueError: naming the flag, for a malformed or out-of-range value.
@@ -69,23 +69,20 @@ def loop_from_args(args, dt: float) -> tuple[LoopSettings | None, dict, jax.Arra
         kwargs["torque_limit"] = _positive_numbers(args.torque_limit, "--torque-limit", (1, 2))
         if len(kwargs["torque_limit"]) == 1:
             kwargs["torque_limit"] = kwargs["torque_limit"][0]
-    config: dict = {}
+    period = None
     if args.control_rate is not None:
         if not (math.isfinite(args.control_rate) and args.control_rate > 0):
             raise ValueError(f"--control-rate must be a rate > 0 Hz, got {args.control_rate}")
-        config["control_period"] = 1.0 / args.control_rate
-        ratio = config["control_period"] / dt
+        ratio = 1.0 / args.control_rate / dt
         if round(ratio) < 1 or abs(ratio - round(ratio)) > 1e-6 * ratio:
             raise ValueError(f"--control-rate {args.control_rate:g} Hz: 1/HZ must be a whole multiple of dt = {dt:g} s "
                              f"(allowed: {1 / dt:g} Hz divided by a whole number)")
-        config["control_period"] = round(ratio) * dt
+        period = round(ratio) * dt if round(ratio) > 1 else None
     if args.delay < 0:
         raise ValueError(f"--delay must be a whole number of control periods >= 0, got {args.delay}")
-    config["delay"] = args.delay
-    if getattr(args, "hold_command", False):
-        config["hold_command"] = True
-    loop = loop_settings(**kwargs) if kwargs else None
-    return loop, config, jax.random.PRNGKey(args.seed)
+    loop = LoopSpec(period, args.delay, bool(getattr(args, "hold_command", False)),
+                    loop_settings(**kwargs) if kwargs else None)
+    return loop, jax.random.PRNGKey(args.seed)
 
 
 def plant_from_option(path: str | None) -> PlantParams:

@@ -144,15 +144,15 @@ def test_coverage_over_noise_seeds_on_the_realistic_loop():
 
 @pytest.mark.xdist_group("identify")
 def test_delay_auto_finds_two_periods_at_250_hz():
-    from fjsac_jax.identify import ReplayLoop
     from fjsac_jax.loopcheck import AUTO_DELAYS, replay_check
 
     log = realistic_log(3, 10.0, every=4, delay=2, k_v=7.5)
     base = fj.default_plant()
     gains = fj.paper_gains("DSAC")._replace(k_v=np.array([7.5, 7.5]))
     trajectory = fj.path_from_option("square", float(log.t[-1]), base)
+    stated = fj.LoopSpec(4e-3, 0, settings=fj.loop_settings(torque_limit=LIMIT))
     check = replay_check(base, NAMES, np.array([TRUE[n] for n in NAMES]) * [1.01, 0.99, 1.0], log, gains, "DSAC",
-                         trajectory, 0.0, ReplayLoop(4e-3, 0, (LIMIT, LIMIT)), AUTO_DELAYS)
+                         trajectory, 0.0, stated, AUTO_DELAYS)
     scores = {c["delay"]: c["score"] for c in check["candidates"]}
     assert check["best"] == 2 and sorted(scores) == list(AUTO_DELAYS), scores
 

@@ -1,6 +1,7 @@
 """The realistic loop (noise, disturbance, torque limits, sampled control with delay) against the NumPy reference."""
 
 import importlib
+import json
 
 import jax
 import jax.numpy as jnp
@@ -345,3 +346,25 @@ def test_a_sweep_keeps_the_control_instants_when_its_time_chunk_is_not_a_whole_n
     assert not np.any(swept.diverged)
     np.testing.assert_allclose(swept.model_error_rms, np.asarray(direct.model_error_rms), rtol=1e-9)
     np.testing.assert_allclose(swept.torque_peak, np.asarray(direct.torque_peak), rtol=1e-9)
+
+
+def test_a_loop_spec_is_the_ideal_loop_only_without_rate_delay_noise_or_limit_and_survives_json():
+    import argparse
+
+    from fjsac_jax.options import loop_from_args
+
+    assert fj.LoopSpec().ideal and fj.LoopSpec(settings=fj.ideal_loop()).ideal
+    sampled = fj.LoopSpec(2e-3, 1, settings=fj.loop_settings(noise_pos=1e-3, torque_limit=[30.0, 20.0]))
+    for loop in (fj.LoopSpec(2e-3), fj.LoopSpec(delay=1), fj.LoopSpec(settings=fj.loop_settings(torque_limit=5.0)),
+                 sampled):
+        assert not loop.ideal
+        assert fj.LoopSpec.from_json(json.loads(json.dumps(loop.to_json()))) == loop
+    assert sampled.torque_limit == (30.0, 20.0) and fj.LoopSpec(2e-3).torque_limit is None
+    config = sampled.config(fj.SimConfig(duration=1.0))
+    assert (config.control_every, config.delay, config.hold_command) == (2, 1, False)
+    assert "control every 2 ms, delay 1 period(s)" in sampled.describe(1e-3)
+    flags = dict(noise=None, disturbance=None, torque_limit=None, delay=0, seed=0)
+    every_step, _ = loop_from_args(argparse.Namespace(control_rate=1000.0, **flags), 1e-3)
+    assert every_step.ideal  # one control instant per integration step is the ideal loop's rate
+    half, _ = loop_from_args(argparse.Namespace(control_rate=500.0, **flags), 1e-3)
+    assert half.control_period == pytest.approx(2e-3) and not half.ideal

@@ -301,6 +301,14 @@ def _random_guards(spec: TuneSpec, base: PlantParams, table: list[dict[str, Any]
     return task_scenario(labels, plants, spec.loss.duration, base)
 
 
+def _loop_settings(loop: dict[str, Any]):
+    """The traced settings every member of a sampled-loop run carries (the ideal ones where the loop has none)."""
+    from fjsac_jax.loop import LoopSpec, ideal_loop
+
+    settings = LoopSpec.from_json(loop).settings
+    return ideal_loop() if settings is None else settings
+
+
 def _task_keys(loop: dict[str, Any], tasks: Scenario | None, stream: int) -> Scenario | None:
     """The tasks on the run's loop, one noise key each from ``stream`` (fresh draws: no other member's)."""
     if tasks is None:
@@ -308,7 +316,7 @@ def _task_keys(loop: dict[str, Any], tasks: Scenario | None, stream: int) -> Sce
     import fjsac_jax as fj
     from fjsac_jax.loop import member_keys
 
-    settings = fj.loop_settings(**loop["settings"]) if loop["settings"] else fj.ideal_loop()
+    settings = _loop_settings(loop)
     return fj.with_loop(tasks, settings, member_keys(loop["seed"], scenario_size(tasks), stream))
 
 
@@ -322,7 +330,7 @@ def _on_loop(loop: dict[str, Any], train: Scenario, guards: Scenario | None, hel
     import fjsac_jax as fj
     from fjsac_jax.loop import member_keys
 
-    settings = fj.loop_settings(**loop["settings"]) if loop["settings"] else fj.ideal_loop()
+    settings = _loop_settings(loop)
     seed, streams, n = loop["seed"], loop["key_streams"], scenario_size(train)
     train = concat_scenarios([fj.with_loop(train, settings, member_keys(seed, n, stream))
                               for stream in streams["train"]])

@@ -358,23 +358,23 @@ def _check_budget(settings: dict[str, Any]) -> None:
 
 
 def _loop_settings(args: TuneOptions) -> dict[str, Any] | None:
-    """The realistic loop of the flags, as JSON-ready settings (None: the ideal loop)."""
-    loop, config, _ = loop_from_args(args, DT)
-    if loop is None and "control_period" not in config and not config["delay"]:
+    """The sampled loop of the flags (:meth:`fjsac_jax.LoopSpec.to_json`) and its keys (None: the ideal loop)."""
+    loop, _ = loop_from_args(args, DT)
+    if loop.ideal:
         if args.noise_samples is not None:
             raise ValueError("--noise-samples needs a noisy loop (--noise or --disturbance)")
         return None
-    noisy = loop is not None and any(float(getattr(loop, n)) > 0 for n in
-                                     ("noise_pos", "noise_vel", "noise_motor_vel", "disturbance"))
+    settings = loop.settings
+    noisy = settings is not None and any(float(getattr(settings, n)) > 0 for n in
+                                         ("noise_pos", "noise_vel", "noise_motor_vel", "disturbance"))
     samples = args.noise_samples if args.noise_samples is not None else (2 if noisy else 1)
     if samples < 1:
         raise ValueError(f"--noise-samples must be >= 1, got {samples}")
-    h = config.get("control_period") or DT
+    h = loop.control_period or DT
     inertia = float(np.min(np.asarray(plant_from_option(args.plant).motor_inertias)))
-    return {"settings": None if loop is None else {k: np.asarray(v).tolist() for k, v in loop._asdict().items()},
-            "control_period": config.get("control_period"), "delay": config["delay"], "noise_samples": samples,
+    return {**loop.to_json(), "noise_samples": samples,
             # The start's K_v: at most half the sampled motor-damping loop's limit (see _stable_start).
-            "k_v_sampling_limit": sampling_limit(config["delay"]) * inertia / h,
+            "k_v_sampling_limit": sampling_limit(loop.delay) * inertia / h,
             "seed": args.seed, "key_streams": {"train": [TRAIN_KEY_STREAM + i for i in range(samples)],
                                                "guard": GUARD_KEY_STREAM, "held_out": HELD_OUT_KEY_STREAM}}
 

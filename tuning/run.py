@@ -11,7 +11,6 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
-from fjsac_jax.loop import describe_loop
 from fjsac_jax.named import PARAMETERS
 from fjsac_jax.options import plant_from_option
 from fjsac_jax.versions import versions
@@ -345,7 +344,7 @@ def _loop_summary(spec: TuneSpec) -> dict[str, Any] | None:
     if loop is None:
         return None
 
-    text = describe_loop(loop_of(spec), loop["control_period"], loop["delay"], DT)
+    text = loop_of(spec).describe(DT)
     return {**loop, "description": text,
             "reference": "paper gains on the ideal loop (SPEC §6); tuned gains on this loop with fresh noise keys "
                          f"(stream {loop['key_streams']['held_out']} of seed {loop['seed']})"}

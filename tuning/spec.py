@@ -282,10 +282,7 @@ def _flat(data: dict[str, Any]) -> dict[str, Any]:
 
 
 def loop_of(spec: TuneSpec):
-    """The :class:`~fjsac_jax.LoopSettings` of a run (None: ideal)."""
-    import fjsac_jax as fj
+    """The :class:`~fjsac_jax.LoopSpec` of a run (the ideal loop's where it has none)."""
+    from fjsac_jax.loop import LoopSpec
 
-    loop = spec.loop
-    if loop is None:
-        return None
-    return fj.loop_settings(**loop["settings"]) if loop["settings"] else fj.ideal_loop()
+    return LoopSpec.from_json(spec.loop)

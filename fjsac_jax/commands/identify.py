@@ -102,8 +102,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _replay_loop(args: argparse.Namespace, dt: float = 1e-3):
-    """The loop flags as a :class:`ReplayLoop` (the delay 0 for 'auto'), and whether the delay is 'auto'."""
-    from ..identify import ReplayLoop
+    """The loop flags as a :class:`~fjsac_jax.LoopSpec` (the delay 0 for 'auto'), and whether the delay is 'auto'."""
     from .flags import loop_from_args
 
     auto = args.delay == "auto"
@@ -114,11 +113,8 @@ def _replay_loop(args: argparse.Namespace, dt: float = 1e-3):
             from None
     flags = argparse.Namespace(noise=None, disturbance=None, torque_limit=args.torque_limit,
                                control_rate=args.control_rate, delay=delay, seed=0)
-    loop, config, _ = loop_from_args(flags, dt)
-    if not (math.isfinite(args.log_start) and args.log_start >= 0):
-        raise ValueError(f"--log-start must be a time >= 0 s, got {args.log_start}")
-    limit = None if loop is None else tuple(float(v) for v in np.asarray(loop.torque_limit))
-    return ReplayLoop(config.get("control_period"), config["delay"], limit, float(args.log_start)), auto
+    loop, _ = loop_from_args(flags, dt)
+    return loop, auto
 
 
 def _inputs(args: argparse.Namespace):
@@ -138,8 +134,10 @@ def _inputs(args: argparse.Namespace):
     else:
         gains = fj.paper_gains(args.controller)
     loop, auto = _replay_loop(args)
-    run_log = load_log(args.log)
-    trajectory = fj.path_from_option(args.path, loop.log_start + float(run_log.t[-1]), base)
+    if not (math.isfinite(args.log_start) and args.log_start >= 0):
+        raise ValueError(f"--log-start must be a time >= 0 s, got {args.log_start}")
+    run_log = load_log(args.log)._replace(start=float(args.log_start))
+    trajectory = fj.path_from_option(args.path, run_log.start + float(run_log.t[-1]), base)
     if args.method == "cmaes" and not args.budget_seconds > 0:
         raise ValueError(f"--budget-seconds must be > 0, got {args.budget_seconds}")
     method = args.method
@@ -185,7 +183,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     start = start_values(base, names + candidates)
     first = _first_estimate(args, base, names + candidates, run_log, start)
     if auto and method in ("replay", "cmaes"):  # the replay's delay first, on the starting estimate
-        loop = loop._replace(delay=_pick_delay(args, base, names, first.values, run_log, gains, trajectory, loop)[1])
+        loop = loop.replace(delay=_pick_delay(args, base, names, first.values, run_log, gains, trajectory, loop)[1])
     if candidates:
         names, fit, start, first = _fit_selected(args, names, candidates, base, run_log, method, start, first)
     else:
@@ -452,7 +450,7 @@ def _loop_check(args, base, names, values, run_log, gains, trajectory, loop, aut
 
     if auto:
         check, best = _pick_delay(args, base, names, values, run_log, gains, trajectory, loop)
-        return check, loop._replace(delay=best)
+        return check, loop.replace(delay=best)
     # The neighbouring delays too: a stated delay that the log contradicts is warned about.
     delays = tuple(d for d in AUTO_DELAYS if abs(d - loop.delay) <= 1) or (loop.delay,)
     if loop.delay not in delays:
@@ -571,7 +569,7 @@ def _report_dict(args, names, base, fitted, start, fit, run_log, loop, check, wa
             "loop": {"control_rate_hz": None if loop.control_period is None else 1.0 / loop.control_period,
                      "delay": loop.delay, "delay_auto": args.delay == "auto",
                      "torque_limit": None if loop.torque_limit is None else list(loop.torque_limit),
-                     "log_start_s": loop.log_start},
+                     "log_start_s": run_log.start},
             "loop_check": check, "residual_analysis": analysis, "warnings": warnings,
             "trusted": not warnings,
             "equation_error_start": {"used": first.used, "how": first.reason, "seconds": first.seconds,

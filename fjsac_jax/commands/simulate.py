@@ -161,7 +161,7 @@ def _run_inputs(args: argparse.Namespace):
         gains = paper_gains(controller)
     if isinstance(args.laps, bool) or args.laps < 1:
         raise ValueError(f"--laps must be a whole number >= 1, got {args.laps}")
-    loop, loop_config, key = loop_from_args(args, args.dt)
+    loop, key = loop_from_args(args, args.dt)
     plant = plant_from_option(args.plant)
     if args.stiffness is not None:
         plant = validate_plant(plant._replace(stiffness=np.broadcast_to(np.asarray(args.stiffness, float), (2,))))
@@ -172,8 +172,8 @@ def _run_inputs(args: argparse.Namespace):
     trajectory = repeat_trajectory(lap, args.laps)
     duration = args.duration if args.duration is not None else (
         60.0 if args.laps == 1 else float(np.asarray(trajectory.times)[-1]))
-    config = SimConfig(dt=args.dt, duration=duration, beta=args.beta, controller=controller,
-                       record_gains=args.laps > 1, **loop_config)
+    config = loop.config(SimConfig(dt=args.dt, duration=duration, beta=args.beta, controller=controller,
+                                   record_gains=args.laps > 1))
     return controller, gains, loop, key, plant, trajectory, config
 
 
@@ -181,7 +181,7 @@ def _print_run(args, controller: str, plant, loop, config, result: dict, samples
     """The run's settings and metrics, and what was saved."""
     arm = f", plant {args.plant}" if args.plant else ""
     print(f"{controller}, k = {plant.stiffness.tolist()} N·m/rad, beta = {args.beta}, path = {args.path}{arm}")
-    if loop is not None or config.control_every > 1 or config.delay:
+    if not loop.ideal:
         print(f"  loop: control every {config.control_every * config.dt * 1e3:g} ms, delay {config.delay} "
               f"period(s), noise {args.noise or 'none'}, disturbance {args.disturbance or 'none'}, "
               f"torque limit {args.torque_limit or 'none'}, seed {args.seed}")
@@ -208,13 +208,13 @@ def main(argv: list[str] | None = None) -> int:
         controller, gains, loop, key, plant, trajectory, config = _run_inputs(args)
         log_settings = _log_settings(args, config.dt) if args.log else None
         log_start = _log_start(args, config) if args.log else 0
-        rollout = simulate(plant, gains, config, trajectory=trajectory, loop=loop, key=key)
+        rollout = simulate(plant, gains, config, trajectory=trajectory, loop=loop.settings, key=key)
         if bool(np.asarray(rollout.diverged)) and args.log:
             raise ValueError(f"the run diverged at t = {float(np.asarray(rollout.diverged_time)):g} s; "
                              f"no log written to {args.log}")
         measured_xy = None
-        if args.log and loop is not None and float(loop.noise_pos) > 0:
-            measured_xy = controller_positions(rollout, loop, config, key)
+        if args.log and loop.settings is not None and float(loop.settings.noise_pos) > 0:
+            measured_xy = controller_positions(rollout, loop.settings, config, key)
         samples = _write_log(args.log, rollout, *log_settings, args.seed, log_start, measured_xy) if args.log else 0
     except (ValueError, OSError) as exc:
         print(f"fjsac-simulate: error: {exc}", file=sys.stderr)

@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from ..loop import describe_loop, member_keys
+from ..loop import member_keys
 from .common import command_parser, help_text, jsonable, log, run_cli, versions
 from .flags import (
     add_cpu_devices_option,
@@ -304,11 +304,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     plants, axes = _plants(args)
     trajectory = fj.path_from_option(args.path, args.duration, plant_from_option(args.plant))
     total = int(np.shape(plants.stiffness)[0])
-    loop, loop_config, _ = loop_from_args(args, 1e-3)
+    loop, _ = loop_from_args(args, 1e-3)
     # Each point its own draws (stream 1 of --seed; stream 0 draws the Monte-Carlo plants).
-    members = fj.with_loop(fj.Scenario(plants, trajectory), loop, member_keys(args.seed, total, 1))
+    members = fj.with_loop(fj.Scenario(plants, trajectory), loop.settings, member_keys(args.seed, total, 1))
     store = PartialStore(out / PARTIAL_DIR, _fingerprint(args, plants, gain_sets, trajectory), resume=args.resume)
-    loop_text = describe_loop(loop, loop_config.get("control_period"), loop_config["delay"], 1e-3)
+    loop_text = loop.describe(1e-3)
     log(f"loop: {loop_text}")
     sets: dict[str, Any] = {}
     try:
@@ -317,7 +317,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             log(f"{name}: {total} closed-loop runs of {args.duration:g} s"
                 + (f" ({sum(len(v[1]) for v in done.values())} done before)" if done else ""))
             bar = Progress(f"  {name}", total)
-            cfg = fj.SimConfig(duration=args.duration, controller=controller, **loop_config)
+            cfg = loop.config(fj.SimConfig(duration=args.duration, controller=controller))
             res = fj.sweep(members, gains, cfg, chunk_size=args.chunk_size, done=done,
                            on_chunk=lambda chunk, m, t, index=index: store.save(index, chunk, m, t),
                            progress=lambda d, n, sec, bar=bar: bar.update(d, f"{d / max(sec, 1e-9):.1f} runs/s"))
@@ -337,8 +337,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         raise
     result = {"axes": axes, "gain_sets": sets, "plants": jsonable(plants._asdict()),
               "duration": args.duration, "path": args.path, "plant": args.plant or "SPEC §1 defaults",
-              "loop": {"description": loop_text, "settings": None if loop is None else jsonable(loop._asdict()),
-                       **loop_config, "seed": args.seed, "key_stream": 1}, "versions": versions()}
+              "loop": {"description": loop_text, **loop.to_json(), "seed": args.seed, "key_stream": 1},
+              "versions": versions()}
     write_json_atomic(out / "sweep.json", jsonable(result))
     _write_csv(out / "sweep.csv", plants, sets)
     if axes["kind"] == "1d":
