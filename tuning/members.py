@@ -174,7 +174,7 @@ def build_members(spec: TuneSpec, base: PlantParams | None = None, start=None) -
     random_guards = _random_guards(spec, base, table)
     pooled = tasks is not None and bool(spec.tasks.task_pool)
     loop = spec.loop
-    if loop is not None:
+    if spec.sampled:
         train, guards, held = _on_loop(loop, train, guards, held)
         tasks, validation, task_guards, random_guards = (_task_keys(loop, s, stream) for s, stream in (
             (tasks, TASK_KEY_STREAM), (validation, VALIDATION_KEY_STREAM), (task_guards, TASK_GUARD_KEY_STREAM),
@@ -279,7 +279,7 @@ def _start_holds(spec: TuneSpec, base: PlantParams, start, labels: list[str], pl
     every = task_scenario(labels, plants, spec.loss.duration, base)
     if soft is not None:
         every = concat_scenarios([every, every._replace(plant=soft)])
-    if spec.loop is not None:
+    if spec.sampled:
         every = _task_keys(spec.loop, every, CHECK_KEY_STREAM)
     diverged = np.asarray(fj.sweep(every, start, spec.sim_config()).metrics.diverged).astype(bool)
     return ~diverged.reshape(-1, len(labels)).any(axis=0)

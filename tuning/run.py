@@ -11,6 +11,7 @@ from typing import Any, NamedTuple
 import jax
 import numpy as np
 
+from fjsac_jax.loop import LoopSpec
 from fjsac_jax.named import PARAMETERS
 from fjsac_jax.options import plant_from_option
 from fjsac_jax.versions import versions
@@ -266,10 +267,8 @@ def _check(spec: TuneSpec, s: TuneSetup, tuned, result, tune_seconds: float, out
 
     print("checking paper vs tuned gains on held-out stiffness values and paths ...", file=sys.stderr)
     eval_config = s.config.replace(save_every=1)
-    realistic = spec.loop is not None
     held = evaluate_held_out(s.paper, tuned, s.members.held_out, eval_config, spec.loss.require,
-                             reference_config=eval_config.replace(control_period=None, delay=0) if realistic
-                             else None)
+                             reference_config=LoopSpec().config(eval_config) if spec.sampled else None)
     return _evaluation(spec, held, tune_seconds, result)
 
 
@@ -341,7 +340,7 @@ def _task_summary(spec: TuneSpec, result) -> dict[str, Any]:
 def _loop_summary(spec: TuneSpec) -> dict[str, Any] | None:
     """The loop of a run, for the reports: its settings, and what the paper column means on it."""
     loop = spec.loop
-    if loop is None:
+    if not spec.sampled:
         return None
 
     text = loop_of(spec).describe(DT)

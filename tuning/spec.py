@@ -257,6 +257,11 @@ class TuneSpec:
         sections = {s: dataclasses.replace(getattr(self, s), **v) for s, v in parts.items()}
         return dataclasses.replace(self, **top, **sections)
 
+    @property
+    def sampled(self) -> bool:
+        """Whether the run tunes on a sampled loop (``loop``), not on the ideal loop of SPEC §6."""
+        return self.loop is not None
+
     def sim_config(self) -> SimConfig:
         """The :class:`fjsac_jax.SimConfig` of the tuning loss (the loop's control period and delay included)."""
         loop = self.loop or {}
