@@ -19,6 +19,7 @@ from .trajectory import desired_state
 #: 1.29–1.30× the ideal loop, 1 000 steps 1.36×, 400 steps 1.39× (the VM's run-to-run spread is ±0.05).
 DRAW_BUDGET = 51_200
 
+
 def _run_realistic(period_step, state, inputs, num_steps: int, static: Static, system: System, key, batched: bool):
     """The realistic loop's scan over control periods, recording every ``save_every``-th step.
 
@@ -82,6 +83,7 @@ def _run_realistic(period_step, state, inputs, num_steps: int, static: Static, s
     members = state.diverged.shape[-1] if batched else 1
     return _in_chunks(blocks, periods, draws, state, inputs, num_steps, block_steps, members)
 
+
 def _in_chunks(blocks, periods, draws, state, inputs, num_steps: int, block_steps: int, members: int):
     """Run the horizon a chunk of whole blocks at a time (:data:`DRAW_BUDGET`), then a shorter tail."""
     per_chunk = max(1, DRAW_BUDGET // members // block_steps) * block_steps
@@ -103,6 +105,7 @@ def _in_chunks(blocks, periods, draws, state, inputs, num_steps: int, block_step
             state, rows = periods(state, last[1:] + draws(last[0]))
             out.append(rows)
     return state, out[0] if len(out) == 1 else jnp.concatenate(out)
+
 
 def run_loop(system: System, state: LoopState, static: Static, num_rows: int, start: jax.Array | int = 0,
              layout: Layout = Layout(), key: jax.Array | None = None):
@@ -146,6 +149,7 @@ def run_loop(system: System, state: LoopState, static: Static, num_rows: int, st
     # The time and the command of each row are inputs, not outputs of the scan.
     return final, inputs[0][:, 0], inputs[1][:, 0], packed
 
+
 def _ideal_loop(system: System, state, static: Static, num_rows: int, steps, layout: Layout):
     """:func:`run_loop` on the ideal loop: :func:`make_step` vmapped over a batch, one scan step a recorded row.
 
@@ -187,6 +191,7 @@ def _ideal_loop(system: System, state, static: Static, num_rows: int, steps, lay
     unroll = static.unroll if skip == 0 else 1
     final, packed = jax.lax.scan(block, state, inputs, length=num_rows, unroll=unroll)
     return final, packed, inputs
+
 
 def _realistic_loop(system: System, state, static: Static, num_rows: int, start, steps, layout: Layout, key):
     """:func:`run_loop` on the realistic loop: its period step, vmapped over a batch, run by :func:`_run_realistic`."""

@@ -38,6 +38,7 @@ class Rollout(NamedTuple):
     trajectory: Trajectory  # the desired path (for the metrics)
     adaptive_gains: jax.Array | None = None  # (N, rows, 4) K = K_P + K_I, if recorded
 
+
 def _rows_to_rollout(final, t, u_m, packed, trajectory, static: Static, batched: bool,
                      paths_batched: bool = False) -> Rollout:
     """A :class:`Rollout` from :func:`run_loop`'s output (batch-first if ``batched``)."""
@@ -71,6 +72,7 @@ def _rows_to_rollout(final, t, u_m, packed, trajectory, static: Static, batched:
         **fields,
     )
 
+
 def prepare_member(system: System, static: Static) -> tuple[System, LoopState]:
     """One member's system cast to the run's dtype (its ``loop`` left to :func:`_loop_inputs`); its initial state."""
     dtype = _float_dtype(static.dtype)
@@ -82,6 +84,7 @@ def prepare_member(system: System, static: Static) -> tuple[System, LoopState]:
     gains = gains._replace(k_v=jnp.broadcast_to(gains.k_v, (2,)))
     state = initial_state(plant, trajectory, static.controller, dtype, static.delay if static.realistic else None)
     return System(plant, gains, reference, trajectory, dt, bound, system.loop), state
+
 
 def _loop_inputs(loop: LoopSettings | None, key: jax.Array | None, static: Static, size: int | None = None):
     """The realistic loop's settings (cast) and key; the ideal loop's when none are given.
@@ -100,6 +103,7 @@ def _loop_inputs(loop: LoopSettings | None, key: jax.Array | None, static: Stati
     key = jnp.broadcast_to(key, (size, 2)) if key.ndim == 1 else key
     return batch_last(loop), batch_last(key)
 
+
 def rollout(system: System, static: Static, key: jax.Array | None = None) -> Rollout:
     """Unchecked, un-jitted single rollout of ``system`` (for use inside the caller's jit/vmap/grad).
 
@@ -109,6 +113,7 @@ def rollout(system: System, static: Static, key: jax.Array | None = None) -> Rol
     loop, key = _loop_inputs(system.loop, key, static)
     out = run_loop(system._replace(loop=loop), state, static, static.num_rows, key=key)
     return _rows_to_rollout(*out, system.trajectory, static, batched=False)
+
 
 def prepare_batch(system: System, static: Static, gains_batched: bool) -> tuple[System, LoopState]:
     """:func:`prepare_member` for a batch; plants, gains and paths (those batched) and states come out batch-last.
@@ -128,6 +133,7 @@ def prepare_batch(system: System, static: Static, gains_batched: bool) -> tuple[
     trajectory = batch_last(prepared.trajectory) if p_axis is not None else prepared.trajectory
     return prepared._replace(plant=batch_last(prepared.plant), gains=gains, trajectory=trajectory,
                              loop=system.loop), batch_last(states)
+
 
 def rollout_batch(system: System, static: Static, gains_batched: bool = False,
                   key: jax.Array | None = None) -> Rollout:
@@ -156,9 +162,12 @@ def rollout_batch(system: System, static: Static, gains_batched: bool = False,
                    layout=Layout(True, gains_batched, paths_batched), key=key)
     return _rows_to_rollout(*out, system.trajectory, static, batched=True, paths_batched=paths_batched)
 
+
 _rollout_jit = jax.jit(rollout, static_argnames=("static",))
 
+
 _rollout_batch = jax.jit(rollout_batch, static_argnames=("static", "gains_batched"))
+
 
 def prepare(
     plant: PlantParams,
@@ -196,6 +205,7 @@ def prepare(
             raise ValueError(f"the first waypoint (radius {float(np.max(np.where(bad, r0, 0))):.3f} m) is out "
                              "of the arm's reach")
     return plant, gains, trajectory, reference
+
 
 def simulate(
     plant: PlantParams,
@@ -236,6 +246,7 @@ def simulate(
     static = static_config(config, realistic=not is_ideal(loop), plant=plant)
     system = System(plant, gains, reference, trajectory, config.dt, config.divergence_bound, loop)
     return _rollout_jit(system, static, key)
+
 
 def simulate_batch(
     plants: PlantParams | Scenario,

@@ -15,8 +15,10 @@ from .system import LoopState, Static, System
 #: A state entry above this magnitude counts as divergence (keeps frozen states finite).
 STATE_BOUND = 1e6
 
+
 #: ``checkpoint_name`` of the joint torque (kept by the single-run checkpoint policy).
 TORQUE = "torque"
+
 
 def _max_abs(v: jax.Array) -> jax.Array:
     """``max_i |v_i|`` of a short vector as a chain of elementwise maxima (NaN if any is NaN)."""
@@ -25,11 +27,13 @@ def _max_abs(v: jax.Array) -> jax.Array:
         out = jnp.maximum(out, jnp.abs(v[i]))
     return out
 
+
 def plant_output(plant: PlantParams, x: jax.Array) -> tuple[jax.Array, tuple[jax.Array, ...]]:
     """The true output ``y = [x_r; J(q) q̇]`` (4,) of the loop state ``x`` and ``J(q)`` as ``(J11, J12, J21, J22)``."""
     q, qd = x[0:2], x[2:4]
     px, py, j11, j12, j21, j22 = kinematic_terms(plant, q)
     return jnp.stack([px, py, j11 * qd[0] + j12 * qd[1], j21 * qd[0] + j22 * qd[1]]), (j11, j12, j21, j22)
+
 
 def plant_step(system: System, x, y, t, u_m, tau, status, extra_ok=True, losses=True):
     """One RK4 step of the plant (under the torque ``tau`` at the plant) and the reference model (under ``u_m``).
@@ -52,13 +56,16 @@ def plant_step(system: System, x, y, t, u_m, tau, status, extra_ok=True, losses=
     now = diverged | ~ok
     return jnp.where(now, x, x_new), now, jnp.where(now & ~diverged, t, diverged_time)
 
+
 def pack_row(x: jax.Array, y: jax.Array, tau: jax.Array, k: jax.Array, record_gains: bool) -> jax.Array:
     """One recorded row (the fields of :data:`ROW_FIELDS`, then K if recorded): one buffer update a step."""
     parts = [y, x[8:12], tau, x[0:2], x[4:6]] + ([k.reshape(-1)] if record_gains else [])
     return jnp.concatenate(parts)
 
+
 def _finite(adapt: jax.Array) -> jax.Array:
     return _max_abs(adapt[0].reshape(-1)) < jnp.inf
+
 
 def make_step(system: System, static: Static):
     """The ideal loop's step ``(state, (t_n, u_m,n)) -> (state, row)`` of SPEC §6 (one RK4 step).
@@ -83,8 +90,10 @@ def make_step(system: System, static: Static):
 
     return step
 
+
 #: A control period of at most this many steps has its plant steps unrolled (a ``lax.scan`` otherwise).
 UNROLL_PERIOD = 8
+
 
 def make_realistic_period(system: System, static: Static):
     """One control period of the sampled loop (:mod:`fjsac_jax.loop`): ``(state, inputs) -> (state, rows)``.
@@ -154,6 +163,7 @@ def make_realistic_period(system: System, static: Static):
 
     return step_period
 
+
 def _hold_period(hold, carry, t, u_m, disturbance):
     """The plant steps 1…m−1 of a control period under its held torque: unrolled up to :data:`UNROLL_PERIOD`."""
     steps = t.shape[0]
@@ -167,8 +177,10 @@ def _hold_period(hold, carry, t, u_m, disturbance):
         carry, later = jax.lax.scan(hold, carry, (t[1:], u_m[1:], disturbance[1:]))
     return (*carry, later)
 
+
 #: Layout of the packed per-step row: name -> (first, last) feature index.
 ROW_FIELDS = {"y": (0, 4), "y_m": (4, 8), "tau": (8, 10), "q": (10, 12), "q_m": (12, 14)}
+
 
 def row_field(packed: jax.Array, name: str) -> jax.Array:
     """One field of packed rows: (N, n) unbatched; (N, n, B) batched (batch last)."""

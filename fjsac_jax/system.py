@@ -33,12 +33,14 @@ class System(NamedTuple):
     bound: jax.Array
     loop: LoopSettings | None = None
 
+
 class Layout(NamedTuple):
     """Which parts of a :class:`System` carry a batch (on their last axis): none, the plants, the gains, the paths."""
 
     batched: bool = False
     gains_batched: bool = False
     paths_batched: bool = False
+
 
 class LoopState(NamedTuple):
     """The scan carry, packed into a few arrays (grad-through-scan is faster so)."""
@@ -48,6 +50,7 @@ class LoopState(NamedTuple):
     diverged: jax.Array  # () bool
     diverged_time: jax.Array  # () first divergence time, inf if none
     buffer: jax.Array | None = None  # (delay + 1, 12) the measurements of the last instants (sampled loop only)
+
 
 class Static(NamedTuple):
     """The parts of :class:`SimConfig` that shape the compiled program."""
@@ -64,6 +67,7 @@ class Static(NamedTuple):
     delay: int = 0  # measurement delay in control periods
     hold_command: bool = False  # the reference model's command held over each control period
     losses: bool = True  # the §1b transmission terms in the plant (False only for a plant known to be lossless)
+
 
 def static_config(config: SimConfig, remat: bool = False, realistic: bool = False,
                   plant: PlantParams | None = None) -> Static:
@@ -98,11 +102,14 @@ def static_config(config: SimConfig, remat: bool = False, realistic: bool = Fals
         plant is None or not is_lossless(plant),
     )
 
+
 def _cast(tree, dtype):
     return jax.tree_util.tree_map(lambda a: jnp.asarray(a, dtype=dtype), tree)
 
+
 def _float_dtype(name: str | None):
     return jnp.dtype(name) if name else jnp.zeros(()).dtype
+
 
 def initial_state(
     plant: PlantParams, trajectory: Trajectory, controller: str, dtype=None, delay: int | None = None
@@ -128,6 +135,7 @@ def initial_state(
     jac0 = jnp.stack(kinematic_terms(plant, q0)[2:]).astype(dtype)
     at_rest = jnp.concatenate([p0, zeros2, jac0, zeros2, zeros2])  # measured y, J(q), q̇, q̇_m
     return state._replace(buffer=jnp.tile(at_rest, (delay + 1, 1)))
+
 
 def batch_last(tree):
     """Move the leading (batch) axis of every leaf to the end."""
