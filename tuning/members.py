@@ -149,21 +149,7 @@ def build_members(spec: TuneSpec, base: PlantParams | None = None, start=None) -
     labels = tuned + [p for p in spec.members.eval_paths if p not in tuned]
     paths = {label: path_from_option(label, duration, base) for label in labels}
     train_paths = [paths[p] for p in tuned]
-    if spec.members.uncertain:
-        from .uncertainty import plants_at
-
-        box = {k: tuple(v) for k, v in spec.members.uncertain.items()}
-        drawn = spec.members.samples
-        train_plants = plants_at(base, box, drawn["train"])
-        guard_plants = plants_at(base, box, drawn["guard"])
-        eval_plants = plants_at(base, box, drawn["eval"])
-        what = (f"uncertain {spec.members.uncertain}: {len(drawn['train'])} train plants (Latin hypercube touching "
-                f"every face of the box), {len(drawn['guard'])} box-corner guards")
-    else:
-        train_plants = plant_batch(base, stiffness=spec.members.train_k)
-        guard_plants = plant_batch(base, stiffness=spec.members.guard_k) if spec.members.guard_k else None
-        eval_plants = plant_batch(base, stiffness=spec.members.eval_k)
-        what = f"train k = {_fmt(spec.members.train_k)}, guard k = {_fmt(spec.members.guard_k)}"
+    train_plants, guard_plants, eval_plants, what = _plants(spec.members, base)
     train = scenario_grid(train_plants, train_paths)
     guards = scenario_grid(guard_plants, train_paths) if guard_plants is not None else None
     edge = spec.members.edge_sweep
@@ -201,6 +187,22 @@ def build_members(spec: TuneSpec, base: PlantParams | None = None, start=None) -
         description += f"; {spec.tasks.validation_tasks} validation tasks"
     return Members(train, guards, held, paths, description, table, validation,
                    (tasks, task_guards) if pooled else None)
+
+
+def _plants(members, base: PlantParams):
+    """The train, guard (or None) and held-out plants of ``members`` (a ``MemberSpec``), and their description."""
+    if members.uncertain:
+        from .uncertainty import plants_at
+
+        box = {k: tuple(v) for k, v in members.uncertain.items()}
+        drawn = members.samples
+        what = (f"uncertain {members.uncertain}: {len(drawn['train'])} train plants (Latin hypercube touching "
+                f"every face of the box), {len(drawn['guard'])} box-corner guards")
+        return (plants_at(base, box, drawn["train"]), plants_at(base, box, drawn["guard"]),
+                plants_at(base, box, drawn["eval"]), what)
+    guards = plant_batch(base, stiffness=members.guard_k) if members.guard_k else None
+    what = f"train k = {_fmt(members.train_k)}, guard k = {_fmt(members.guard_k)}"
+    return plant_batch(base, stiffness=members.train_k), guards, plant_batch(base, stiffness=members.eval_k), what
 
 
 def _tasks(spec: TuneSpec, base: PlantParams, table: list[dict[str, Any]], start=None):

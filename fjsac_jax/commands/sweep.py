@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from ..loop import member_keys
+from ..params import LOSS_FIELDS
 from .common import command_parser, help_text, jsonable, log, run_cli, versions
 from .flags import (
     add_cpu_devices_option,
@@ -26,7 +27,7 @@ from .flags import (
 )
 
 #: The §1b loss fields a grid can put on its second axis (``k-joint_damping``, ...) and a Monte-Carlo run can draw.
-LOSS_AXES = ("stiffness_cubic", "joint_damping", "link_viscous", "motor_viscous", "motor_coulomb")
+LOSS_AXES = LOSS_FIELDS
 GRIDS = ("k-payload", "k-inertia", "k1-k2", *(f"k-{name}" for name in LOSS_AXES))
 
 
