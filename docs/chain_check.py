@@ -7,10 +7,14 @@ of the chain (500 Hz, one period of delay, noise, disturbance, 30 N·m limits) w
 on the same arm as the reference. It prints, for each set and path, the worst over the seeds of the
 worst corner overshoot, the RMS model-following error and the peak joint torque with their ratios to
 the paper's, and the seeds that diverged, and writes ``docs/chain_check.json``.
+
+``--arm FILE`` checks on another true arm (a plant file, e.g. one with SPEC §1b's transmission terms)
+and ``--out FILE`` writes the report elsewhere.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import subprocess
 import sys
@@ -24,9 +28,9 @@ SEEDS = range(101, 107)
 PATHS = ("square", "square:reversed")
 
 
-def simulate(args: list[str]) -> dict:
+def simulate(args: list[str], arm: Path = ARM) -> dict:
     """The metrics ``fjsac-simulate --json`` prints for the true arm and ``args``."""
-    run = subprocess.run(["fjsac-simulate", "--plant", str(ARM), "--json", *args], capture_output=True, text=True)
+    run = subprocess.run(["fjsac-simulate", "--plant", str(arm), "--json", *args], capture_output=True, text=True)
     if run.returncode != 0:
         why = (run.stderr.strip().splitlines() or [f"exit {run.returncode}"])[-1]
         print(f"chain_check: fjsac-simulate {' '.join(args)} failed: {why}", file=sys.stderr)
@@ -46,23 +50,27 @@ def summary(runs: list[dict]) -> dict:
             "torque_peak": worst(m["torque_peak"] for m in runs), "diverged": diverged, "runs": len(runs)}
 
 
-def main(files: list[str]) -> int:
-    """Check every gains file of ``files``; 2 without one."""
-    if not files:
-        print("usage: python docs/chain_check.py GAINS.json [GAINS.json ...]", file=sys.stderr)
-        return 2
-    missing = [name for name in files if not Path(name).is_file()]
+def main(argv: list[str]) -> int:
+    """Check every gains file named in ``argv``; 2 without one or for a missing file."""
+    parser = argparse.ArgumentParser(prog="python docs/chain_check.py", description=__doc__.splitlines()[0])
+    parser.add_argument("gains", nargs="+", metavar="GAINS.json")
+    parser.add_argument("--arm", type=Path, default=ARM, help="the true arm's plant file (default %(default)s)")
+    parser.add_argument("--out", type=Path, default=HERE / "chain_check.json", help="the report (JSON)")
+    args = parser.parse_args(argv)
+    files, arm = args.gains, args.arm
+    missing = [name for name in [*files, str(arm)] if not Path(name).is_file()]
     if missing:
-        print(f"chain_check: no such gains file: {', '.join(missing)}", file=sys.stderr)
+        print(f"chain_check: no such file: {', '.join(missing)}", file=sys.stderr)
         return 2
-    report = {"arm": ARM.name, "loop": LOOP, "seeds": list(SEEDS), "paths": {}}
+    report = {"arm": arm.name, "loop": LOOP, "seeds": list(SEEDS), "paths": {}}
     for path in PATHS:
-        paper = summary([simulate(["--path", path])])
+        paper = summary([simulate(["--path", path], arm)])
         rows = {"paper, ideal loop": paper}
         print(f"{path}: paper, ideal loop: overshoot {paper['worst_overshoot'] * 1e3:.2f} mm, RMS "
               f"{paper['model_error_rms'] * 1e3:.2f} mm, peak torque {paper['torque_peak']:.1f} N·m")
         for name in files:
-            s = summary([simulate(["--path", path, "--gains", name, "--seed", str(seed), *LOOP]) for seed in SEEDS])
+            s = summary([simulate(["--path", path, "--gains", name, "--seed", str(seed), *LOOP], arm)
+                         for seed in SEEDS])
             s["ratios"] = {key: s[key] / paper[key] for key in ("worst_overshoot", "model_error_rms", "torque_peak")}
             rows[name] = s
             r = s["ratios"]
@@ -70,7 +78,7 @@ def main(files: list[str]) -> int:
                   f"RMS {s['model_error_rms'] * 1e3:.2f} mm ({r['model_error_rms']:.3f}×), peak torque "
                   f"{s['torque_peak']:.1f} N·m ({r['torque_peak']:.3f}×), diverged {s['diverged']} of {s['runs']}")
         report["paths"][path] = rows
-    (HERE / "chain_check.json").write_text(json.dumps(report, indent=1) + "\n")
+    args.out.write_text(json.dumps(report, indent=1) + "\n")
     return 0
 
 
