@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from .config import SimConfig
+from .controller import adaptation_rows
 from .files import write_text_atomic
 from .gains import FEEDFORWARD_FIELDS, Gains, check_controller
 from .loop import LoopSpec
@@ -73,7 +74,7 @@ class ControllerSpec:
     @property
     def rows(self) -> int:
         """Adaptive gain rows: 3 (K_e, K_x, K_u) for DSAC, 1 (K_e) for DMSAC."""
-        return 3 if self.controller == "DSAC" else 1
+        return adaptation_rows(self.controller)
 
     def stacked(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Γ_P, Γ_I and σ as (3, 4) arrays, row order (e, x_m, u_m); DMSAC's unused rows zero."""
