@@ -12,7 +12,7 @@ import numpy as np
 from ._validate import is_traced
 from .config import SimConfig
 from .gains import Gains, validate_gains
-from .loop import LoopSettings, ideal_loop, is_ideal, validate_loop
+from .loop import LoopSettings, LoopSpec, ideal_loop, is_ideal, validate_loop
 from .params import PlantParams, validate_plant
 from .reference_model import ReferenceModel, reference_from_config, validate_reference
 from .scan import run_loop
@@ -207,6 +207,13 @@ def prepare(
     return plant, gains, trajectory, reference
 
 
+def _whole_loop(config, loop):
+    """``(config, settings)``: a :class:`LoopSpec` given as ``loop`` sets the config's rate and delay."""
+    if isinstance(loop, LoopSpec) and isinstance(config, SimConfig):
+        return loop.config(config), loop.settings
+    return config, loop
+
+
 def simulate(
     plant: PlantParams,
     gains: Gains,
@@ -214,7 +221,7 @@ def simulate(
     *,
     trajectory: Trajectory | None = None,
     reference: ReferenceModel | None = None,
-    loop: LoopSettings | None = None,
+    loop: LoopSettings | LoopSpec | None = None,
     key: jax.Array | None = None,
 ) -> Rollout:
     """Simulate the closed loop (plant, reference model, DSAC/DMSAC) over the horizon.
@@ -225,7 +232,9 @@ def simulate(
         config: static settings: step, horizon, controller, recording, control period and delay.
         trajectory: desired path; the paper's square by default.
         reference: traced reference-model numbers; by default taken from ``config``.
-        loop: sensor noise, disturbance and torque limits (:func:`loop_settings`); the ideal loop if None.
+        loop: sensor noise, disturbance and torque limits (:func:`loop_settings`), or the whole loop as a
+            :class:`LoopSpec` (its control period, delay and held command then replace ``config``'s);
+            the ideal loop if None.
         key: the ``jax.random`` key of the noise and disturbance draws (``PRNGKey(0)`` if None).
 
     Returns:
@@ -241,6 +250,7 @@ def simulate(
         >>> fj.corner_overshoots(r).shape
         (3,)
     """
+    config, loop = _whole_loop(config, loop)
     plant, gains, trajectory, reference = prepare(plant, gains, config, trajectory, reference)
     loop = None if loop is None else validate_loop(loop)
     static = static_config(config, realistic=not is_ideal(loop), plant=plant)
@@ -256,7 +266,7 @@ def simulate_batch(
     trajectory: Trajectory | None = None,
     reference: ReferenceModel | None = None,
     gains_batched: bool = False,
-    loop: LoopSettings | None = None,
+    loop: LoopSettings | LoopSpec | None = None,
     key: jax.Array | None = None,
 ) -> Rollout:
     """:func:`simulate` vmapped over a leading batch axis of ``plants``.
@@ -286,6 +296,7 @@ def simulate_batch(
     plants, trajectory = scenario.plant, scenario.trajectory
     if loop is None and key is None:  # a Scenario carries its members' loops and keys
         loop, key = scenario.loop, scenario.key
+    config, loop = _whole_loop(config, loop)
     plants, gains, trajectory, reference = prepare(
         plants, gains, config, trajectory, reference, batch=True, gains_batched=gains_batched
     )

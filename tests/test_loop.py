@@ -368,3 +368,21 @@ def test_a_loop_spec_is_the_ideal_loop_only_without_rate_delay_noise_or_limit_an
     assert every_step.ideal  # one control instant per integration step is the ideal loop's rate
     half, _ = loop_from_args(argparse.Namespace(control_rate=500.0, **flags), 1e-3)
     assert half.control_period == pytest.approx(2e-3) and not half.ideal
+
+
+def test_simulate_takes_the_whole_loop_as_one_loop_spec():
+    settings = fj.loop_settings(**NOISE, torque_limit=20.0)
+    spec = fj.LoopSpec(2e-3, 1, settings=settings)
+    config = fj.SimConfig(duration=0.3)
+    key = jax.random.PRNGKey(4)
+    whole = fj.simulate(fj.default_plant(K), fj.paper_gains()._replace(k_v=40.0), config, loop=spec, key=key)
+    halves = fj.simulate(fj.default_plant(K), fj.paper_gains()._replace(k_v=40.0),
+                         config.replace(control_period=2e-3, delay=1), loop=settings, key=key)
+    for name in ("y", "tau", "q_m"):
+        np.testing.assert_array_equal(np.asarray(getattr(whole, name)), np.asarray(getattr(halves, name)))
+    batch = fj.simulate_batch(fj.plant_batch(stiffness=[K, 2 * K]), fj.paper_gains()._replace(k_v=40.0), config,
+                              loop=spec, key=key)
+    np.testing.assert_allclose(np.asarray(batch.y[0]), np.asarray(whole.y), atol=EXACT_TOL, rtol=0)  # batch-last
+    ideal = fj.simulate(fj.default_plant(K), fj.paper_gains(), config, loop=fj.LoopSpec())
+    np.testing.assert_array_equal(np.asarray(ideal.y), np.asarray(fj.simulate(fj.default_plant(K), fj.paper_gains(),
+                                                                              config).y))
