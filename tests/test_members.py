@@ -177,6 +177,8 @@ def test_a_tune_spec_survives_its_json_round_trip_and_matches_the_flags():
         tune_spec(stifness="1:2")
     with pytest.raises(ValueError, match="unknown settings"):
         TuneSpec.from_json({**tune_spec().to_json(), "colour": "red"})
+    with pytest.raises(ValueError, match="settings lack loss"):  # a cut-off run.json is refused, not defaulted
+        TuneSpec.from_json({k: v for k, v in tune_spec().to_json().items() if k != "loss"})
 
 
 def test_an_ideal_loop_stage_goes_only_before_a_realistic_loop_and_auto_halves_the_steps(tmp_path):

@@ -218,9 +218,12 @@ class TuneSpec:
         unknown = sorted(set(data) - set(_TOP) - set(SECTIONS))
         if unknown:
             raise ValueError(f"unknown settings {', '.join(unknown)}")
+        missing = sorted({"controller", *SECTIONS} - set(data))
+        if missing:  # what to_json always writes: a file without it is not one of its runs
+            raise ValueError(f"settings lack {', '.join(missing)}")
         parts = {}
         for section, part in SECTIONS.items():
-            values = data.get(section, {})
+            values = data[section]
             if not isinstance(values, dict):
                 raise ValueError(f"settings {section} must be a JSON object, got {type(values).__name__}")
             names = {f.name for f in dataclasses.fields(part)}
