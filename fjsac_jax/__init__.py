@@ -3,6 +3,10 @@
 from importlib.metadata import PackageNotFoundError, version
 
 from .config import SimConfig as SimConfig
+from .controller import Controller as Controller
+from .controller import ControllerState as ControllerState
+from .controller import Measurement as Measurement
+from .controller import make_controller as make_controller
 from .devices import use_cpu_cores as use_cpu_cores
 from .dynamics import coriolis_matrix as coriolis_matrix
 from .dynamics import forward_kinematics as forward_kinematics

@@ -7,7 +7,9 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from .dynamics import rk4_step
 from .gains import Gains
+from .reference_model import ReferenceModel, reference_derivative
 
 
 def adaptation_rows(controller: str) -> int:
@@ -74,41 +76,72 @@ def control_law(gains: Gains, controller: str, period: jax.Array) -> ControlLaw:
     return ControlLaw(gamma_p, gamma_i, sigma, gains.k_v, period)
 
 
-def control_step(
-    law: ControlLaw,
-    adapt: jax.Array,
-    y: jax.Array,
-    jac: tuple[jax.Array, ...],
-    qd: jax.Array,
-    qd_m: jax.Array,
-    x_m: jax.Array,
-    u_m: jax.Array,
-) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """One control instant of DSAC / DMSAC: the torque from what the controller sees (SPEC §5–6).
+class ControllerState(NamedTuple):
+    """What the controller carries from one instant to the next: its reference model and its adaptation."""
 
-    This is the controller of every loop the simulator runs (and of the exported code): the
-    ideal loop calls it every step with the exact output, the sampled loop at each control
-    instant with the (noisy, delayed) measurement.
+    x_m: jax.Array  # (4,) the reference model's state [p_m; v_m]
+    k_i: jax.Array  # (rows, 4) the integral gains K_I
+    g_prev: jax.Array  # (rows, 4) the last instant's products g = e ⊙ z
 
-    Args:
-        law: the gains stacked, K_v and the Tustin step.
-        adapt: (2, rows, 4): ``K_I`` and the product ``g = e ⊙ z`` of the previous instant.
-        y: (4,) the measured end-effector position and velocity ``[x, y, ẋ, ẏ]``.
-        jac: ``(J11, J12, J21, J22)`` of the measured link angles.
-        qd: (2,) link rates (the K_v term).
-        qd_m: (2,) motor rates (the K_v term).
-        x_m: (4,) the reference-model state now.
-        u_m: (4,) the command ``[x_rd; ẋ_rd]`` now.
 
-    Returns:
-        ``(τ, adapt_new, K)``: the commanded joint torque (2,), ``[K_I, g]`` of this instant, and
-        the adaptive gains ``K = Γ_P ⊙ g + K_I`` (rows, 4) in force.
+class Measurement(NamedTuple):
+    """What the controller is given at an instant (exact on the ideal loop; noisy and delayed on the sampled one)."""
+
+    y: jax.Array  # (4,) end-effector position and velocity [x, y, ẋ, ẏ]
+    jac: tuple[jax.Array, ...]  # (J11, J12, J21, J22) of the link angles
+    qd: jax.Array  # (2,) link rates (the K_v term)
+    qd_m: jax.Array  # (2,) motor rates (the K_v term)
+
+
+class Controller(NamedTuple):
+    """DSAC / DMSAC as a value (a pytree): its law and its reference model; the state is :class:`ControllerState`.
+
+    :meth:`step` is the control instant (the torque, the adaptation's Tustin step), :meth:`advance`
+    the reference model between instants (one RK4 step under the command it is given). Every loop
+    the simulator runs, and the exported code, is this controller: the loop decides what it
+    measures, how often it steps and which command the reference model gets.
     """
-    rows = law.gamma_p.shape[0]
-    e = x_m - y
-    z = jnp.stack([e, x_m, u_m][:rows])
-    g = e * z
-    k_int = tustin_integral(adapt[0], adapt[1], g, law.gamma_i, law.sigma, law.period)
-    k = law.gamma_p * g + k_int
-    tau = joint_torque(jac, cartesian_force(k, z), law.k_v, qd, qd_m)
-    return tau, jnp.stack([k_int, g]), k
+
+    law: ControlLaw
+    reference: ReferenceModel
+
+    def init(self, start: jax.Array) -> ControllerState:
+        """At rest on the path's first point ``start`` (2,): x_m = [start; 0], K_I = 0, g = 0."""
+        rows = self.law.gamma_p.shape[0]
+        zeros = jnp.zeros((rows, 4), start.dtype)
+        return ControllerState(jnp.concatenate([start, jnp.zeros(2, start.dtype)]), zeros, zeros)
+
+    def step(self, state: ControllerState, seen: Measurement, u_m: jax.Array
+             ) -> tuple[jax.Array, ControllerState, jax.Array]:
+        """One control instant (SPEC §5–6): ``(τ, state after it, K)`` from the measurement and the command ``u_m``.
+
+        The reference model is not moved (:meth:`advance` does that); ``K = Γ_P ⊙ g + K_I`` (rows, 4)
+        are the adaptive gains in force.
+        """
+        law = self.law
+        rows = law.gamma_p.shape[0]
+        x_m = state.x_m
+        e = x_m - seen.y
+        z = jnp.stack([e, x_m, u_m][:rows])
+        g = e * z
+        k_int = tustin_integral(state.k_i, state.g_prev, g, law.gamma_i, law.sigma, law.period)
+        k = law.gamma_p * g + k_int
+        tau = joint_torque(seen.jac, cartesian_force(k, z), law.k_v, seen.qd, seen.qd_m)
+        return tau, ControllerState(x_m, k_int, g), k
+
+    def gains_in_force(self, state: ControllerState) -> jax.Array:
+        """``K = Γ_P ⊙ g + K_I`` (rows, 4) of the last instant (held until the next)."""
+        return self.law.gamma_p * state.g_prev + state.k_i
+
+    def rate(self, x_m: jax.Array, u_m: jax.Array) -> jax.Array:
+        """The reference model's ``ẋ_m`` under the command ``u_m`` (the loop integrates it with the plant)."""
+        return reference_derivative(self.reference, x_m, u_m)
+
+    def advance(self, state: ControllerState, u_m: jax.Array, dt: jax.Array) -> ControllerState:
+        """The reference model over ``dt``: one RK4 step under the command ``u_m``."""
+        return state._replace(x_m=rk4_step(lambda x: reference_derivative(self.reference, x, u_m), state.x_m, dt))
+
+
+def make_controller(gains: Gains, controller: str, period: jax.Array, reference: ReferenceModel) -> Controller:
+    """The :class:`Controller` ``controller`` ("DSAC" or "DMSAC") with ``gains`` at control period ``period``."""
+    return Controller(control_law(gains, controller, period), reference)

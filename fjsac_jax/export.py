@@ -1,6 +1,6 @@
 """The tuned controller as code for the arm: C99 and plain Python (NumPy), equal to the simulated one.
 
-The exported controller is :func:`fjsac_jax.controller.control_step` at a fixed rate, with
+The exported controller is :meth:`fjsac_jax.controller.Controller.step` at a fixed rate, with
 its own reference model, exactly as the sampled loop of the simulator runs it with
 ``SimConfig(control_period=h, hold_command=True)``: at each control instant it takes the
 desired position and velocity and what the arm measures, updates its adaptive gains by the

@@ -77,12 +77,14 @@ def loop_settings(
     ))
 
 
-def validate_loop(loop: LoopSettings, batch: bool = False) -> LoopSettings:
-    """``loop`` with its checks run where its values are concrete.
+def validate_loop(loop: LoopSettings | None, batch: bool = False) -> LoopSettings | None:
+    """``loop`` with its checks run where its values are concrete (None, the ideal loop, passes as it is).
 
     Raises:
         ValueError: for a negative or non-finite σ, a disturbance time ≤ 0, or a torque limit ≤ 0.
     """
+    if loop is None:
+        return None
     if not isinstance(loop, LoopSettings):
         raise ValueError(f"loop must be LoopSettings (see fjsac_jax.loop_settings), got {type(loop).__name__}")
     if is_traced(loop):

@@ -9,7 +9,7 @@ import jax.numpy as jnp
 
 from .dynamics import RK4_STAGE
 from .loop import disturbance_draws, measurement_draws
-from .steps import TORQUE, make_realistic_period, make_step
+from .steps import TORQUE, make_period
 from .system import Layout, LoopState, Static, System
 from .trajectory import desired_state
 
@@ -20,73 +20,131 @@ from .trajectory import desired_state
 DRAW_BUDGET = 51_200
 
 
-def _run_realistic(period_step, state, inputs, num_steps: int, static: Static, system: System, key, batched: bool):
-    """The realistic loop's scan over control periods, recording every ``save_every``-th step.
+def _drive(period_step, state, inputs, num_steps: int, static: Static, system: System, key, batched: bool):
+    """The scan over control periods, recording every ``save_every``-th step: the one driver of every loop.
 
     ``inputs = (n, t, u_m)`` per step. The scan's unit is a block of ``lcm(se, ce)`` steps
-    (whole periods, a whole number of rows); the draws are made a chunk of steps (:data:`DRAW_BUDGET`)
-    at a time, outside the step. A horizon that ends inside a block ends with a shorter
-    block, and one that ends inside a period with a partial period.
+    (whole periods, a whole number of rows). On the sampled loop the draws are made a chunk of
+    steps (:data:`DRAW_BUDGET`) at a time, outside the step; a horizon that ends inside a block ends
+    with a shorter block, and one that ends inside a period with a partial period. On the ideal loop
+    (one step a period, no draws) the steps a block does not record run in a ``fori_loop``.
+
+    ``static.remat`` applies ``jax.checkpoint``: per period with a policy that keeps only the RK4
+    stages and the torque for one run, per block for a batch (whichever measured faster), so the
+    backward pass stores a few numbers per step instead of every intermediate.
     """
-    se, ce, remat, loop, dt = static.save_every, static.control_every, static.remat, system.loop, system.dt
-    measure, disturb = measurement_draws, disturbance_draws
-    if batched:  # every member's own draws, batch-last
-        measure = jax.vmap(measure, in_axes=(-1, None), out_axes=-1)
-        disturb = jax.vmap(disturb, in_axes=(-1, None, -1, None), out_axes=-1)
+    se, ce, remat = static.save_every, static.control_every, static.remat
     block_steps = math.lcm(se, ce)
+    draws = _loop_draws(system, static, key, batched)
 
-    def draws(n):
-        """The measurement draws of the periods starting in steps ``n``, the disturbance draws of every step."""
-        return measure(key, n[::ce] // ce), disturb(key, n, loop.disturbance_time, dt)
-
-    if remat and not batched:  # as run_loop's step, a period: keep the RK4 stages and the torque
+    if remat and not batched:
+        # One run: checkpoint each period, keeping only the RK4 stage derivatives and the torque
+        # (about 50 numbers a step). JAX would otherwise stash some 80 separate intermediates per
+        # step, each a kernel of its own: 2× slower backward on the CPU.
         period_step = jax.checkpoint(period_step,
                                      policy=jax.checkpoint_policies.save_only_these_names(RK4_STAGE, TORQUE))
 
-    def periods(carry, part):
-        """Run the whole periods (then a partial one) of ``part``, steps starting on a control instant."""
-        t, u_m, nu, dist = part
-        steps = t.shape[0]
-        full = steps // ce
-        out = []
-        if full:
-            def split(a):
-                return a[: full * ce].reshape((full, ce) + a.shape[1:])
-
-            if full == 1:
-                carry, r = period_step(carry, (t[:ce], u_m[:ce], nu[0], dist[:ce]))
-                out.append(r)
-            else:
-                carry, r = jax.lax.scan(period_step, carry, (split(t), split(u_m), nu[:full], split(dist)))
-                out.append(r.reshape((full * ce,) + r.shape[2:]))
-        if steps - full * ce:
-            a = full * ce
-            carry, r = period_step(carry, (t[a:], u_m[a:], nu[full], dist[a:]))
-            out.append(r)
-        rows = out[0] if len(out) == 1 else jnp.concatenate(out)
-        return carry, rows[::se]
+    periods = _periods(period_step, se, ce, skip_unrecorded=draws is None)
 
     def blocks(carry, part):
         """A segment of whole blocks: the draws made at once, one scan over its blocks."""
         n, t, u_m = part
-        nu, dist = draws(n)
+        nu, dist = _draw(draws, n)
         count = t.shape[0] // block_steps
         block = jax.checkpoint(periods) if remat and batched else periods
 
         def split(a, size=block_steps):
-            return a.reshape((count, size) + a.shape[1:])
+            return None if a is None else a.reshape((count, size) + a.shape[1:])
 
         carry, rows = jax.lax.scan(block, carry, (split(t), split(u_m), split(nu, block_steps // ce), split(dist)),
-                                   unroll=max(1, static.unroll // block_steps))
+                                   unroll=1 if draws is None and se > 1 else max(1, static.unroll // block_steps))
         return carry, rows.reshape((-1,) + rows.shape[2:])
 
     members = state.diverged.shape[-1] if batched else 1
     return _in_chunks(blocks, periods, draws, state, inputs, num_steps, block_steps, members)
 
 
+def _periods(period_step, se: int, ce: int, skip_unrecorded: bool):
+    """``(carry, (t, u_m, ν, d)) -> (carry, rows)``: the periods of a run of steps, every ``se``-th row kept.
+
+    With ``skip_unrecorded`` (the ideal loop: one step a period, no draws) a block of ``se`` steps
+    records its first and runs the others in a ``fori_loop``, without rows.
+    """
+    def skipping(carry, part):
+        """The ideal loop's block: the first step recorded, the others run in a ``fori_loop``."""
+        t, u_m, _, _ = part
+        carry, row = period_step(carry, (t[:1], u_m[:1], None, None))
+        if se > 1:
+            def one(i, c):
+                pick = (jax.lax.dynamic_slice_in_dim(t, i, 1), jax.lax.dynamic_slice_in_dim(u_m, i, 1))
+                return period_step(c, pick + (None, None))[0]
+
+            carry = jax.lax.fori_loop(1, se, one, carry)
+        return carry, row
+
+    def periods(carry, part):
+        """Run the whole periods (then a partial one) of ``part``, steps starting on a control instant."""
+        t, u_m, nu, dist = part
+        if skip_unrecorded and t.shape[0] == se:
+            return skipping(carry, part)
+        steps = t.shape[0]
+        full = steps // ce
+        out = []
+        if full:
+            def split(a):
+                return None if a is None else a[: full * ce].reshape((full, ce) + a.shape[1:])
+
+            if full == 1:
+                carry, r = period_step(carry, (t[:ce], u_m[:ce], _at(nu, 0), _upto(dist, ce)))
+                out.append(r)
+            else:
+                carry, r = jax.lax.scan(period_step, carry, (split(t), split(u_m), _upto(nu, full), split(dist)))
+                out.append(r.reshape((full * ce,) + r.shape[2:]))
+        if steps - full * ce:
+            a = full * ce
+            carry, r = period_step(carry, (t[a:], u_m[a:], _at(nu, full), _after(dist, a)))
+            out.append(r)
+        rows = out[0] if len(out) == 1 else jnp.concatenate(out)
+        return carry, rows[::se]
+
+    return periods
+
+
+def _loop_draws(system: System, static: Static, key, batched: bool):
+    """The loop's draws ``n -> (ν, d)``, or None on the ideal loop, which draws nothing.
+
+    ν: the measurement draws of the periods starting in steps ``n``; d: the disturbance draws of
+    every step (batch-last per member when ``batched``).
+    """
+    if not static.realistic:
+        return None
+    ce, loop, dt = static.control_every, system.loop, system.dt
+    measure, disturb = measurement_draws, disturbance_draws
+    if batched:  # every member's own draws, batch-last
+        measure = jax.vmap(measure, in_axes=(-1, None), out_axes=-1)
+        disturb = jax.vmap(disturb, in_axes=(-1, None, -1, None), out_axes=-1)
+    return lambda n: (measure(key, n[::ce] // ce), disturb(key, n, loop.disturbance_time, dt))
+
+
+def _draw(draws, n):
+    return (None, None) if draws is None else draws(n)
+
+
+def _at(a, i):
+    return None if a is None else a[i]
+
+
+def _upto(a, i):
+    return None if a is None else a[:i]
+
+
+def _after(a, i):
+    return None if a is None else a[i:]
+
+
 def _in_chunks(blocks, periods, draws, state, inputs, num_steps: int, block_steps: int, members: int):
-    """Run the horizon a chunk of whole blocks at a time (:data:`DRAW_BUDGET`), then a shorter tail."""
-    per_chunk = max(1, DRAW_BUDGET // members // block_steps) * block_steps
+    """Run the horizon a chunk of whole blocks at a time (:data:`DRAW_BUDGET`; one chunk without draws), then a tail."""
+    per_chunk = num_steps + 1 if draws is None else max(1, DRAW_BUDGET // members // block_steps) * block_steps
     chunks, rest = divmod(num_steps, per_chunk)
     out = []
     if chunks:
@@ -102,7 +160,7 @@ def _in_chunks(blocks, periods, draws, state, inputs, num_steps: int, block_step
             out.append(rows)
         if rest - whole:
             last = jax.tree_util.tree_map(lambda a: a[whole:], tail)
-            state, rows = periods(state, last[1:] + draws(last[0]))
+            state, rows = periods(state, last[1:] + _draw(draws, last[0]))
             out.append(rows)
     return state, out[0] if len(out) == 1 else jnp.concatenate(out)
 
@@ -111,9 +169,9 @@ def run_loop(system: System, state: LoopState, static: Static, num_rows: int, st
              layout: Layout = Layout(), key: jax.Array | None = None):
     """Run ``num_rows * save_every`` steps of ``system`` from step index ``start``.
 
-    With ``static.realistic`` the loop is :func:`make_realistic_period`'s, one scan step a
-    control period, with ``system.loop`` and ``key`` (batch-last per member when batched);
-    ``start`` must then be a control instant.
+    Every loop is :func:`make_period`'s, run by :func:`_drive`: the ideal loop a period a step, the
+    sampled loop (``static.realistic``) a control period at a time with ``system.loop`` and ``key``
+    (batch-last per member when batched); ``start`` must be a control instant.
 
     Returns ``(final_state, t, u_m, packed)``: the times (num_rows,) and
     commands (num_rows, 4) of the recorded rows, and the packed rows
@@ -121,11 +179,8 @@ def run_loop(system: System, state: LoopState, static: Static, num_rows: int, st
     With ``layout.paths_batched`` (a batch whose members have their own paths, the
     trajectory batch-last) the commands are per member, (num_rows, 4, B).
 
-    One row is recorded every ``save_every`` steps (the first of each block).
-    ``static.remat`` applies ``jax.checkpoint``: per step with a policy that
-    keeps only the RK4 stages and the torque for one run, per recorded block
-    for a batch (whichever measured faster), so the backward pass stores a
-    few numbers per step instead of every intermediate.
+    One row is recorded every ``save_every`` steps (the first of each block); ``static.remat``
+    bounds the gradient's memory (see :func:`_drive`).
 
     With ``layout.batched`` the plants (and the gains if ``layout.gains_batched``) and
     the state carry the batch on their *last* axis, and the member step is
@@ -141,69 +196,14 @@ def run_loop(system: System, state: LoopState, static: Static, num_rows: int, st
         desired = jax.vmap(desired, in_axes=(-1, None), out_axes=-1)
     x_rd, xd_rd = desired(system.trajectory, t)
     u_m = jnp.concatenate([x_rd, xd_rd], axis=1)
-    if static.realistic:
-        final, packed = _realistic_loop(system, state, static, num_rows, start, (t, u_m), layout, key)
-        return final, t[::se], u_m[::se], packed
-
-    final, packed, inputs = _ideal_loop(system, state, static, num_rows, (t, u_m), layout)
-    # The time and the command of each row are inputs, not outputs of the scan.
-    return final, inputs[0][:, 0], inputs[1][:, 0], packed
-
-
-def _ideal_loop(system: System, state, static: Static, num_rows: int, steps, layout: Layout):
-    """:func:`run_loop` on the ideal loop: :func:`make_step` vmapped over a batch, one scan step a recorded row.
-
-    ``steps = (t, u_m)``, the times and commands of every step. Returns ``(final, packed, inputs)``,
-    ``inputs`` the per-row blocks of times and commands.
-    """
-    se = static.save_every
-    t, u_m = steps
-
-    if layout.batched:
-        def member_step(plant_, gains_, state_, inputs_):
-            return make_step(system._replace(plant=plant_, gains=gains_), static)(state_, inputs_)
-
-        vstep = jax.vmap(member_step, in_axes=(-1, -1 if layout.gains_batched else None, -1,
-                                               (None, -1) if layout.paths_batched else None), out_axes=(-1, -1))
-
-        def step(carry, inputs_):
-            return vstep(system.plant, system.gains, carry, inputs_)
-    else:
-        step = make_step(system, static)
-    if static.remat and not layout.batched:
-        # One run: checkpoint each step, keeping only the RK4 stage derivatives and the
-        # torque (about 50 numbers a step). JAX would otherwise stash some 80 separate
-        # intermediates per step, each a kernel of its own: 2× slower backward on the CPU.
-        step = jax.checkpoint(step, policy=jax.checkpoint_policies.save_only_these_names(RK4_STAGE, TORQUE))
-    skip = se - 1
-    inputs = (t.reshape(num_rows, se), u_m.reshape((num_rows, se) + u_m.shape[1:]))
-
-    def block(carry, blk):
-        carry, row = step(carry, tuple(b[0] for b in blk))
-        if skip:
-            carry = jax.lax.fori_loop(1, se, lambda i, c: step(c, tuple(b[i] for b in blk))[0], carry)
-        return carry, row
-
-    if static.remat and layout.batched:
-        # A batch: checkpoint each recorded block, so the backward keeps only the carry at
-        # block boundaries (a per-step policy measured 1.3–2× slower from B = 8 up).
-        block = jax.checkpoint(block)
-    unroll = static.unroll if skip == 0 else 1
-    final, packed = jax.lax.scan(block, state, inputs, length=num_rows, unroll=unroll)
-    return final, packed, inputs
-
-
-def _realistic_loop(system: System, state, static: Static, num_rows: int, start, steps, layout: Layout, key):
-    """:func:`run_loop` on the realistic loop: its period step, vmapped over a batch, run by :func:`_run_realistic`."""
     ce = static.control_every
     if isinstance(start, int) and start % ce:
-        raise ValueError(f"a realistic-loop segment must start on a control instant: step {start}, "
+        raise ValueError(f"a sampled-loop segment must start on a control instant: step {start}, "
                          f"control every {ce} steps")
-
+    period_step = make_period(system, static)
     if layout.batched:
         def member_period(plant_, gains_, loop_, state_, inputs_):
-            return make_realistic_period(system._replace(plant=plant_, gains=gains_, loop=loop_), static)(state_,
-                                                                                                           inputs_)
+            return make_period(system._replace(plant=plant_, gains=gains_, loop=loop_), static)(state_, inputs_)
 
         # (t, u_m, ν, d): the draws are every member's own, the commands too when the paths are.
         input_axes = (None, -1 if layout.paths_batched else None, -1, -1)
@@ -212,8 +212,6 @@ def _realistic_loop(system: System, state, static: Static, num_rows: int, start,
 
         def period_step(carry, inputs_):
             return vperiod(system.plant, system.gains, system.loop, carry, inputs_)
-    else:
-        period_step = make_realistic_period(system, static)
-    n = start + jnp.arange(num_rows * static.save_every, dtype=jnp.int32)
-    return _run_realistic(period_step, state, (n, *steps), num_rows * static.save_every, static, system, key,
-                          layout.batched)
+    n = start + jnp.arange(num_rows * se, dtype=jnp.int32)
+    final, packed = _drive(period_step, state, (n, t, u_m), num_rows * se, static, system, key, layout.batched)
+    return final, t[::se], u_m[::se], packed

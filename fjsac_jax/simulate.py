@@ -252,7 +252,7 @@ def simulate(
     """
     config, loop = _whole_loop(config, loop)
     plant, gains, trajectory, reference = prepare(plant, gains, config, trajectory, reference)
-    loop = None if loop is None else validate_loop(loop)
+    loop = validate_loop(loop)
     static = static_config(config, realistic=not is_ideal(loop), plant=plant)
     system = System(plant, gains, reference, trajectory, config.dt, config.divergence_bound, loop)
     return _rollout_jit(system, static, key)
@@ -300,7 +300,7 @@ def simulate_batch(
     plants, gains, trajectory, reference = prepare(
         plants, gains, config, trajectory, reference, batch=True, gains_batched=gains_batched
     )
-    loop = None if loop is None else validate_loop(loop)
+    loop = validate_loop(loop)
     system = System(plants, gains, reference, trajectory, config.dt, config.divergence_bound, loop)
     return _rollout_batch(system, static_config(config, realistic=not is_ideal(loop), plant=plants), gains_batched,
                           key)

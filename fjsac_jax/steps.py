@@ -1,15 +1,17 @@
-"""The loop's steps: one RK4 step of the plant, the ideal loop's step and the sampled loop's control period."""
+"""The loop's steps: one RK4 step of the plant, and one control period of the loop around the controller."""
 
 from __future__ import annotations
+
+from collections.abc import Callable
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from jax.ad_checkpoint import checkpoint_name
 
-from .controller import control_law, control_step
+from .controller import Controller, ControllerState, Measurement, make_controller
 from .dynamics import kinematic_terms, plant_derivative, rk4_step
 from .params import PlantParams
-from .reference_model import reference_derivative
 from .system import LoopState, Static, System
 
 #: A state entry above this magnitude counts as divergence (keeps frozen states finite).
@@ -35,8 +37,11 @@ def plant_output(plant: PlantParams, x: jax.Array) -> tuple[jax.Array, tuple[jax
     return jnp.stack([px, py, j11 * qd[0] + j12 * qd[1], j21 * qd[0] + j22 * qd[1]]), (j11, j12, j21, j22)
 
 
-def plant_step(system: System, x, y, t, u_m, tau, status, extra_ok=True, losses=True):
-    """One RK4 step of the plant (under the torque ``tau`` at the plant) and the reference model (under ``u_m``).
+def plant_step(system: System, x, y, t, u_m, tau, controller: Controller, status, extra_ok=True, losses=True):
+    """One RK4 step of the loop's continuous state ``x`` (12,): the plant and the controller's reference model.
+
+    The plant is driven by the torque ``tau`` at the plant, the reference model
+    (:meth:`fjsac_jax.controller.Controller.rate`) by the command ``u_m``.
 
     ``status = (diverged, diverged_time)`` before the step; returns ``(x, diverged, diverged_time)``
     after it. The step counts as diverged when the new state
@@ -47,8 +52,7 @@ def plant_step(system: System, x, y, t, u_m, tau, status, extra_ok=True, losses=
     :func:`fjsac_jax.dynamics.plant_derivative`.
     """
     def f(xx):
-        return jnp.concatenate([plant_derivative(system.plant, xx[:8], tau, losses),
-                                reference_derivative(system.reference, xx[8:], u_m)])
+        return jnp.concatenate([plant_derivative(system.plant, xx[:8], tau, losses), controller.rate(xx[8:], u_m)])
 
     diverged, diverged_time = status
     x_new = rk4_step(f, x, system.dt)
@@ -63,91 +67,95 @@ def pack_row(x: jax.Array, y: jax.Array, tau: jax.Array, k: jax.Array, record_ga
     return jnp.concatenate(parts)
 
 
-def _finite(adapt: jax.Array) -> jax.Array:
-    return _max_abs(adapt[0].reshape(-1)) < jnp.inf
-
-
-def make_step(system: System, static: Static):
-    """The ideal loop's step ``(state, (t_n, u_m,n)) -> (state, row)`` of SPEC §6 (one RK4 step).
-
-    The controller (:func:`fjsac_jax.controller.control_step`) sees the exact output every
-    step; the time and the command ``u_m = [x_rd; ẋ_rd]`` come in precomputed (the same for
-    every member of a batch, so they stay unbatched under vmap).
-    """
-    law = control_law(system.gains, static.controller, system.dt)
-
-    def step(state: LoopState, inputs):
-        t, u_m = inputs
-        x, adapt = state.x, state.adapt
-        y, jac = plant_output(system.plant, x)
-        tau, adapt_new, k = control_step(law, adapt, y, jac, x[2:4], x[6:8], x[8:12], u_m)
-        tau = checkpoint_name(tau, TORQUE)
-        x_new, diverged, diverged_time = plant_step(system, x, y, t, u_m, tau, (state.diverged, state.diverged_time),
-                                                    _finite(adapt_new), static.losses)
-        new_state = LoopState(x=x_new, adapt=jnp.where(diverged, adapt, adapt_new), diverged=diverged,
-                              diverged_time=diverged_time)
-        return new_state, pack_row(x, y, tau, k, static.record_gains)
-
-    return step
+def _finite(c: ControllerState) -> jax.Array:
+    return _max_abs(c.k_i.reshape(-1)) < jnp.inf
 
 
 #: A control period of at most this many steps has its plant steps unrolled (a ``lax.scan`` otherwise).
 UNROLL_PERIOD = 8
 
 
-def make_realistic_period(system: System, static: Static):
-    """One control period of the sampled loop (:mod:`fjsac_jax.loop`): ``(state, inputs) -> (state, rows)``.
+class _Interface(NamedTuple):
+    """How the loop meets the controller: what it measures, what the motors apply, what reaches the plant."""
 
-    ``inputs = (t, u_m, ν, d)``: the times (m,) and commands (m, 4) of the period's m steps, the
-    standard-normal measurement draws ν (6,) of its control instant and the disturbance draws d (m, 2)
-    of its steps (:func:`fjsac_jax.loop.measurement_draws`, :func:`fjsac_jax.loop.disturbance_draws`).
-    m is the control period in steps, or fewer for a horizon's last, partial period.
+    sense: Callable  # (state, x, y, jac, ν) -> (Measurement, buffer after the instant)
+    command: Callable  # the controller's torque -> the torque the motors apply (and the rows record)
+    at_plant: Callable  # (applied torque, disturbance draw) -> the torque at the plant
 
-    A schedule around the ideal loop's pieces: at the period's first step the controller
-    takes a noisy measurement into its buffer, reads the one ``delay`` periods old and runs
-    :func:`fjsac_jax.controller.control_step` with the Tustin step of the period; the motors
-    clip its torque at the limit, and it is held over the m plant steps
-    (:func:`plant_step`), each with its own disturbance draw added at the plant. The rows
-    (m, F) record the true output and the clipped torque. With ``static.hold_command`` the reference
-    model integrates the instant's command over the whole period (the controller on the arm
-    is given the path at its own rate); otherwise each step's own.
-    """
-    loop, dt, record_gains = system.loop, system.dt, static.record_gains
-    law = control_law(system.gains, static.controller, dt * static.control_every)
-    dtype = dt.dtype
+
+def _ideal_interface() -> _Interface:
+    """The ideal loop: the exact output every step, the torque applied as commanded, no disturbance."""
+    def sense(state, x, y, jac, nu):
+        return Measurement(y, jac, x[2:4], x[6:8]), None
+
+    return _Interface(sense, lambda tau: checkpoint_name(tau, TORQUE), lambda tau, d: tau)
+
+
+def _sampled_interface(loop, dtype) -> _Interface:
+    """The sampled loop (:mod:`fjsac_jax.loop`): noisy delayed measurements, clipped torques, a disturbance."""
     scale = jnp.stack([loop.noise_pos, loop.noise_pos, loop.noise_vel, loop.noise_vel,
                        loop.noise_motor_vel, loop.noise_motor_vel]).astype(dtype)
 
-    def held_step(x, y, t, u_m, tau, disturbance, status, extra_ok=True):
-        tau_plant = checkpoint_name(tau + loop.disturbance * disturbance.astype(dtype), TORQUE)
-        return plant_step(system, x, y, t, u_m, tau_plant, status, extra_ok, static.losses)
-
-    def step_period(state: LoopState, inputs):
-        t, u_m, nu, disturbance = inputs
-        x, adapt = state.x, state.adapt
-        y, jac = plant_output(system.plant, x)
+    def sense(state, x, y, jac, nu):
         nu = nu.astype(dtype) * scale
         # What the controller keeps of an instant: the noisy output, J(q) of the exact link angles (kept
         # rather than q, so the delayed Jacobian costs no second sin/cos), q̇ and the noisy q̇_m.
         measured = jnp.concatenate([y + nu[:4], jnp.stack(jac), x[2:4], x[6:8] + nu[4:]])
         buffer = jnp.concatenate([state.buffer[1:], measured[None]])
         seen = buffer[0]  # the measurement `delay` control periods old
-        commanded, adapt_new, k = control_step(law, adapt, seen[0:4], tuple(seen[4:8]), seen[8:10], seen[10:12],
-                                               x[8:12], u_m[0])
-        tau = jnp.clip(commanded, -loop.torque_limit, loop.torque_limit)
+        return Measurement(seen[0:4], tuple(seen[4:8]), seen[8:10], seen[10:12]), buffer
+
+    def at_plant(tau, d):
+        return checkpoint_name(tau + loop.disturbance * d.astype(dtype), TORQUE)
+
+    return _Interface(sense, lambda tau: jnp.clip(tau, -loop.torque_limit, loop.torque_limit), at_plant)
+
+
+def make_period(system: System, static: Static):
+    """One control period of the loop around the controller: ``(state, inputs) -> (state, rows)``.
+
+    ``inputs = (t, u_m, ν, d)``: the times (m,) and commands (m, 4) of the period's m plant steps;
+    on the sampled loop (``static.realistic``, :mod:`fjsac_jax.loop`) also the standard-normal
+    measurement draws ν (6,) of its control instant and the disturbance draws d (m, 2) of its steps
+    (:func:`fjsac_jax.loop.measurement_draws`, :func:`fjsac_jax.loop.disturbance_draws`), None on the
+    ideal loop. m is the control period in steps (1 on the ideal loop), or fewer for a horizon's
+    last, partial period.
+
+    At the period's first step the controller (:class:`fjsac_jax.controller.Controller`, Tustin step
+    of the period) is given a measurement: on the ideal loop the exact output; on the sampled loop a
+    noisy one taken into the buffer, read ``delay`` periods old, and the motors clip its torque at
+    the limit. The torque is held over the m plant steps (:func:`plant_step`), each on the sampled
+    loop with its own disturbance draw added at the plant. The rows (m, F) record the true output
+    and the applied torque. With ``static.hold_command`` the reference model integrates the
+    instant's command over the whole period (the controller on the arm is given the path at its own
+    rate); otherwise each step's own. The ideal loop (SPEC §6) is the case m = 1, no delay, no noise.
+    """
+    dt, record_gains = system.dt, static.record_gains
+    controller = make_controller(system.gains, static.controller, dt * static.control_every, system.reference)
+    io = _sampled_interface(system.loop, dt.dtype) if static.realistic else _ideal_interface()
+
+    def held_step(x, y, t, u_m, tau, disturbance, status, extra_ok=True):
+        return plant_step(system, x, y, t, u_m, io.at_plant(tau, disturbance), controller, status, extra_ok,
+                          static.losses)
+
+    def step_period(state: LoopState, inputs):
+        t, u_m, nu, disturbance = inputs
+        x = state.x
+        y, jac = plant_output(system.plant, x)
+        seen, buffer = io.sense(state, x, y, jac, nu)
+        commanded, c_new, k = controller.step(state.controller, seen, u_m[0])
+        tau = io.command(commanded)
         first = pack_row(x, y, tau, k, record_gains)
-        x, diverged, diverged_time = held_step(x, y, t[0], u_m[0], tau, disturbance[0],
-                                               (state.diverged, state.diverged_time), _finite(adapt_new))
+        x, diverged, diverged_time = held_step(x, y, t[0], u_m[0], tau, _first(disturbance),
+                                               (state.diverged, state.diverged_time), _finite(c_new))
         # The controller's state is committed with the first step (frozen with it on divergence).
-        adapt = jnp.where(diverged, adapt, adapt_new)
-        new_state = LoopState(
-            x=x, adapt=adapt, diverged=diverged, diverged_time=diverged_time,
-            buffer=jnp.where(diverged, state.buffer, buffer),
-        )
+        new_state = state.with_controller(c_new, diverged)._replace(
+            x=x, diverged=diverged, diverged_time=diverged_time,
+            buffer=None if buffer is None else jnp.where(diverged, state.buffer, buffer))
         steps = t.shape[0]
         if steps == 1:
             return new_state, first[None]
-        k_held = law.gamma_p * adapt[1] + adapt[0]  # the gains in force until the next instant
+        k_held = controller.gains_in_force(new_state.controller)  # the gains in force until the next instant
 
         def hold(carry, inp):
             x_, diverged_, diverged_time_ = carry
@@ -162,6 +170,10 @@ def make_realistic_period(system: System, static: Static):
         return new_state, jnp.concatenate([first[None], later])
 
     return step_period
+
+
+def _first(d):
+    return None if d is None else d[0]
 
 
 def _hold_period(hold, carry, t, u_m, disturbance):

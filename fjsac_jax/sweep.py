@@ -184,7 +184,7 @@ def sweep(
     config = config.replace(save_every=1, record_gains=False)
     scenario = as_scenario(plants, trajectory)
     plants, trajectory, loop, key = scenario.plant, scenario.trajectory, scenario.loop, scenario.key
-    loop = None if loop is None else validate_loop(loop)
+    loop = validate_loop(loop)
     plants, gains, trajectory, reference = prepare(
         plants, gains, config, trajectory, reference, batch=True, gains_batched=gains_batched
     )

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 
 from .config import SimConfig
-from .controller import adaptation_rows
+from .controller import ControllerState, adaptation_rows
 from .dynamics import inverse_kinematics, kinematic_terms
 from .gains import Gains
 from .loop import LoopSettings
@@ -43,13 +43,27 @@ class Layout(NamedTuple):
 
 
 class LoopState(NamedTuple):
-    """The scan carry, packed into a few arrays (grad-through-scan is faster so)."""
+    """The scan carry, packed into a few arrays (grad-through-scan is faster so).
 
-    x: jax.Array  # (12,) plant [q, q̇, q_m, q̇_m] then reference model [p_m, v_m]
-    adapt: jax.Array  # (2, rows, 4) integral gains K_I and last products g = e ⊙ z
+    The controller's state (:class:`fjsac_jax.controller.ControllerState`) travels packed: its
+    reference model with the plant in ``x`` (one RK4 step integrates both), its adaptation in
+    ``adapt``; :attr:`controller` and :meth:`with_controller` are the views the steps use.
+    """
+
+    x: jax.Array  # (12,) the continuous state: the plant [q, q̇, q_m, q̇_m], then the controller's x_m
+    adapt: jax.Array  # (2, rows, 4) the controller's K_I and g
     diverged: jax.Array  # () bool
     diverged_time: jax.Array  # () first divergence time, inf if none
     buffer: jax.Array | None = None  # (delay + 1, 12) the measurements of the last instants (sampled loop only)
+
+    @property
+    def controller(self) -> ControllerState:
+        """The controller's state: its reference model ``x[8:12]``, its K_I and g."""
+        return ControllerState(self.x[8:12], self.adapt[0], self.adapt[1])
+
+    def with_controller(self, c: ControllerState, keep: jax.Array) -> LoopState:
+        """This state with the controller's K_I and g from ``c`` (the old ones where ``keep``); x_m moves with ``x``."""
+        return self._replace(adapt=jnp.where(keep, self.adapt, jnp.stack([c.k_i, c.g_prev])))
 
 
 class Static(NamedTuple):
@@ -123,10 +137,9 @@ def initial_state(
     zeros2 = jnp.zeros(2, dtype)
     p0 = trajectory.waypoints[0].astype(dtype)
     x = jnp.concatenate([q0, zeros2, q0, zeros2, p0, zeros2])
-    rows = adaptation_rows(controller)
     state = LoopState(
         x=x,
-        adapt=jnp.zeros((2, rows, 4), dtype),
+        adapt=jnp.zeros((2, adaptation_rows(controller), 4), dtype),
         diverged=jnp.zeros((), bool),
         diverged_time=jnp.full((), jnp.inf, dtype),
     )

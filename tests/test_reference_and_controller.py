@@ -58,3 +58,40 @@ def test_decentralized_force_pattern():
     z = jnp.array([[10.0, 20.0, 30.0, 40.0]])
     # F = [g1 z1 + g3 z3, g2 z2 + g4 z4]
     np.testing.assert_allclose(cartesian_force(k, z), [10 + 90, 40 + 160])
+
+
+def test_controller_value_is_the_exported_controller_instant_by_instant(tmp_path):
+    # The controller as a value, stepped by hand (init, step, then its reference model advanced over the
+    # period in the export's substeps), gives the exported Python controller's torques and state: two
+    # renderings of one law, the export's written out as text.
+    from fjsac_jax.export import controller_spec, export_controller
+    from fjsac_jax.exportcheck import python_controller
+
+    plant, h = fj.default_plant(300.0), 2e-3
+    gains = fj.paper_gains()._replace(k_v=jnp.array([20.0, 20.0]))
+    spec = controller_spec(gains, "DSAC", plant, h)
+    export_controller(spec, tmp_path)
+    start = np.array([0.9, 0.3])
+    exported = python_controller(tmp_path, start)
+    controller = fj.make_controller(spec.gains._replace(k_v=jnp.asarray(gains.k_v)), "DSAC", jnp.asarray(h),
+                                    ReferenceModel(spec.omega_n, spec.zeta, spec.beta))
+
+    @jax.jit
+    def instant(state, q, qd, qd_m, desired):
+        y = jnp.concatenate([fj.forward_kinematics(plant, q), fj.jacobian(plant, q) @ qd])
+        tau, state, _ = controller.step(state, fj.Measurement(y, tuple(fj.jacobian(plant, q).reshape(-1)), qd, qd_m),
+                                        desired)
+        for _ in range(spec.substeps):
+            state = controller.advance(state, desired, h / spec.substeps)
+        return tau, state
+
+    state = controller.init(jnp.asarray(start))
+    rng = np.random.default_rng(5)
+    for _ in range(40):
+        q, qd, qd_m = rng.normal(0.0, [0.5, 0.3]) + [0.2, -1.0], rng.normal(0, 0.2, 2), rng.normal(0, 0.2, 2)
+        desired = np.concatenate([start + rng.normal(0, 0.05, 2), rng.normal(0, 0.1, 2)])
+        tau, state = instant(state, q, qd, qd_m, desired)
+        np.testing.assert_allclose(np.asarray(tau), exported.step(desired, q, qd, qd_m), rtol=1e-13, atol=1e-11)
+    np.testing.assert_allclose(np.asarray(state.x_m), exported.x_m, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(np.asarray(state.k_i), exported.k_i, rtol=1e-13, atol=1e-11)
+    np.testing.assert_allclose(np.asarray(state.g_prev), exported.g, rtol=0, atol=1e-13)
