@@ -131,12 +131,6 @@ def _transmission_losses(plant: PlantParams, state: jax.Array):
     return link, motor
 
 
-def transmission_torque(plant: PlantParams, state: jax.Array) -> jax.Array:
-    """The transmission torque ``τ_s = k δ + k3 δ³ + D δ̇`` (2,) of the plant state ``[q, q̇, q_m, q̇_m]`` (SPEC §1b)."""
-    delta, rate = state[0:2] - state[4:6], state[2:4] - state[6:8]
-    return plant.stiffness * delta + plant.stiffness_cubic * delta**3 + plant.joint_damping * rate
-
-
 def rk4_step(f, x: jax.Array, dt: jax.Array) -> jax.Array:
     """One classical Runge–Kutta 4 step of ``ẋ = f(x)`` (inputs held constant)."""
     # Named so a checkpoint policy can keep just the four stage derivatives.

@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import SimConfig
-from .dynamics import coriolis_matrix, inverse_kinematics, mass_matrix, transmission_torque
+from .dynamics import inverse_kinematics, mass_matrix, plant_derivative
 from .gains import Gains
 from .logs import LOG_COLUMNS, RunLog
 from .loop import LoopSpec, loop_settings
@@ -378,45 +378,22 @@ def equation_error_start(base: PlantParams, names: list[str], log: RunLog, start
     Needs uniform sampling and the columns q (or x, y), q_m and τ; otherwise returns ``start``.
     """
     t0 = time.perf_counter()
-    cols = log.columns
-    if not all(c in cols for c in ("qm1", "qm2", "tau1", "tau2")) or not (
-            all(c in cols for c in ("q1", "q2")) or all(c in cols for c in ("x", "y"))):
-        return EquationErrorStart(start, False, "needs qm1, qm2, tau1, tau2 and q1, q2 or x, y", 0.0)
-    steps = np.diff(log.t)
-    h = float(np.median(steps))
-    if not np.allclose(steps, h, rtol=1e-6, atol=1e-9):
-        return EquationErrorStart(start, False, "needs uniformly sampled times", 0.0)
-    half = max(3, int(round(smoothing_s / (2.0 * h))))
-    if len(log.t) < 8 * half:
-        return EquationErrorStart(start, False, f"needs at least {8 * half} samples", 0.0)
-    if all(c in cols for c in ("q1", "q2")):
-        q = np.stack([cols["q1"], cols["q2"]], axis=1)
-    else:
-        xy = np.stack([cols["x"], cols["y"]], axis=1)
-        q = np.asarray(jax.jit(jax.vmap(lambda p: inverse_kinematics(base, p)))(jnp.asarray(xy)))
-        q = np.unwrap(q, axis=0)
-    q_m = np.stack([cols["qm1"], cols["qm2"]], axis=1)
-    tau = np.stack([cols["tau1"], cols["tau2"]], axis=1)
-    rows = savitzky_golay(h, half)
-
-    def smooth(signal, which):
-        return np.stack([np.correlate(signal[:, j], rows[which], "valid") for j in range(signal.shape[1])], axis=1)
-
-    q_s, qd, qdd = smooth(q, 0), smooth(q, 1), smooth(q, 2)
-    qm_s, qmd, qmdd, tau_s = smooth(q_m, 0), smooth(q_m, 1), smooth(q_m, 2), smooth(tau, 0)
+    signals, how = _smoothed_signals(base, log, smoothing_s)
+    if signals is None:
+        return EquationErrorStart(start, False, how, 0.0)
 
     def residual(values):
         plant = plant_with(base, names, values)
 
         def one(q_, qd_, qdd_, qm_, qmd_, qmdd_, tau_):
-            spring = transmission_torque(plant, jnp.concatenate([q_, qd_, qm_, qmd_]))
-            link = mass_matrix(plant, q_) @ qdd_ + coriolis_matrix(plant, q_, qd_) @ qd_ + plant.link_viscous * qd_ \
-                + spring
-            friction = plant.motor_viscous * qmd_ + plant.motor_coulomb * jnp.tanh(qmd_ / plant.coulomb_velocity)
-            motor = plant.motor_inertias * qmdd_ - spring + friction - tau_
+            # The model's own accelerations (every term of plant_derivative), turned back into forces:
+            # M (q̈ − q̈_model) = M q̈ + C q̇ + B_l q̇ + τ_s, J_m (q̈_m − q̈_m,model) = J_m q̈_m − τ_s + friction − τ.
+            model = plant_derivative(plant, jnp.concatenate([q_, qd_, qm_, qmd_]), tau_)
+            link = mass_matrix(plant, q_) @ (qdd_ - model[2:4])
+            motor = plant.motor_inertias * (qmdd_ - model[6:8])
             return jnp.concatenate([link, motor])
 
-        return jax.vmap(one)(*(jnp.asarray(a) for a in (q_s, qd, qdd, qm_s, qmd, qmdd, tau_s)))
+        return jax.vmap(one)(*(jnp.asarray(a) for a in signals))
 
     v0 = jnp.asarray(start, jnp.float64 if jax.config.jax_enable_x64 else jnp.float32)
     # Jitted: run op by op, the residual and its Jacobian compiled some hundred small programs.
@@ -434,8 +411,38 @@ def equation_error_start(base: PlantParams, names: list[str], log: RunLog, start
         weight = 1.0 / np.maximum(np.sqrt(np.mean(res**2, axis=0)), 1e-12)
     # Physical values only: positive (a twentieth to twenty times the start), the payload >= 0.
     values = np.clip(values, *physical_bounds(names, start))
-    return EquationErrorStart(values, True, f"local cubic fit over {2 * half + 1} samples ({(2 * half) * h:g} s)",
-                              time.perf_counter() - t0)
+    return EquationErrorStart(values, True, how, time.perf_counter() - t0)
+
+
+def _smoothed_signals(base: PlantParams, log: RunLog, smoothing_s: float):
+    """``(q, q̇, q̈, q_m, q̇_m, q̈_m, τ)`` of the log by a local cubic fit, and how; ``(None, why not)`` if it cannot."""
+    cols = log.columns
+    if not all(c in cols for c in ("qm1", "qm2", "tau1", "tau2")) or not (
+            all(c in cols for c in ("q1", "q2")) or all(c in cols for c in ("x", "y"))):
+        return None, "needs qm1, qm2, tau1, tau2 and q1, q2 or x, y"
+    steps = np.diff(log.t)
+    h = float(np.median(steps))
+    if not np.allclose(steps, h, rtol=1e-6, atol=1e-9):
+        return None, "needs uniformly sampled times"
+    half = max(3, int(round(smoothing_s / (2.0 * h))))
+    if len(log.t) < 8 * half:
+        return None, f"needs at least {8 * half} samples"
+    if all(c in cols for c in ("q1", "q2")):
+        q = np.stack([cols["q1"], cols["q2"]], axis=1)
+    else:
+        xy = np.stack([cols["x"], cols["y"]], axis=1)
+        q = np.asarray(jax.jit(jax.vmap(lambda p: inverse_kinematics(base, p)))(jnp.asarray(xy)))
+        q = np.unwrap(q, axis=0)
+    q_m = np.stack([cols["qm1"], cols["qm2"]], axis=1)
+    tau = np.stack([cols["tau1"], cols["tau2"]], axis=1)
+    rows = savitzky_golay(h, half)
+
+    def smooth(signal, which):
+        return np.stack([np.correlate(signal[:, j], rows[which], "valid") for j in range(signal.shape[1])], axis=1)
+
+    signals = (smooth(q, 0), smooth(q, 1), smooth(q, 2), smooth(q_m, 0), smooth(q_m, 1), smooth(q_m, 2),
+               smooth(tau, 0))
+    return signals, f"local cubic fit over {2 * half + 1} samples ({(2 * half) * h:g} s)"
 
 
 def _host(tree):

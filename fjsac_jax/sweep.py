@@ -195,6 +195,7 @@ def sweep(
     size = _padded_chunk(total, chunk_size, n_dev)
     tc = _time_chunk(config.num_steps, time_chunk, config.control_every)
     static = static_config(config, realistic=not is_ideal(loop), plant=plants)
+    whole = System(plants, gains, reference, trajectory, config.dt, config.divergence_bound, loop)
     shard = NamedSharding(mesh, PartitionSpec("batch"))
     done = dict(done or {})
     metrics_parts, time_parts = [], []
@@ -204,16 +205,8 @@ def sweep(
             m, dtime = done[chunk.index]
         else:
             idx = np.minimum(np.arange(chunk.start, chunk.start + size), total - 1)  # pad with the last member
-            chunk_plants = jax.device_put(_take(plants, idx), shard)
-            chunk_gains = jax.device_put(_take(gains, idx), shard) if gains_batched else gains
-            chunk_paths = jax.device_put(_take(trajectory, idx), shard) if is_batched(trajectory) else trajectory
-            chunk_loop = chunk_key = None
-            if static.realistic:  # per-member loops and keys (a Scenario's), or the ideal loop's
-                chunk_loop, chunk_key = _chunk_loop(loop, key, total, idx, shard)
-            system = System(chunk_plants, chunk_gains, reference, chunk_paths, config.dt, config.divergence_bound,
-                            chunk_loop)
-            m, dtime = _sweep_chunk(system, static, tc, config.num_steps // tc, gains_batched, chunk_key)
-            m, dtime = _gather((m, dtime))
+            system, chunk_key = _chunk_system(whole, key, static, gains_batched, total, idx, shard)
+            m, dtime = _gather(_sweep_chunk(system, static, tc, config.num_steps // tc, gains_batched, chunk_key))
             keep = chunk.stop - chunk.start
             m, dtime = _take(m, slice(0, keep)), np.asarray(dtime[:keep])
             if on_chunk is not None:
@@ -224,6 +217,17 @@ def sweep(
             progress(chunk.stop, total, time.perf_counter() - t0)
     metrics = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *metrics_parts)
     return SweepResult(metrics, np.concatenate(time_parts), time.perf_counter() - t0, n_dev)
+
+
+def _chunk_system(whole: System, key, static, gains_batched: bool, total: int, idx: np.ndarray, shard):
+    """The members ``idx`` of the sweep's system (and their keys), placed on the devices by ``shard``."""
+    plants = jax.device_put(_take(whole.plant, idx), shard)
+    gains = jax.device_put(_take(whole.gains, idx), shard) if gains_batched else whole.gains
+    paths = jax.device_put(_take(whole.trajectory, idx), shard) if is_batched(whole.trajectory) else whole.trajectory
+    loop = chunk_key = None
+    if static.realistic:  # per-member loops and keys (a Scenario's), or the ideal loop's
+        loop, chunk_key = _chunk_loop(whole.loop, key, total, idx, shard)
+    return whole._replace(plant=plants, gains=gains, trajectory=paths, loop=loop), chunk_key
 
 
 def _chunk_loop(loop: LoopSettings | None, key, total: int, idx: np.ndarray, shard):

@@ -164,7 +164,6 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     """Fit, check the loop, analyse the residuals, then write plant.json, identification.json / .md and figures."""
     import fjsac_jax as fj
 
-    from ..files import write_json_atomic
     from ..identify import plant_with, start_values
     from ..loopcheck import rate_warnings
 
@@ -174,11 +173,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     for w in warnings:
         log(f"warning: {w}")
     shown = len(warnings)
-    shooting = f"multiple shooting ({_subsystem(names)} side, {args.window:g} s windows)"
-    how = {"auto": shooting + ", then the closed-loop replay if it explains the log", "shooting": shooting,
-           "replay": "Levenberg-Marquardt on the closed-loop replay", "cmaes": "CMA-ES on the closed-loop replay"}
-    log(f"{run_log.source}: {len(run_log.t)} samples over {run_log.t[-1]:g} s of {', '.join(run_log.columns)}; "
-        f"fitting {', '.join(names)} by {how[method]}")
+    _announce(args, names, run_log, method)
     candidates = _candidates(args, names, method)
     start = start_values(base, names + candidates)
     first = _first_estimate(args, base, names + candidates, run_log, start)
@@ -219,16 +214,33 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     fitted = fj.validate_plant(fj.PlantParams(*(np.asarray(a) for a in plant_with(base, names, fit["values"]))))
     report = _report_dict(args, names, base, fitted, start, fit, run_log, loop, check, warnings, first,
                           time.perf_counter() - t_start)
-    out = Path(args.out)
+    _write(Path(args.out), fitted, report, fit)
+    for w in warnings[shown:]:
+        log(f"warning: {w}")
+    return report
+
+
+def _announce(args, names: list[str], run_log, method: str) -> None:
+    """One line: the log, what is fitted and how."""
+    shooting = f"multiple shooting ({_subsystem(names)} side, {args.window:g} s windows)"
+    how = {"auto": shooting + ", then the closed-loop replay if it explains the log", "shooting": shooting,
+           "replay": "Levenberg-Marquardt on the closed-loop replay", "cmaes": "CMA-ES on the closed-loop replay"}
+    log(f"{run_log.source}: {len(run_log.t)} samples over {run_log.t[-1]:g} s of {', '.join(run_log.columns)}; "
+        f"fitting {', '.join(names)} by {how[method]}")
+
+
+def _write(out: Path, fitted, report: dict[str, Any], fit: dict[str, Any]) -> None:
+    """plant.json, identification.json / .md and the two figures."""
+    import fjsac_jax as fj
+
+    from ..files import write_json_atomic
+
     out.mkdir(parents=True, exist_ok=True)
     fj.save_plant(out / "plant.json", fitted)
     write_json_atomic(out / "identification.json", jsonable(report))
     _markdown(out / "identification.md", report)
     _figure(out / "fit.png", fit["plot"], fit["noise"])
     _residual_figure(out / "residuals.png", fit["analysis"])
-    for w in warnings[shown:]:
-        log(f"warning: {w}")
-    return report
 
 
 def _candidates(args, names: list[str], method: str, stems=LINK_TERMS) -> list[str]:

@@ -72,8 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _plants(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
-    import jax
-
+    """The sweep's plant batch and the description of its axes: a Monte-Carlo sample, a grid or a 1-D line."""
     import fjsac_jax as fj
 
     base = plant_from_option(args.plant)
@@ -81,55 +80,11 @@ def _plants(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
         raise ValueError("--num must be >= 1, --grid-num >= 2 and --samples >= 0")
     if not 0 < args.k_min <= args.k_max:
         raise ValueError(f"need 0 < --k-min <= --k-max, got {args.k_min}, {args.k_max}")
-    space = np.geomspace if args.log else np.linspace
     if args.samples:
-        key = jax.random.PRNGKey(args.seed)
-        keys = jax.random.split(key, 4)
-        n = args.samples
-        logk = jax.random.uniform(keys[0], (n, 2), minval=np.log(args.k_min), maxval=np.log(args.k_max))
-        mass = np.asarray(base.link_masses) * np.asarray(jax.random.uniform(keys[1], (n, 2), minval=0.8, maxval=1.2))
-        jm = np.asarray(base.motor_inertias) * np.asarray(jax.random.uniform(keys[2], (n, 2), minval=0.8, maxval=1.2))
-        payload = np.asarray(jax.random.uniform(keys[3], (n,), minval=0.0, maxval=args.payload_max))
-        losses = _loss_ranges(args.sample_losses)
-        drawn = {name: np.asarray(jax.random.uniform(jax.random.fold_in(key, 100 + i), (n, 2), minval=lo,
-                                                     maxval=hi)) for i, (name, (lo, hi)) in enumerate(losses.items())}
-        plants = fj.plant_batch(base, stiffness=np.exp(np.asarray(logk)), link_masses=mass,
-                                motor_inertias=jm, payload_mass=payload, **drawn)
-        axes = {"kind": "monte-carlo", "seed": args.seed, "samples": n, "prng": "jax.random.PRNGKey",
-                "distributions": {"stiffness": f"log-uniform [{args.k_min}, {args.k_max}] per joint",
-                                  "link_masses": "nominal x U(0.8, 1.2)", "motor_inertias": "nominal x U(0.8, 1.2)",
-                                  "payload_mass": f"U(0, {args.payload_max})",
-                                  **{name: f"U({lo:g}, {hi:g}) per joint" for name, (lo, hi) in losses.items()}}}
-        return plants, axes
+        return _monte_carlo(args, base)
+    space = np.geomspace if args.log else np.linspace
     if args.grid:
-        ks = space(args.k_min, args.k_max, args.grid_num)
-        if args.grid == "k-payload":
-            other = np.linspace(0.0, args.payload_max, args.grid_num)
-            kk, oo = np.meshgrid(ks, other, indexing="ij")
-            plants = fj.plant_batch(base, stiffness=kk.ravel(), payload_mass=oo.ravel())
-            names = ("stiffness", "payload_mass")
-        elif args.grid == "k-inertia":
-            lo, hi = args.inertia_range
-            other = np.geomspace(lo, hi, args.grid_num)
-            kk, oo = np.meshgrid(ks, other, indexing="ij")
-            plants = fj.plant_batch(base, stiffness=kk.ravel(), motor_inertias=oo.ravel())
-            names = ("stiffness", "motor_inertia")
-        elif args.grid == "k1-k2":
-            other = ks
-            kk, oo = np.meshgrid(ks, other, indexing="ij")
-            plants = fj.plant_batch(base, stiffness=np.stack([kk.ravel(), oo.ravel()], 1))
-            names = ("stiffness_1", "stiffness_2")
-        else:
-            field = args.grid[2:]
-            if args.loss_range is None:
-                raise ValueError(f"--grid {args.grid} needs --loss-range LO HI (the range of {field})")
-            lo, hi = _loss_ranges([f"{field}={args.loss_range[0]}:{args.loss_range[1]}"])[field]
-            other = np.linspace(lo, hi, args.grid_num)
-            kk, oo = np.meshgrid(ks, other, indexing="ij")
-            plants = fj.plant_batch(base, stiffness=kk.ravel(), **{field: oo.ravel()})
-            names = ("stiffness", field)
-        return plants, {"kind": "grid", "grid": args.grid, "x_name": names[0], "y_name": names[1],
-                        "x": ks.tolist(), "y": other.tolist()}
+        return _grid(args, base, space(args.k_min, args.k_max, args.grid_num))
     ks = space(args.k_min, args.k_max, args.num)
     if args.joint == "both":
         stiff = ks
@@ -137,6 +92,59 @@ def _plants(args: argparse.Namespace) -> tuple[Any, dict[str, Any]]:
         stiff = np.tile(np.asarray(base.stiffness, float), (ks.size, 1))  # the other joint keeps the arm's
         stiff[:, int(args.joint) - 1] = ks
     return fj.plant_batch(base, stiffness=stiff), {"kind": "1d", "joint": args.joint, "stiffness": ks.tolist()}
+
+
+def _monte_carlo(args: argparse.Namespace, base) -> tuple[Any, dict[str, Any]]:
+    """``--samples N`` plants drawn around ``base`` (stiffness log-uniform, masses and inertias ±20 %, ...)."""
+    import jax
+
+    import fjsac_jax as fj
+
+    key = jax.random.PRNGKey(args.seed)
+    keys = jax.random.split(key, 4)
+    n = args.samples
+    logk = jax.random.uniform(keys[0], (n, 2), minval=np.log(args.k_min), maxval=np.log(args.k_max))
+    mass = np.asarray(base.link_masses) * np.asarray(jax.random.uniform(keys[1], (n, 2), minval=0.8, maxval=1.2))
+    jm = np.asarray(base.motor_inertias) * np.asarray(jax.random.uniform(keys[2], (n, 2), minval=0.8, maxval=1.2))
+    payload = np.asarray(jax.random.uniform(keys[3], (n,), minval=0.0, maxval=args.payload_max))
+    losses = _loss_ranges(args.sample_losses)
+    drawn = {name: np.asarray(jax.random.uniform(jax.random.fold_in(key, 100 + i), (n, 2), minval=lo,
+                                                 maxval=hi)) for i, (name, (lo, hi)) in enumerate(losses.items())}
+    plants = fj.plant_batch(base, stiffness=np.exp(np.asarray(logk)), link_masses=mass,
+                            motor_inertias=jm, payload_mass=payload, **drawn)
+    axes = {"kind": "monte-carlo", "seed": args.seed, "samples": n, "prng": "jax.random.PRNGKey",
+            "distributions": {"stiffness": f"log-uniform [{args.k_min}, {args.k_max}] per joint",
+                              "link_masses": "nominal x U(0.8, 1.2)", "motor_inertias": "nominal x U(0.8, 1.2)",
+                              "payload_mass": f"U(0, {args.payload_max})",
+                              **{name: f"U({lo:g}, {hi:g}) per joint" for name, (lo, hi) in losses.items()}}}
+    return plants, axes
+
+
+def _grid(args: argparse.Namespace, base, ks: np.ndarray) -> tuple[Any, dict[str, Any]]:
+    """``--grid``: the stiffness values ``ks`` against the grid's second axis."""
+    import fjsac_jax as fj
+
+    if args.grid == "k-payload":
+        other = np.linspace(0.0, args.payload_max, args.grid_num)
+        names, fields = ("stiffness", "payload_mass"), lambda kk, oo: {"stiffness": kk, "payload_mass": oo}
+    elif args.grid == "k-inertia":
+        lo, hi = args.inertia_range
+        other = np.geomspace(lo, hi, args.grid_num)
+        names, fields = ("stiffness", "motor_inertia"), lambda kk, oo: {"stiffness": kk, "motor_inertias": oo}
+    elif args.grid == "k1-k2":
+        other = ks
+        names, fields = ("stiffness_1", "stiffness_2"), lambda kk, oo: {"stiffness": np.stack([kk, oo], 1)}
+    else:
+        field = args.grid[2:]
+        if args.loss_range is None:
+            raise ValueError(f"--grid {args.grid} needs --loss-range LO HI (the range of {field})")
+        lo, hi = _loss_ranges([f"{field}={args.loss_range[0]}:{args.loss_range[1]}"])[field]
+        other = np.linspace(lo, hi, args.grid_num)
+        names, fields = ("stiffness", field), lambda kk, oo: {"stiffness": kk, field: oo}
+    kk, oo = np.meshgrid(ks, other, indexing="ij")
+    plants = fj.plant_batch(base, **fields(kk.ravel(), oo.ravel()))
+    return plants, {"kind": "grid", "grid": args.grid, "x_name": names[0], "y_name": names[1],
+                    "x": ks.tolist(), "y": other.tolist()}
 
 
 def _loss_ranges(items: list[str]) -> dict[str, tuple[float, float]]:
@@ -294,14 +302,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from ..progress import Progress
 
     out = Path(args.out)
-    gain_sets = {}
-    if args.gains:
-        for path in args.gains:
-            gains, controller = fj.load_gains(path)
-            gain_sets[f"{Path(path).stem} ({controller})"] = (gains, controller, str(path))
-    else:
-        for controller in fj.CONTROLLERS:
-            gain_sets[f"paper {controller}"] = (fj.paper_gains(controller), controller, "paper")
+    gain_sets = _gain_sets(args.gains)
     plants, axes = _plants(args)
     trajectory = fj.path_from_option(args.path, args.duration, plant_from_option(args.plant))
     total = int(np.shape(plants.stiffness)[0])
@@ -342,15 +343,33 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
               "versions": versions()}
     write_json_atomic(out / "sweep.json", jsonable(result))
     _write_csv(out / "sweep.csv", plants, sets)
+    _plot(out, axes, plants, sets)
+    store.remove()
+    log(f"wrote {out}")
+    return result
+
+
+def _gain_sets(paths: list[str] | None) -> dict[str, tuple[Any, str, str]]:
+    """``name -> (gains, controller, source)``: the ``--gains`` files, or the paper's gains of each controller."""
+    import fjsac_jax as fj
+
+    if not paths:
+        return {f"paper {c}": (fj.paper_gains(c), c, "paper") for c in fj.CONTROLLERS}
+    sets = {}
+    for path in paths:
+        gains, controller = fj.load_gains(path)
+        sets[f"{Path(path).stem} ({controller})"] = (gains, controller, str(path))
+    return sets
+
+
+def _plot(out: Path, axes: dict[str, Any], plants, sets: dict[str, Any]) -> None:
+    """The sweep's figure: stability along the line, the grid's map, or the Monte-Carlo scatter."""
     if axes["kind"] == "1d":
         _plot_1d(out / "sweep.png", axes, sets)
     elif axes["kind"] == "grid":
         _plot_grid(out / f"grid_{axes['grid']}.png", axes, sets)
     else:
         _plot_mc(out / "monte_carlo.png", plants, sets)
-    store.remove()
-    log(f"wrote {out}")
-    return result
 
 
 #: Sub-folder of ``--out`` with the finished chunks of a sweep in progress.
