@@ -4,8 +4,9 @@
 :data:`ARMS` (k = 420 / 560 N·m/rad, a 0.5 kg payload, and the §1b terms named there), a 60 s log
 of the square with ``fjsac-simulate`` on the loop of the README's section 3 without its in-loop
 noise (500 Hz, one period of delay, 30 N·m limits, ``docs/log_gains.json``; 100 Hz samples, the
-README's log noise), runs ``fjsac-identify`` with the loop flags and its defaults (the terms the log
-supports are selected; ``--select all`` also tests the motors' Coulomb friction), and records the
+README's log noise; ``--in-loop-noise`` adds the README's in-loop noise and disturbance at the motors),
+runs ``fjsac-identify`` with the loop flags and its defaults (the terms the log supports are selected),
+and records the
 estimates, the terms kept, the warnings and the time. Log seeds 11, 12, ... (one per arm and seed;
 ``--first-seed`` and ``--append`` add seeds to a saved study).
 Writes ``docs/transmission_identification.json`` and prints a Markdown table.
@@ -25,6 +26,8 @@ HERE = Path(__file__).resolve().parent
 GAINS = HERE / "log_gains.json"
 LOOP = ["--control-rate", "500", "--delay", "1", "--torque-limit", "30"]
 LOG_NOISE = "pos=1e-3,angle=1e-4,torque=0.05"
+#: ``--in-loop-noise``: the README's noise in the loop and disturbance at the motors.
+IN_LOOP = ["--noise", "pos=1e-3,vel=1e-2,motor_vel=1e-2", "--disturbance", "0.5:0.05"]
 BASE = {"stiffness": [420.0, 560.0], "payload_mass": 0.5}
 #: The arms: SPEC §1's, each effect alone as the measurements had them, and a drive with all three
 #: (a spring 25 % / 20 % stiffer at 0.05 rad, damping 6-8 % of critical, Coulomb 3 % of the limit).
@@ -53,11 +56,11 @@ def run(command: list[str]) -> subprocess.CompletedProcess:
     return done
 
 
-def identify(arm: dict, seed: int, folder: Path, extra: list[str]) -> dict:
+def identify(arm: dict, seed: int, folder: Path, extra: list[str], in_loop: list[str] = ()) -> dict:
     """The log of ``arm`` with ``seed`` and the default fit's report (estimates, kept terms, warnings, time)."""
     plant = folder / "arm.json"
     plant.write_text(json.dumps({**BASE, **arm}))
-    run(["fjsac-simulate", "--plant", str(plant), "--gains", str(GAINS), *LOOP, "--seed", str(seed), "--log",
+    run(["fjsac-simulate", "--plant", str(plant), "--gains", str(GAINS), *LOOP, *in_loop, "--seed", str(seed), "--log",
          str(folder / "run.csv"), "--log-noise", LOG_NOISE, "--out", str(folder / "sim")])
     t0 = time.perf_counter()
     run(["fjsac-identify", "--log", str(folder / "run.csv"), "--gains", str(GAINS), *LOOP, *extra, "--out",
@@ -99,7 +102,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--first-seed", type=int, default=11, help="the first log seed (default 11)")
     p.add_argument("--append", action="store_true",
                    help="add the runs to those already in --out (same select; the coverage over all of them)")
-    p.add_argument("--select", default="auto", choices=("auto", "all"), help="fjsac-identify --select")
+    p.add_argument("--select", default="auto", choices=("auto", "link", "all"), help="fjsac-identify --select")
+    p.add_argument("--in-loop-noise", action="store_true",
+                   help="run the arm's loop with the README's in-loop noise and 0.5 N·m disturbance at the motors")
     p.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS), metavar="ARM",
                    help="which arms (default all): " + "; ".join(ARMS))
     p.add_argument("--out", default=str(HERE / "transmission_identification.json"))
@@ -107,8 +112,8 @@ def main(argv: list[str] | None = None) -> int:
     results = {}
     if args.append and Path(args.out).exists():
         before = json.loads(Path(args.out).read_text())
-        if before["select"] != args.select:
-            p.error(f"--append: {args.out} was made with --select {before['select']}")
+        if before["select"] != args.select or before.get("in_loop", []) != (IN_LOOP if args.in_loop_noise else []):
+            p.error(f"--append: {args.out} was made with other --select / --in-loop-noise settings")
         results = before["results"]
     lines = ["| the arm's transmission | k1 | k2 | payload | terms kept (estimate ± SE) | the report | time |",
              "|---|---|---|---|---|---|---|"]
@@ -123,12 +128,13 @@ def main(argv: list[str] | None = None) -> int:
                     continue
                 folder = Path(tmp) / f"{i}_{s}"
                 folder.mkdir()
-                result = identify(arm, 11 + s, folder, ["--select", args.select])
+                result = identify(arm, 11 + s, folder, ["--select", args.select], IN_LOOP if args.in_loop_noise else [])
                 results[name].append(result)
                 lines.append(row(name, arm, result))
                 print(lines[-1], flush=True)
     coverage = {name: coverage_table(ARMS[name], runs) for name, runs in results.items() if len(runs) > 2}
     Path(args.out).write_text(json.dumps({"arms": ARMS, "base": BASE, "loop": LOOP, "log_noise": LOG_NOISE,
+                                          "in_loop": IN_LOOP if args.in_loop_noise else [],
                                           "select": args.select, "results": results, "coverage": coverage},
                                          indent=1) + "\n")
     print("\n".join(lines))

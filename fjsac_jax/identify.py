@@ -36,7 +36,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .config import SimConfig
-from .dynamics import inverse_kinematics, mass_matrix, plant_derivative
+from .dynamics import inverse_kinematics, jacobian, mass_matrix, plant_derivative
 from .gains import Gains
 from .logs import LOG_COLUMNS, RunLog
 from .loop import LoopSpec, loop_settings
@@ -57,7 +57,7 @@ from .params import PlantParams, validate_plant
 from .reference_model import reference_from_config
 from .simulate import prepare, rollout
 from .system import System, static_config
-from .trajectory import Trajectory
+from .trajectory import Trajectory, desired_state
 
 #: What ``--fit`` can name: what it is and its unit in the results (:data:`fjsac_jax.named.PARAMETERS`).
 FIT_PARAMETERS = {name: (p.what, p.unit) for name, p in PARAMETERS.items()}
@@ -412,6 +412,78 @@ def equation_error_start(base: PlantParams, names: list[str], log: RunLog, start
     # Physical values only: positive (a twentieth to twenty times the start), the payload >= 0.
     values = np.clip(values, *physical_bounds(names, start))
     return EquationErrorStart(values, True, how, time.perf_counter() - t0)
+
+
+class FrictionEstimate(NamedTuple):
+    """The motors' Coulomb friction per joint by instrumental variables (:func:`motor_friction_iv`)."""
+
+    values: np.ndarray  # (2,) F_c [N·m]
+    std_errors: np.ndarray  # (2,) cluster-robust
+    instrument_correlation: np.ndarray  # (2,) of the instrument with the regressor
+    seconds: float
+
+
+def motor_friction_iv(plant: PlantParams, log: RunLog, trajectory: Trajectory, smoothing_s: float = 0.3,
+                      sign_window_s: float = 0.05) -> FrictionEstimate | None:
+    """Each motor's Coulomb friction F_c from the motor equation, with the desired path as the instrument.
+
+    The motor side of SPEC §1b, ``J_m q̈_m − τ − τ_s = −F_c tanh(q̇_m / v_s) − B_m q̇_m + d``, is linear in F_c
+    once the link side is known (``plant``: its stiffnesses, stiffening and damping as fitted). ``d`` is
+    whatever torque the log does not hold, a disturbance at the motors above all; the loop's feedback
+    puts it into the motor's rate, so least squares on ``tanh(q̇_m / v_s)`` takes it for friction. The
+    instrument ``tanh(q̇_d / v_s)``, the motor rate the desired path asks for (its joint rates by the
+    inverse kinematics), follows the regressor's sign wherever the arm tracks the path and owes nothing
+    to ``d``. The signals are the local cubic fit's of :func:`equation_error_start`; the regressor is
+    the sign of a short-window rate (``sign_window_s``) put through the same smoothing as the equation's
+    other terms, since a friction that flips sign at a reversal is smoothed by it too. Standard errors are
+    cluster-robust over :data:`BLOCK_S` blocks. Returns None where the log lacks what it needs (as
+    :func:`equation_error_start`).
+    """
+    t0 = time.perf_counter()
+    signals, _ = _smoothed_signals(plant, log, smoothing_s)
+    if signals is None:
+        return None
+    q, qd, _, qm, qmd, qmdd, tau = signals
+    h = float(np.median(np.diff(log.t)))
+    half = (len(log.t) - q.shape[0]) // 2
+    value_row = savitzky_golay(h, half)[0]
+    rate_row = savitzky_golay(h, max(2, int(round(sign_window_s / (2.0 * h)))))[1]
+
+    def smoothed(signal):  # the equation's smoothing, aligned with the smoothed signals
+        return np.stack([np.correlate(signal[:, j], value_row, "valid") for j in range(2)], axis=1)
+
+    no_coulomb = plant._replace(motor_coulomb=jnp.zeros(2))
+    state = jnp.asarray(np.concatenate([q, qd, qm, qmd], axis=1))
+    model = np.asarray(jax.jit(jax.vmap(lambda x, u: plant_derivative(no_coulomb, x, u)))(state, jnp.asarray(tau)))
+    jm, v_s = np.asarray(plant.motor_inertias, float), np.asarray(plant.coulomb_velocity, float)
+    force = jm * (qmdd - model[:, 6:8])  # −F_c tanh(q̇_m / v_s) + d
+    q_m = np.stack([log.columns["qm1"], log.columns["qm2"]], axis=1)
+    short_rate = np.stack([np.convolve(q_m[:, j], rate_row[::-1], "same") for j in range(2)], axis=1)
+    regressor = smoothed(-np.tanh(short_rate / v_s))
+    desired = np.asarray(_desired_motor_rates(plant, trajectory, log.start + np.asarray(log.t, float)))
+    instrument = smoothed(-np.tanh(desired / v_s))
+    blocks = np.floor(np.asarray(log.t, float)[half:half + q.shape[0]] / BLOCK_S).astype(int)
+    values, errors, corr = np.zeros(2), np.zeros(2), np.zeros(2)
+    for j in range(2):
+        z, r, y = instrument[:, j], regressor[:, j], force[:, j]
+        cross = float(z @ r)
+        values[j] = float(z @ y) / cross
+        e = y - values[j] * r
+        scores = np.array([z[blocks == b] @ e[blocks == b] for b in np.unique(blocks)])
+        errors[j] = float(np.sqrt(np.sum(scores**2)) / abs(cross))
+        corr[j] = float(np.corrcoef(z, r)[0, 1])
+    return FrictionEstimate(values, errors, corr, time.perf_counter() - t0)
+
+
+def _desired_motor_rates(plant: PlantParams, trajectory: Trajectory, t: np.ndarray) -> jax.Array:
+    """The joint rates ``J(q_d)⁻¹ ẋ_d`` of the desired path at times ``t`` (elbow q2 < 0), (N, 2)."""
+    path = jax.tree_util.tree_map(jnp.asarray, trajectory)
+
+    def rate(time_):
+        x_d, xd_d = desired_state(path, time_)
+        return jnp.linalg.solve(jacobian(plant, inverse_kinematics(plant, x_d)), xd_d)
+
+    return jax.jit(jax.vmap(rate))(jnp.asarray(t))
 
 
 def _smoothed_signals(base: PlantParams, log: RunLog, smoothing_s: float):

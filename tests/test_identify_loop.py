@@ -82,6 +82,10 @@ def test_a_realistic_loop_log_is_identified_with_honest_errors(realistic_csv, ga
     for column in ("x", "y"):
         assert 0.8e-3 < report["noise"][column] < 1.25e-3, report["noise"]
     assert not report["residual_analysis"]["flags"], report["residual_analysis"]["flags"]
+    # The lossless arm gets no §1b term, the motors' friction included: the disturbance is not taken for it.
+    tested = {t["name"]: t for t in report["selection"]["terms"]}
+    assert {"motor_coulomb1", "motor_coulomb2", "joint_damping1", "stiffness_cubic2"} <= set(tested)
+    assert not [n for n, t in tested.items() if t["kept"]], tested
     # The replay check ran the stated delay and its neighbours; the stated one fits best.
     delays = [c["delay"] for c in report["loop_check"]["candidates"]]
     assert delays == [0, 1, 2] and report["loop_check"]["best"] == 1

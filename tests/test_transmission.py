@@ -161,7 +161,7 @@ def test_the_default_fit_finds_the_arms_terms_and_no_others(lossy_log):
     out = lossy_log / "identify"
     code = identify.main(["--log", str(lossy_log / "run.csv"), "--gains", str(lossy_log / "gains.json"),
                           "--control-rate", "500", "--delay", "1", "--torque-limit", "30", "--method", "shooting",
-                          "--select", "all", "--out", str(out)])
+                          "--out", str(out)])
     assert code == 0
     report = json.loads((out / "identification.json").read_text())
     kept = {t["name"] for t in report["selection"]["terms"] if t["kept"]}
@@ -179,6 +179,37 @@ def test_the_default_fit_finds_the_arms_terms_and_no_others(lossy_log):
     assert float(plant.joint_damping[0]) == pytest.approx(est["joint_damping1"]["value"])
     assert not any("delay" in w for w in report["warnings"])  # friction is not taken for a delay
     assert "Transmission terms tested" in (out / "identification.md").read_text()
+
+
+@pytest.mark.parametrize("friction", [0.0, 0.9])
+def test_the_motors_friction_is_not_a_disturbance_taken_for_it(friction, tmp_path):
+    # A loop with a disturbance at the motors (0.5 N·m held 50 ms): the feedback puts it into the motor rate, so
+    # least squares on the motor equation finds friction where there is none. The desired path as the
+    # instrument does not: no friction on a lossless arm, the arm's own where it has some.
+    from fjsac_jax.identify import motor_friction_iv
+    from fjsac_jax.logs import load_log
+
+    rng = np.random.default_rng(17)
+    steps = 30_001
+    dist = np.repeat(rng.standard_normal((steps // 50 + 1, 2)), 50, axis=0)[:steps]
+    terms = {"motor_coulomb": [friction, friction]}
+    ref = reference_simulate(K, gains=fj.gains_to_dict(LOW_KV, "DSAC"), duration=30.0, control_every=2, delay=1,
+                             torque_limit=(30.0, 30.0), payload_mass=0.5, transmission=terms, disturbance=dist,
+                             disturbance_sigma=0.5)
+    rows = np.arange(0, len(ref["t"]), 10)
+    signals = {"x": ref["y"][:, 0], "y": ref["y"][:, 1], "qm1": ref["q_m"][:, 0], "qm2": ref["q_m"][:, 1],
+               "tau1": ref["tau"][:, 0], "tau2": ref["tau"][:, 1]}
+    save_log(tmp_path / "run.csv", ref["t"][rows],
+             {c: v[rows] + LOG_NOISE[c] * rng.standard_normal(len(rows)) for c, v in signals.items()})
+    arm = fj.default_plant(K, payload_mass=0.5)
+    estimate = motor_friction_iv(arm, load_log(tmp_path / "run.csv"), fj.square_trajectory())
+    for j in range(2):
+        value, se = estimate.values[j], estimate.std_errors[j]
+        assert 0.0 < se < 0.05, estimate
+        if friction:
+            assert abs(value - friction) <= max(0.1 * friction, 2 * se), estimate
+        else:
+            assert value / se < 3.0, estimate  # the selection keeps a term from z = 4
 
 
 def test_the_vectorizable_tanh_is_numpys_to_3_ulp_and_differentiates_as_tanh():

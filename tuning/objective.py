@@ -124,7 +124,7 @@ def make_objective(
     """
     every, sizes = _all_members(plants, trajectory, guards, pool)
     n_train = sizes[0] + (pool.per_step if pool is not None else 0)
-    static = static_config(config, remat=remat, realistic=every.loop is not None and not is_ideal(every.loop),
+    static = static_config(config, remat=remat, realistic=not is_ideal(every.loop),
                            plant=every.plant)
     ref_model = reference_from_config(config)
     aggregate(jnp.zeros(n_train), aggregate_method, alpha=alpha)  # validates

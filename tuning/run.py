@@ -297,10 +297,9 @@ def stable_start(paper, spec: TuneSpec, config):
     ``K_v h / J_m`` stays under :func:`sampling_limit`; the paper's K_v = 120 breaks it at 500 Hz. The start
     takes half that limit on the lighter motor (and records it), and the tune moves on from there.
     """
-    loop = spec.loop
-    if loop is None or config.control_every == 1 and not config.delay:
+    if config.control_every == 1 and not config.delay:  # the controller runs every step: no sampling limit
         return paper
-    k_v = np.minimum(np.broadcast_to(np.asarray(paper.k_v, float), (2,)), 0.5 * loop["k_v_sampling_limit"])
+    k_v = np.minimum(np.broadcast_to(np.asarray(paper.k_v, float), (2,)), 0.5 * spec.loop["k_v_sampling_limit"])
     return paper._replace(k_v=k_v)
 
 

@@ -34,10 +34,10 @@ from .flags import add_path_option, add_plant_option, plant_from_option
 #: Parameters fitted unless ``--fit`` names others.
 DEFAULT_FIT = ["k1", "k2", "payload"]
 #: The §1b terms the default fit tests per joint on the link side (by multiple shooting on the link
-#: equations), and with ``--select all`` at the motor (on the whole arm, the logged torques driving it: a
-#: disturbance at the motors biases that fit, so it is not the default). The motor's viscous friction is
-#: not among them: on a 100 Hz log of a 500 Hz loop it trades off against the interpolated torque and
-#: the K_v loop (docs/identification.md), so it is fitted only when named.
+#: equations), then at the motor (the motor equation by instrumental variables, the desired path's motor
+#: rates the instrument: the whole arm driven by the logged torques took a disturbance for friction). The
+#: motor's viscous friction is not among them: on a 100 Hz log of a 500 Hz loop it trades off against the
+#: interpolated torque and the K_v loop (docs/identification.md), so it is fitted only when named.
 LINK_TERMS = ("stiffness_cubic", "joint_damping", "link_viscous")
 MOTOR_TERMS = ("motor_coulomb",)
 #: A fit whose cluster-robust standard errors exceed the white-residual ones by this factor says so.
@@ -66,13 +66,14 @@ def build_parser() -> argparse.ArgumentParser:
                    f"supports, see --select): {', '.join(FIT_PARAMETERS)}; stiffness in N·m/rad and payload in kg, "
                    "inertias and masses as factors on the --plant values, the transmission's terms (SPEC §1b) in "
                    "their units; a bare loss name ties both joints")
-    p.add_argument("--select", choices=("auto", "all", "none"), default="auto",
-                   help="'auto' (default): without --fit, also test the link side's transmission terms per joint "
-                   "(stiffness_cubic, joint_damping, link_viscous) and keep those whose estimate is at least "
-                   f"{Z_KEEP:g} cluster-robust standard errors above 0 (backward selection; the statistics are in "
-                   "the report); 'all': then also the motors' Coulomb friction, on the whole arm driven by the "
-                   "logged torques (right for a loop without a disturbance at the motors, which that fit takes for "
-                   "friction); 'none': fit exactly the --fit names")
+    p.add_argument("--select", choices=("auto", "link", "all", "none"), default="auto",
+                   help="'auto' (default): without --fit, also test the transmission's terms per joint and keep "
+                   f"those whose estimate is at least {Z_KEEP:g} cluster-robust standard errors above 0 (backward "
+                   "selection; the statistics are in the report): the link side's (stiffness_cubic, joint_damping, "
+                   "link_viscous) by multiple shooting, then the motors' Coulomb friction from the motor equation "
+                   "with the desired path's motor rates as the instrument (so a disturbance at the motors is not "
+                   "taken for friction); 'link': the link side's only; 'all': the same as 'auto'; 'none': fit "
+                   "exactly the --fit names")
     p.add_argument("--method", choices=("auto", "shooting", "replay", "cmaes"), default="auto",
                    help="'shooting': multiple shooting, the logged motor angles driving the links (the motor "
                    "inertias need the whole arm, driven by the logged torques); 'replay': Levenberg-Marquardt on the "
@@ -180,7 +181,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     if auto and method in ("replay", "cmaes"):  # the replay's delay first, on the starting estimate
         loop = loop.replace(delay=_pick_delay(args, base, names, first.values, run_log, gains, trajectory, loop)[1])
     if candidates:
-        names, fit, start, first = _fit_selected(args, names, candidates, base, run_log, method, start, first)
+        names, fit, start, first = _fit_selected(args, names, candidates, base, run_log, method, start, first,
+                                                 trajectory)
     else:
         fit = _fit(args, method, names, base, run_log, gains, trajectory, loop, first)
     check, picked = _loop_check(args, base, names, fit["values"], run_log, gains, trajectory, loop, auto)
@@ -189,7 +191,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     # The whole arm's shooting fit can be biased by its interpolated torque (see _consistent_estimate), and then
     # its replay looks worse than the loop was: the replay is tried for it regardless, its residuals deciding.
     explains = method == "auto" and _replay_explains(check, loop, fit)
-    if method == "auto" and (explains or _subsystem(names) == "arm"):
+    if method == "auto" and (explains or fit.get("subsystem") == "arm"):
         log("the closed-loop replay leaves no more than the sensor noise in the positions: refining by the replay"
             if explains else "trying the closed-loop replay (the whole arm's fit interpolates the logged torque)")
         shot = fit
@@ -253,8 +255,11 @@ def _candidates(args, names: list[str], method: str, stems=LINK_TERMS) -> list[s
             if not any(PARAMETERS[n].field == PARAMETERS[f"{stem}{j}"].field for n in names)]
 
 
-def _fit_selected(args, names, candidates, base, run_log, method, start, first):
-    """The fit with the terms the log supports: ``(names, fit, start, first)`` for the kept names."""
+def _fit_selected(args, names, candidates, base, run_log, method, start, first, trajectory):
+    """The fit with the terms the log supports: ``(names, fit, start, first)`` for the kept names.
+
+    ``trajectory``: the desired path, whose motor rates are the motor side's instrument.
+    """
     from ..identify import start_values
 
     tested = names + candidates
@@ -262,7 +267,7 @@ def _fit_selected(args, names, candidates, base, run_log, method, start, first):
     keep = [tested.index(n) for n in names]
     start, first = start[keep], first._replace(values=np.asarray(first.values)[keep])
     linked = len(names)
-    names, fit = _select_motor(args, names, fit, base, run_log, method)
+    names, fit = _select_motor(args, names, fit, base, run_log, method, trajectory)
     start = np.concatenate([start, start_values(base, names[linked:])])
     first = first._replace(values=np.concatenate([first.values, fit["values"][linked:]]))
     return names, fit, start, first
@@ -295,36 +300,51 @@ def _select(args, names, candidates, base, run_log, first):
     return names + kept, fit
 
 
-def _select_motor(args, names, fit, base, run_log, method):
-    """The motor's Coulomb friction tested on the whole arm (the logged torques drive it), the link side as fitted.
+def _select_motor(args, names, fit, base, run_log, method, trajectory):
+    """The motors' Coulomb friction tested per joint by instrumental variables, the link side as fitted.
 
-    Returns ``(names, fit)`` with the kept terms appended (their standard errors conditional on the
-    link side's estimates).
+    :func:`fjsac_jax.identify.motor_friction_iv` (the motor equation with the desired path's motor
+    rate as the instrument, so a disturbance at the motors that the loop's feedback puts into the motor
+    rate is not taken for friction); a joint's F_c is kept where it is at least :data:`Z_KEEP` standard
+    errors above 0. Returns ``(names, fit)`` with the kept terms appended (their standard errors
+    conditional on the link side's estimates).
     """
     import fjsac_jax as fj
 
-    from ..identify import plant_with, start_values
-    from ..selection import select_terms
+    from ..identify import motor_friction_iv, plant_with
+    from ..selection import Z_KEEP, wald_z
 
-    candidates = _candidates(args, names, method, MOTOR_TERMS) if args.select == "all" else []
+    candidates = _candidates(args, names, method, MOTOR_TERMS) if args.select in ("auto", "all") else []
     if not candidates or not {"tau1", "tau2"} <= set(run_log.columns):
         return names, fit
     link = fj.validate_plant(fj.PlantParams(*(np.asarray(a) for a in plant_with(base, names, fit["values"]))))
-    first = _first_estimate(args, link, candidates, run_log, start_values(link, candidates))
-    shoot = _shooter(args, link, run_log, first, candidates)
-    kept, tests, result = select_terms(shoot, [], candidates, progress=log)
-    log("motor-side transmission terms kept: " + (", ".join(kept) if kept else "none"))
+    estimate = motor_friction_iv(link, run_log, trajectory)
+    if estimate is None:
+        return names, fit
+    tests, kept, values, errors = [], [], [], []
+    for name in candidates:
+        j = int(name[-1]) - 1
+        value, se = float(estimate.values[j]), float(estimate.std_errors[j])
+        z = wald_z(value, se)
+        tests.append({"name": name, "value": value, "std_error": se, "z": z, "kept": z >= Z_KEEP})
+        if z >= Z_KEEP:
+            kept.append(name)
+            values.append(value)
+            errors.append(se)
+    log("motors' Coulomb friction by instrumental variables (z = estimate / standard error, kept from "
+        f"{Z_KEEP:g}): " + ", ".join(f"{t['name']} {t['value']:.4g} ± {t['std_error']:.2g} (z {t['z']:.1f})"
+                                      for t in tests) + f"; kept: {', '.join(kept) if kept else 'none'}")
     fit["selection"] = fit["selection"] + tests
     if kept:
-        motor = result.full
         count = len(names)
-        for key in ("values", "std_errors", "white_std_errors"):
-            fit[key] = np.concatenate([np.asarray(fit[key], float), np.asarray(motor[key], float)])
+        for key, extra in (("values", values), ("std_errors", errors), ("white_std_errors", errors)):
+            fit[key] = np.concatenate([np.asarray(fit[key], float), np.asarray(extra, float)])
         corr = np.eye(count + len(kept))
-        corr[:count, :count], corr[count:, count:] = fit["correlation"], motor["correlation"]
+        corr[:count, :count] = fit["correlation"]
         fit["correlation"] = corr
-        fit["undetermined"] = list(fit["undetermined"]) + list(motor["undetermined"])
-        fit["motor_side"] = {"windows": motor["windows"], "iterations": motor["iterations"]}
+        fit["motor_side"] = {"method": "instrumental variables (the desired path's motor rates)",
+                             "instrument_correlation": estimate.instrument_correlation.tolist(),
+                             "seconds": estimate.seconds}
     return names + kept, fit
 
 
@@ -480,8 +500,8 @@ def _trust(method, names, fit, check, loop, auto) -> list[str]:
     best = min(check["candidates"], key=lambda c: c["score"])
     if not auto and best["delay"] != loop.delay and best["score"] < stated["score"] - 0.05:
         friction = "" if any(PARAMETERS[n].field == "motor_coulomb" for n in names) else (
-            "; friction at the motors, which the fit did not include, looks the same to the replay (--select all "
-            "tests it)")
+            "; friction at the motors, which the fit did not include, looks the same to the replay (the default "
+            "--select auto tests it)")
         out.append(f"the closed-loop replay fits the log better with --delay {best['delay']} than with the stated "
                    f"--delay {loop.delay} (score {best['score']:.3f} against {stated['score']:.3f}); check the loop "
                    f"flags (--delay auto tries 0-4){friction}")
