@@ -694,9 +694,12 @@ def _selection_table(report: dict[str, Any]) -> list[str]:
     if not selection:
         return []
     lines = ["", "## Transmission terms tested (SPEC §1b)", "",
-             f"Each fitted beside the parameters above, kept where its estimate is at least "
-             f"{selection['threshold_z']:g} cluster-robust standard errors above 0 (z = estimate / standard error; "
-             "the terms that fall short are dropped and the rest refitted).", "",
+             f"A term is kept where its estimate is at least {selection['threshold_z']:g} cluster-robust standard "
+             "errors above 0 (z = estimate / standard error). The link side's are fitted beside the parameters "
+             "above by multiple shooting, and those that fall short are dropped and the rest refitted; the "
+             "motors' Coulomb friction (motor_coulomb) is then estimated per joint from the motor equation, the "
+             "link side as fitted, with the desired path's motor rates as the instrument (a disturbance at the "
+             "motors is not taken for friction).", "",
              "| term | estimate | standard error | z | kept |", "|---|---|---|---|---|"]
     for t in selection["terms"]:
         lines.append(f"| {t['name']} | {t['value']:.4g} | {t['std_error']:.3g} | {t['z']:.1f} | "
