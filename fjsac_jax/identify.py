@@ -437,7 +437,8 @@ def motor_friction_iv(plant: PlantParams, log: RunLog, trajectory: Trajectory, s
     the sign of a short-window rate (``sign_window_s``) put through the same smoothing as the equation's
     other terms, since a friction that flips sign at a reversal is smoothed by it too. Standard errors are
     cluster-robust over :data:`BLOCK_S` blocks. Returns None where the log lacks what it needs (as
-    :func:`equation_error_start`).
+    :func:`equation_error_start`), where the path gives no instrument (a motor it does not move) or
+    where the signals are not finite.
     """
     t0 = time.perf_counter()
     signals, _ = _smoothed_signals(plant, log, smoothing_s)
@@ -462,11 +463,15 @@ def motor_friction_iv(plant: PlantParams, log: RunLog, trajectory: Trajectory, s
     regressor = smoothed(-np.tanh(short_rate / v_s))
     desired = np.asarray(_desired_motor_rates(plant, trajectory, log.start + np.asarray(log.t, float)))
     instrument = smoothed(-np.tanh(desired / v_s))
+    if not (np.all(np.isfinite(instrument)) and np.all(np.isfinite(regressor)) and np.all(np.isfinite(force))):
+        return None  # a path the arm cannot reach, or a log with gaps
     blocks = np.floor(np.asarray(log.t, float)[half:half + q.shape[0]] / BLOCK_S).astype(int)
     values, errors, corr = np.zeros(2), np.zeros(2), np.zeros(2)
     for j in range(2):
         z, r, y = instrument[:, j], regressor[:, j], force[:, j]
         cross = float(z @ r)
+        if abs(cross) <= 1e-9 * max(float(np.sqrt((z @ z) * (r @ r))), 1e-300):
+            return None  # the path asks this motor for no motion: nothing to tell friction from
         values[j] = float(z @ y) / cross
         e = y - values[j] * r
         scores = np.array([z[blocks == b] @ e[blocks == b] for b in np.unique(blocks)])

@@ -320,6 +320,8 @@ def _select_motor(args, names, fit, base, run_log, method, trajectory):
     link = fj.validate_plant(fj.PlantParams(*(np.asarray(a) for a in plant_with(base, names, fit["values"]))))
     estimate = motor_friction_iv(link, run_log, trajectory)
     if estimate is None:
+        log("the motors' friction is not tested: the log lacks q_m or τ, or the path moves a motor too little to "
+            "tell friction from the rest")
         return names, fit
     tests, kept, values, errors = [], [], [], []
     for name in candidates:
