@@ -200,7 +200,6 @@ def run_loop(system: System, state: LoopState, static: Static, num_rows: int, st
     if isinstance(start, int) and start % ce:
         raise ValueError(f"a sampled-loop segment must start on a control instant: step {start}, "
                          f"control every {ce} steps")
-    period_step = make_period(system, static)
     if layout.batched:
         def member_period(plant_, gains_, loop_, state_, inputs_):
             return make_period(system._replace(plant=plant_, gains=gains_, loop=loop_), static)(state_, inputs_)
@@ -212,6 +211,8 @@ def run_loop(system: System, state: LoopState, static: Static, num_rows: int, st
 
         def period_step(carry, inputs_):
             return vperiod(system.plant, system.gains, system.loop, carry, inputs_)
+    else:
+        period_step = make_period(system, static)
     n = start + jnp.arange(num_rows * se, dtype=jnp.int32)
     final, packed = _drive(period_step, state, (n, t, u_m), num_rows * se, static, system, key, layout.batched)
     return final, t[::se], u_m[::se], packed
