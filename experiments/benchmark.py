@@ -112,8 +112,12 @@ def run_sweep_scaling(points: list[int], out: Path) -> list[dict[str, float]]:
 
 
 def _probe_subprocess(batch: int, remat: bool, duration: float, dtype: str) -> float | None:
+    import jax
+
+    # On this process's CPU devices: the probe then runs (and loads from the compilation cache) the
+    # very program whose time the gradient rows report, not one split over another device count.
     cmd = [sys.executable, "-m", "experiments.benchmark", "--memory-probe", str(batch), str(int(remat)),
-           str(duration), dtype]
+           str(duration), dtype, "--cpu-devices", str(len(jax.devices("cpu")))]
     out = subprocess.run(cmd, capture_output=True, text=True, timeout=1800, env=os.environ.copy())
     if out.returncode != 0:
         log(f"memory probe failed: {out.stderr[-500:]}")
