@@ -6,9 +6,8 @@ of the square with ``fjsac-simulate`` on the loop of the README's section 3 with
 noise (500 Hz, one period of delay, 30 N·m limits, ``docs/log_gains.json``; 100 Hz samples, the
 README's log noise; ``--in-loop-noise`` adds the README's in-loop noise and disturbance at the motors),
 runs ``fjsac-identify`` with the loop flags and its defaults (the terms the log supports are selected),
-and records the
-estimates, the terms kept, the warnings and the time. Log seeds 11, 12, ... (one per arm and seed;
-``--first-seed`` and ``--append`` add seeds to a saved study).
+and records the estimates, the terms kept with every tested term's z, the warnings and the time.
+Log seeds 11, 12, ... (one per arm and seed; ``--first-seed`` and ``--append`` add seeds to a saved study).
 Writes ``docs/transmission_identification.json`` and prints a Markdown table.
 """
 
@@ -67,8 +66,10 @@ def identify(arm: dict, seed: int, folder: Path, extra: list[str], in_loop: list
          str(folder / "id")])
     seconds = time.perf_counter() - t0
     report = json.loads((folder / "id" / "identification.json").read_text())
-    kept = [t["name"] for t in (report["selection"] or {}).get("terms", []) if t["kept"]]
-    return {"seed": seed, "seconds": seconds, "kept": kept, "warnings": report["warnings"],
+    tested = (report["selection"] or {}).get("terms", [])
+    kept = [t["name"] for t in tested if t["kept"]]
+    return {"seed": seed, "seconds": seconds, "kept": kept, "z": {t["name"]: t["z"] for t in tested},
+            "warnings": report["warnings"],
             "method": report["method_used"],
             "estimates": {n: [e["value"], e["std_error"]] for n, e in report["estimates"].items()}}
 
