@@ -30,7 +30,11 @@ PATHS = ("square", "square:reversed")
 
 def simulate(args: list[str], arm: Path = ARM) -> dict:
     """The metrics ``fjsac-simulate --json`` prints for the true arm and ``args``."""
-    run = subprocess.run(["fjsac-simulate", "--plant", str(arm), "--json", *args], capture_output=True, text=True)
+    try:
+        run = subprocess.run(["fjsac-simulate", "--plant", str(arm), "--json", *args], capture_output=True, text=True)
+    except FileNotFoundError:
+        print("chain_check: fjsac-simulate not found: install the package (pip install -e .)", file=sys.stderr)
+        sys.exit(2)
     if run.returncode != 0:
         why = (run.stderr.strip().splitlines() or [f"exit {run.returncode}"])[-1]
         print(f"chain_check: fjsac-simulate {' '.join(args)} failed: {why}", file=sys.stderr)
