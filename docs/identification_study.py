@@ -24,6 +24,7 @@ jax.config.update("jax_enable_x64", True)
 import fjsac_jax as fj  # noqa: E402
 from fjsac_jax.commands.simulate import controller_positions  # noqa: E402
 from fjsac_jax.identify import (  # noqa: E402
+    LoggedRun,
     equation_error_start,
     fit,
     make_problem,
@@ -91,7 +92,7 @@ def replay(log, gains, loop, start=None):
     if start is None:
         start = equation_error_start(base, NAMES, log, start_values(base, NAMES)).values
     trajectory = fj.path_from_option("square", float(log.t[-1]), base)
-    problem = make_problem(base, NAMES, log, gains, "DSAC", trajectory, loop=_replay_loop(loop))
+    problem = make_problem(base, NAMES, LoggedRun(log, gains, "DSAC", trajectory, loop=_replay_loop(loop)))
     return fit(problem, start, windows=())
 
 
@@ -99,11 +100,11 @@ def auto(log, gains, loop, shot):
     """fjsac-identify's default: the shooting estimate, refined by the replay where the replay explains the log."""
     base = fj.default_plant()
     trajectory = fj.path_from_option("square", float(log.t[-1]), base)
-    check = replay_check(base, NAMES, shot.values, log, gains, "DSAC", trajectory, 0.0, _replay_loop(loop))
+    check = replay_check(base, NAMES, shot.values, LoggedRun(log, gains, "DSAC", trajectory, loop=_replay_loop(loop)))
     if not replay_explains(check, loop[1], shot.noise):
         return shot
     refined = replay(log, gains, loop, shot.values)
-    problem = make_problem(base, NAMES, log, gains, "DSAC", trajectory, loop=_replay_loop(loop))
+    problem = make_problem(base, NAMES, LoggedRun(log, gains, "DSAC", trajectory, loop=_replay_loop(loop)))
     sim = np.asarray(problem.columns(to_internal(NAMES, refined.values))[0])
     reason = replay_rejected(NAMES, (shot.values, shot.std_errors), refined.values, problem.replay.measured - sim,
                              problem.replay.columns)

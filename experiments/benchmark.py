@@ -69,7 +69,7 @@ def _grad_setup(batch: int, duration: float, dtype: str, remat: bool):
     param = make_parametrization(fj.paper_gains(), "DSAC")
     ks = np.linspace(200.0, 800.0, batch)
     cfg = fj.SimConfig(duration=duration, save_every=10, dtype=dtype)
-    obj = make_objective(param, fj.plant_batch(stiffness=ks), cfg, aggregate_method="cvar", remat=remat)
+    obj = make_objective(param, fj.plant_batch(stiffness=ks), cfg, remat=remat)
     return obj, param.init(), LossWeights()
 
 

@@ -109,15 +109,17 @@ def run_tuner(objective, weights, budget: Budget, seed: int, method: str, cost: 
     Exactly as ``fjsac-tune --method M --time-budget B`` runs it: the gradient methods'
     step-size schedule spans the budget. ``cost`` is one step's cost in rollouts.
     """
-    from tuning.optimizer import run_tuning
+    from tuning.optimizer import RunIO, run_tuning
+    from tuning.spec import OptimiserSpec
 
     def on_iteration(row):
         losses = np.asarray(row.get("chain_loss", [row["loss"]]), float)
         valid = ~np.asarray(row.get("chain_rejected", [row["rejected"]]), bool)
         budget.report(losses, np.full((len(losses), 1), np.nan), cost, valid)
 
-    res = run_tuning(objective, iterations=10**6, method=method, seed=seed, weights=weights, progress=False,
-                     time_budget=budget.seconds, timed_schedule=method != "cmaes", on_iteration=on_iteration)
+    optimiser = OptimiserSpec.of(method, iterations=10**6, time_budget=budget.seconds)
+    res = run_tuning(objective, optimiser, seed=seed, weights=weights, timed_schedule=method != "cmaes",
+                     io=RunIO(on_iteration=on_iteration, progress=False))
     budget.best_theta = res.best_theta
     if res.best_loss < budget.best:  # the single chain's last update, evaluated after the loop
         budget.best = res.best_loss
@@ -243,7 +245,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                      control_rate=args.control_rate, delay=args.delay, seed=args.seed, ideal_first="0")
     # fjsac-tune's start: the paper's gains, K_v under a sampled loop's limit.
     cfg, _, _, start, param, members = setup(spec)
-    objective = make_objective(param, members.train, cfg, guards=members.guards, alpha=spec.loss.cvar_alpha)
+    objective = make_objective(param, members.train, cfg, guards=members.guards,
+                               aggregation=spec.loss.aggregation())
     n_members = len(members.table)
     weights = LossWeights(*(jax.numpy.asarray(w, float) for w in LossWeights(**spec.loss.weights)))
     costs = _measure_costs(objective, weights, n_members, repeats=1 if quick else 3)

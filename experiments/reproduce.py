@@ -21,6 +21,7 @@ from fjsac_jax.commands.flags import (
     loop_from_args,
     plant_from_option,
 )
+from fjsac_jax.loop import LoopSpec
 
 from .common import PAPER_CASES, PAPER_OVERSHOOTS
 
@@ -40,7 +41,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def run_cases(
     beta: float, dt: float, duration: float, record_gains: bool = True, plant=None, trajectory=None,
-    loop=None, key=None,
+    loop: LoopSpec = LoopSpec(), key=None,
 ) -> dict[str, Any]:
     """Simulate the four cases; returns ``{stem: (rollout, metrics dict)}``.
 
@@ -51,7 +52,6 @@ def run_cases(
     import fjsac_jax as fj
 
     base = plant if plant is not None else fj.default_plant()
-    loop = loop if loop is not None else fj.LoopSpec()
     out = {}
     for _fig, controller, k, stem in PAPER_CASES:
         cfg = loop.config(fj.SimConfig(dt=dt, duration=duration, beta=beta, controller=controller,

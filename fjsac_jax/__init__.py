@@ -66,6 +66,7 @@ from .simulate import Rollout as Rollout
 from .simulate import simulate as simulate
 from .simulate import simulate_batch as simulate_batch
 from .stability import check_step_size as check_step_size
+from .sweep import SweepHooks as SweepHooks
 from .sweep import SweepResult as SweepResult
 from .sweep import device_mesh as device_mesh
 from .sweep import sweep as sweep

@@ -6,6 +6,7 @@ import dataclasses
 import math
 
 from .gains import check_controller
+from .loop import steps_per_period
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,7 +103,7 @@ class SimConfig:
     @property
     def control_every(self) -> int:
         """Steps per control period (1: the controller runs every step)."""
-        return 1 if self.control_period is None else round(self.control_period / self.dt)
+        return steps_per_period(self.control_period, self.dt)
 
     @property
     def num_rows(self) -> int:

@@ -144,12 +144,30 @@ class Problem:
     batch_columns: Callable  # (B, P) u -> ((B, N, C), (B,) diverged), for black-box methods
 
 
-def make_problem(base: PlantParams, names: list[str], log: RunLog, gains: Gains, controller: str,
-                 trajectory: Trajectory, beta: float = 0.0, dt: float = 1e-3,
-                 loop: LoopSpec = LoopSpec()) -> Problem:
-    """The output-error problem of ``log`` replayed with ``gains`` on ``trajectory`` in closed loop.
+class LoggedRun(NamedTuple):
+    """The run a log came from: the log, and what drove the arm while it was written.
 
-    The replay runs the loop the arm ran (``loop``: the control period, the delay, the
+    Attributes:
+        log: the log.
+        gains, controller: the controller that ran (``"DSAC"`` or ``"DMSAC"``).
+        trajectory: the path it followed; beta: its reference feed-in.
+        loop: the loop it ran in (its control period, delay and torque limits).
+        dt: the replay's integration step [s].
+    """
+
+    log: RunLog
+    gains: Gains
+    controller: str
+    trajectory: Trajectory
+    beta: float = 0.0
+    loop: LoopSpec = LoopSpec()
+    dt: float = 1e-3
+
+
+def make_problem(base: PlantParams, names: list[str], run: LoggedRun) -> Problem:
+    """The output-error problem of ``run``'s log replayed in closed loop, ``names`` free.
+
+    The replay runs the loop the arm ran (``run.loop``: the control period, the delay, the
     torque limits), without noise or disturbances, from rest at t = 0; the log's samples
     sit at ``log.start`` on.
 
@@ -158,10 +176,12 @@ def make_problem(base: PlantParams, names: list[str], log: RunLog, gains: Gains,
     """
     names = check_fit_names(names)
     base = validate_plant(base)
+    log, loop, dt = run.log, run.loop, run.dt
     steps = int(math.floor((log.start + log.t[-1]) / dt + 1e-9)) + 2  # rows up to and past the last sample
-    config = loop.replace(hold_command=False).config(SimConfig(dt=dt, duration=steps * dt, controller=controller,
-                                                               beta=beta))
-    base, gains, trajectory, reference = prepare(base, gains, config, trajectory, reference_from_config(config))
+    config = loop.replace(hold_command=False).config(SimConfig(dt=dt, duration=steps * dt, controller=run.controller,
+                                                               beta=run.beta))
+    base, gains, trajectory, reference = prepare(base, run.gains, config, run.trajectory,
+                                                 reference_from_config(config))
     settings = None if loop.torque_limit is None else loop_settings(torque_limit=jnp.asarray(loop.torque_limit))
     static = static_config(config, realistic=settings is not None, plant=None if sets_losses(names) else base)
     replay = make_replay(log, dt)

@@ -145,6 +145,15 @@ class LoopSpec:
         """Whether this is the ideal loop: the controller every step on the exact output, the motors unlimited."""
         return self.control_period is None and not self.delay and is_ideal(self.settings)
 
+    def steps_per_period(self, dt: float) -> int:
+        """Integration steps of ``dt`` per control period (1: the controller runs every step)."""
+        return steps_per_period(self.control_period, dt)
+
+    @property
+    def control_rate_hz(self) -> float | None:
+        """The controller's rate [Hz], None where it runs every integration step."""
+        return None if self.control_period is None else 1.0 / self.control_period
+
     @property
     def torque_limit(self) -> tuple[float, float] | None:
         """The motors' limits [N·m], None where they have none."""
@@ -189,6 +198,11 @@ class LoopSpec:
         settings = data.get("settings")
         return cls(data.get("control_period"), int(data.get("delay", 0)), bool(data.get("hold_command", False)),
                    None if settings is None else loop_settings(**settings))
+
+
+def steps_per_period(control_period: float | None, dt: float) -> int:
+    """Integration steps of ``dt`` per control period ``control_period`` (None: every step, 1)."""
+    return 1 if control_period is None else round(control_period / dt)
 
 
 def split_key(key: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -267,6 +281,11 @@ def loop_draws(key: jax.Array, num_steps: int, control_every: int, dt: float, di
 def ideal_loop() -> LoopSettings:
     """The ideal loop's settings: no noise, no disturbance, no torque limit."""
     return loop_settings()
+
+
+def settings_or_ideal(loop: LoopSettings | None) -> LoopSettings:
+    """``loop``, or the ideal loop's settings where it is None (how None reads wherever settings are needed)."""
+    return ideal_loop() if loop is None else loop
 
 
 def member_keys(seed: int, count: int, stream: int = 0) -> np.ndarray:

@@ -22,12 +22,10 @@ from typing import Any
 
 import numpy as np
 
-from .gains import Gains
-from .identify import make_problem, to_internal
+from .identify import LoggedRun, make_problem, to_internal
 from .logs import RunLog
 from .loop import LoopSpec
 from .params import PlantParams
-from .trajectory import Trajectory
 
 #: The replay explains a log when it leaves at most this many times the sensor noise in the positions.
 EXPLAINED = 1.5
@@ -35,7 +33,7 @@ EXPLAINED = 1.5
 AUTO_DELAYS = (0, 1, 2, 3, 4)
 
 
-def rate_warnings(log: RunLog, control_period: float | None, dt: float) -> list[str]:
+def rate_warnings(log: RunLog, loop: LoopSpec, dt: float) -> list[str]:
     """Plain warnings where the log's sample times or torque steps contradict the stated control period."""
     steps = np.diff(log.t)
     h = float(np.median(steps))
@@ -43,9 +41,10 @@ def rate_warnings(log: RunLog, control_period: float | None, dt: float) -> list[
     if not np.allclose(steps, h, rtol=1e-6, atol=1e-9):
         out.append(f"the log's samples are not evenly spaced ({steps.min() * 1e3:g} to {steps.max() * 1e3:g} ms "
                    "apart): a real-time logger samples at a fixed rate; check the log's time column")
-    period = control_period if control_period is not None else dt
-    ratio = h / period
-    if control_period is not None and "tau1" in log.columns and "tau2" in log.columns and ratio < 0.75 and \
+    per_period = loop.steps_per_period(dt)
+    control_period = per_period * dt
+    ratio = h / control_period
+    if per_period > 1 and "tau1" in log.columns and "tau2" in log.columns and ratio < 0.75 and \
             _whole(1.0 / ratio):
         per = round(1.0 / ratio)
         tau = np.stack([log.columns["tau1"], log.columns["tau2"]], axis=1)
@@ -70,19 +69,17 @@ def _whole(x: float) -> bool:
     return x >= 1 - 1e-6 and abs(x - round(x)) < 1e-6 * max(1.0, x)
 
 
-def replay_check(base: PlantParams, names: list[str], values: np.ndarray, log: RunLog, gains: Gains,
-                 controller: str, trajectory: Trajectory, beta: float, loop: LoopSpec,
-                 delays: tuple[int, ...] | None = None, dt: float = 1e-3) -> dict[str, Any]:
-    """The closed-loop replay's residual per column on the plant ``values``, for the stated delay or each of ``delays``.
+def replay_check(base: PlantParams, names: list[str], values: np.ndarray, run: LoggedRun,
+                 delays: tuple[int, ...] | None = None) -> dict[str, Any]:
+    """The closed-loop replay's residual per column on the plant ``values``, for ``run``'s delay or each of ``delays``.
 
     Returns:
         ``{"candidates": [{"delay", "score", "residual_rms": {column: rms}, "diverged"}], "best": delay}``.
     """
     candidates = []
     u = to_internal(names, np.asarray(values, float))
-    for delay in (delays if delays is not None else (loop.delay,)):
-        problem = make_problem(base, names, log, gains, controller, trajectory, beta, dt,
-                               loop.replace(delay=delay))
+    for delay in (delays if delays is not None else (run.loop.delay,)):
+        problem = make_problem(base, names, run._replace(loop=run.loop.replace(delay=delay)))
         sim, diverged = (np.asarray(a) for a in problem.columns(u))
         res = sim - problem.replay.measured
         rms = np.sqrt(np.mean(res**2, axis=0))

@@ -176,9 +176,9 @@ def plant_batch(base: PlantParams | None = None, **fields: ArrayLike) -> PlantPa
             continue
         arr = values[name]
         xp = jnp if is_traced(arr) else np
-        if name == "payload_mass":
+        if np.ndim(base_value) == 0:  # a scalar field (the payload)
             if arr.ndim != 1:
-                raise ValueError(f"payload_mass values must be scalars, got shape {tuple(arr.shape)}")
+                raise ValueError(f"{name} values must be scalars, got shape {tuple(arr.shape)}")
             out[name] = arr
         elif arr.ndim == 1:
             out[name] = xp.broadcast_to(arr[:, None], (size, 2))

@@ -12,7 +12,7 @@ import numpy as np
 from ._validate import is_traced
 from .config import SimConfig
 from .gains import Gains, validate_gains
-from .loop import LoopSettings, LoopSpec, ideal_loop, is_ideal, validate_loop
+from .loop import LoopSettings, LoopSpec, is_ideal, settings_or_ideal, validate_loop
 from .params import PlantParams, validate_plant
 from .reference_model import ReferenceModel, reference_from_config, validate_reference
 from .scan import run_loop
@@ -94,7 +94,7 @@ def _loop_inputs(loop: LoopSettings | None, key: jax.Array | None, static: Stati
     if not static.realistic:
         return None, None
     dtype = _float_dtype(static.dtype)
-    loop = _cast(loop if loop is not None else ideal_loop(), dtype)
+    loop = _cast(settings_or_ideal(loop), dtype)
     key = jnp.asarray(key if key is not None else jax.random.PRNGKey(0))
     if size is None:
         return loop._replace(torque_limit=jnp.broadcast_to(loop.torque_limit, (2,))), key
@@ -154,7 +154,7 @@ def rollout_batch(system: System, static: Static, gains_batched: bool = False,
         last = functools.partial(jax.tree_util.tree_map, lambda a: a[..., 0])
         one = system._replace(plant=squeeze(system.plant), gains=squeeze(system.gains) if gains_batched else
                               system.gains, trajectory=squeeze(system.trajectory) if paths_batched else
-                              system.trajectory, loop=None if loop is None else last(loop))
+                              system.trajectory, loop=last(loop))  # None stays None
         out = rollout(one, static, None if key is None else key[..., 0])
         return jax.tree_util.tree_map(lambda a: a[None], out)
     system, states = prepare_batch(system, static, gains_batched)

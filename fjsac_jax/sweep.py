@@ -21,7 +21,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .config import SimConfig
 from .gains import Gains
-from .loop import LoopSettings, ideal_loop, is_ideal, validate_loop
+from .loop import LoopSettings, is_ideal, settings_or_ideal, validate_loop
 from .metrics import Metrics, empty_stats, finalize_stats, merge_stats, metric_stats
 from .params import PlantParams
 from .reference_model import ReferenceModel
@@ -132,6 +132,22 @@ def _gather(tree):
     return jax.tree_util.tree_map(np.asarray, tree)
 
 
+class SweepHooks(NamedTuple):
+    """How a sweep meets the outside: chunks already done, and whom it tells of each new one.
+
+    Attributes:
+        done: results of chunks finished earlier, by chunk index (see :func:`sweep_chunks`):
+            they are not run again (how ``fjsac-sweep --resume`` continues).
+        on_chunk: ``callback(chunk, metrics, diverged_time)`` with each newly finished
+            chunk's NumPy results (how ``fjsac-sweep`` saves them as it goes).
+        progress: ``callback(done, total, seconds)`` after each chunk.
+    """
+
+    done: Mapping[int, tuple[Metrics, np.ndarray]] | None = None
+    on_chunk: Callable[[ChunkInfo, Metrics, np.ndarray], None] | None = None
+    progress: Callable[[int, int, float], None] | None = None
+
+
 def sweep(
     plants: PlantParams | Scenario,
     gains: Gains,
@@ -143,9 +159,7 @@ def sweep(
     chunk_size: int = 256,
     time_chunk: int = 1000,
     mesh: Mesh | None = None,
-    progress: Callable[[int, int, float], None] | None = None,
-    done: Mapping[int, tuple[Metrics, np.ndarray]] | None = None,
-    on_chunk: Callable[[ChunkInfo, Metrics, np.ndarray], None] | None = None,
+    hooks: SweepHooks = SweepHooks(),
 ) -> SweepResult:
     """SPEC §7 metrics and divergence of every member of a plant batch.
 
@@ -161,11 +175,8 @@ def sweep(
         chunk_size: members per compiled call (rounded up to a multiple of the devices).
         time_chunk: steps per metric reduction inside the scan (memory ∝ chunk_size · time_chunk).
         mesh: device mesh with a ``"batch"`` axis; all devices by default.
-        progress: ``callback(done, total, seconds)`` after each chunk.
-        done: results of chunks finished earlier, by chunk index (see :func:`sweep_chunks`):
-            they are not run again (how ``fjsac-sweep --resume`` continues).
-        on_chunk: ``callback(chunk, metrics, diverged_time)`` with each newly finished
-            chunk's NumPy results (how ``fjsac-sweep`` saves them as it goes).
+        hooks: chunks done before, and the callbacks of each new chunk and of the progress
+            (:class:`SweepHooks`).
 
     Returns:
         A :class:`SweepResult` of NumPy arrays; diverged members report inf metrics.
@@ -197,7 +208,7 @@ def sweep(
     static = static_config(config, realistic=not is_ideal(loop), plant=plants)
     whole = System(plants, gains, reference, trajectory, config.dt, config.divergence_bound, loop)
     shard = NamedSharding(mesh, PartitionSpec("batch"))
-    done = dict(done or {})
+    done, on_chunk, progress = dict(hooks.done or {}), hooks.on_chunk, hooks.progress
     metrics_parts, time_parts = [], []
     t0 = time.perf_counter()
     for chunk in chunks:
@@ -232,7 +243,7 @@ def _chunk_system(whole: System, key, static, gains_batched: bool, total: int, i
 
 def _chunk_loop(loop: LoopSettings | None, key, total: int, idx: np.ndarray, shard):
     """The loops and keys of a chunk's members (each its own, or the shared loop, or the ideal loop), placed."""
-    loop_all = loop if loop is not None else ideal_loop()
+    loop_all = settings_or_ideal(loop)
     if np.ndim(loop_all.noise_pos) == 0:
         loop_all = LoopSettings(*(np.broadcast_to(np.asarray(v), (total,) + np.shape(v)) for v in loop_all))
     key_all = np.zeros((total, 2), np.uint32) if key is None else np.asarray(key)

@@ -148,6 +148,7 @@ def test_coverage_over_noise_seeds_on_the_realistic_loop():
 
 @pytest.mark.xdist_group("identify")
 def test_delay_auto_finds_two_periods_at_250_hz():
+    from fjsac_jax.identify import LoggedRun
     from fjsac_jax.loopcheck import AUTO_DELAYS, replay_check
 
     log = realistic_log(3, 10.0, every=4, delay=2, k_v=7.5)
@@ -155,8 +156,8 @@ def test_delay_auto_finds_two_periods_at_250_hz():
     gains = fj.paper_gains("DSAC")._replace(k_v=np.array([7.5, 7.5]))
     trajectory = fj.path_from_option("square", float(log.t[-1]), base)
     stated = fj.LoopSpec(4e-3, 0, settings=fj.loop_settings(torque_limit=LIMIT))
-    check = replay_check(base, NAMES, np.array([TRUE[n] for n in NAMES]) * [1.01, 0.99, 1.0], log, gains, "DSAC",
-                         trajectory, 0.0, stated, AUTO_DELAYS)
+    check = replay_check(base, NAMES, np.array([TRUE[n] for n in NAMES]) * [1.01, 0.99, 1.0],
+                         LoggedRun(log, gains, "DSAC", trajectory, loop=stated), AUTO_DELAYS)
     scores = {c["delay"]: c["score"] for c in check["candidates"]}
     assert check["best"] == 2 and sorted(scores) == list(AUTO_DELAYS), scores
 
@@ -192,11 +193,11 @@ def test_rate_warnings_catch_a_torque_that_steps_between_the_stated_instants():
     rng = np.random.default_rng(0)
     held = np.repeat(rng.standard_normal((100, 2)), 4, axis=0)  # a 250 Hz controller logged at 1 kHz
     log = RunLog(t, {"x": t, "tau1": held[:, 0], "tau2": held[:, 1]}, "log")
-    assert rate_warnings(log, 4e-3, 1e-3) == []
-    warned = rate_warnings(log, 8e-3, 1e-3)  # stated 125 Hz: the torque changes inside each stated period
+    assert rate_warnings(log, fj.LoopSpec(4e-3), 1e-3) == []
+    warned = rate_warnings(log, fj.LoopSpec(8e-3), 1e-3)  # stated 125 Hz: the torque changes inside each stated period
     assert len(warned) == 1 and "faster than stated" in warned[0]
     uneven = RunLog(np.concatenate([t[:10], t[10:] + 5e-4]), log.columns, "log")
-    assert "not evenly spaced" in rate_warnings(uneven, None, 1e-3)[0]
+    assert "not evenly spaced" in rate_warnings(uneven, fj.LoopSpec(), 1e-3)[0]
 
 
 def test_residual_analysis_flags_structure_and_passes_white_noise():

@@ -14,6 +14,7 @@ from fjsac_jax.numpy_reference import reference_simulate
 from fjsac_jax.simulate import _rollout_jit, prepare
 from fjsac_jax.stability import sampling_limit
 from fjsac_jax.system import System, static_config
+from tuning.aggregate import Aggregation
 from tuning.run import stable_start
 
 from .conftest import EXACT_TOL, REFERENCE_TOL
@@ -214,7 +215,7 @@ def test_tuning_loss_gradient_through_the_realistic_loop_matches_central_differe
     members = fj.with_loop(fj.scenario_grid(fj.plant_batch(stiffness=[300.0, 700.0]), [fj.square_trajectory()]),
                            realistic, keys=np.stack([np.asarray(jax.random.PRNGKey(i)) for i in (1, 2)]))
     cfg = fj.SimConfig(duration=16.0, save_every=10, control_period=2e-3, delay=1)
-    obj = make_objective(p, members, cfg, aggregate_method="mean")
+    obj = make_objective(p, members, cfg, aggregation=Aggregation("mean"))
     w = LossWeights()
     theta = p.init()
     (value, _), grad = obj.value_and_grad(theta, w)

@@ -5,6 +5,7 @@ import pytest
 
 import fjsac_jax as fj
 from fjsac_jax.numpy_reference import reference_overshoots, reference_simulate
+from tuning.aggregate import Aggregation
 
 from .conftest import REFERENCE_TOL
 
@@ -114,9 +115,9 @@ def test_the_objective_over_two_paths_sees_each_member_as_alone():
     cfg = fj.SimConfig(duration=14.0, save_every=10)
     plants = fj.plant_batch(stiffness=[250.0, 600.0])
     square, back = fj.polyline_trajectory(*POLY), fj.reverse_trajectory(fj.polyline_trajectory(*POLY))
-    both = make_objective(param, fj.scenario_grid(plants, [square, back]), cfg, aggregate_method="mean")
+    both = make_objective(param, fj.scenario_grid(plants, [square, back]), cfg, aggregation=Aggregation("mean"))
     for j, path in enumerate((square, back)):
-        alone = make_objective(param, plants, cfg, trajectory=path, aggregate_method="mean")
+        alone = make_objective(param, plants, cfg, trajectory=path, aggregation=Aggregation("mean"))
         for name in ("overshoot", "tracking", "oscillation", "peak_torque"):  # each member's start terms
             np.testing.assert_allclose(np.asarray(getattr(both.reference, name))[2 * j: 2 * j + 2],
                                        np.asarray(getattr(alone.reference, name)), rtol=1e-12, err_msg=name)

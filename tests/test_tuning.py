@@ -8,11 +8,12 @@ import pytest
 import fjsac_jax as fj
 from fjsac_jax.commands import tune
 from fjsac_jax.commands.flags import parse_k_list
-from tuning.aggregate import aggregate
+from tuning.aggregate import Aggregation, aggregate
 from tuning.losses import LossWeights, soft_corner_overshoots
 from tuning.objective import make_objective
-from tuning.optimizer import run_tuning
+from tuning.optimizer import QUIET, RunIO, run_tuning
 from tuning.parametrization import make_parametrization
+from tuning.spec import OptimiserSpec
 
 #: Relative agreement of jax.grad with central finite differences.
 GRAD_RTOL = 1e-4
@@ -86,7 +87,7 @@ def full_60s():
     p = make_parametrization(fj.paper_gains(), "DSAC")
     plants = fj.plant_batch(stiffness=[300.0, 700.0])
     cfg = fj.SimConfig(save_every=10)
-    obj = make_objective(p, plants, cfg, aggregate_method="mean", remat=True)
+    obj = make_objective(p, plants, cfg, aggregation=Aggregation("mean"), remat=True)
     (value, _), grad = obj.value_and_grad(p.init(), LossWeights())
     return p, plants, cfg, obj, value, grad
 
@@ -115,7 +116,7 @@ def test_grad_of_full_60s_loss_matches_finite_differences(full_60s):
 def test_remat_does_not_change_the_gradient(full_60s):
     # The same 60 s objective without the per-step checkpoint: the gradient must not move.
     p, plants, cfg, _, value, grad = full_60s
-    (value2, _), grad2 = make_objective(p, plants, cfg, aggregate_method="mean", remat=False).value_and_grad(
+    (value2, _), grad2 = make_objective(p, plants, cfg, aggregation=Aggregation("mean"), remat=False).value_and_grad(
         p.init(), LossWeights())
     assert float(value2) == pytest.approx(float(value), rel=1e-12)
     np.testing.assert_allclose(grad2, grad, rtol=1e-9, atol=1e-12)
@@ -161,7 +162,7 @@ def test_diverging_iterates_are_rejected_never_saved_and_the_update_compiles_onc
 
     p, cfg, obj = wide_bounds_objective
     with count_compilations() as counts:
-        res = run_tuning(obj, iterations=6, lr=3.0, method=method, chains=2, progress=False)
+        res = run_tuning(obj, OptimiserSpec.of(method, iterations=6, lr=3.0, chains=2), io=QUIET)
     # One compiled update serves every step, rejected or not (not one program per outcome).
     assert counts[update] == 1, dict(counts)
     if method == "adam":
@@ -206,14 +207,14 @@ def test_ctrl_c_saves_state_and_resume_continues(tmp_path, short_objective):
     from fjsac_jax.compilation import count_compilations
 
     with count_compilations() as counts:
-        res = run_tuning(obj, iterations=5, checkpoint_dir=tmp_path, on_iteration=interrupt, progress=False,
-                         on_checkpoint=saved.append)
+        res = run_tuning(obj, OptimiserSpec(iterations=5), io=RunIO(tmp_path, on_iteration=interrupt, progress=False,
+                                                                on_checkpoint=saved.append))
     # The callback sees a finished step: iterations 0–2 are kept, nothing after them.
     assert res.interrupted and [h["iteration"] for h in res.history] == [0, 1, 2]
     assert saved and saved[-1].interrupted
     assert (tmp_path / "checkpoint.npz").exists()
     with count_compilations() as again:
-        resumed = run_tuning(obj, iterations=5, checkpoint_dir=tmp_path, resume=True, progress=False)
+        resumed = run_tuning(obj, OptimiserSpec(iterations=5), io=RunIO(tmp_path, resume=True, progress=False))
     assert counts["population_update"] == 1 and again["population_update"] == 0  # the resume reuses it
     assert [h["iteration"] for h in resumed.history] == [0, 1, 2, 3, 4]
     assert [h["loss"] for h in resumed.history[:3]] == [h["loss"] for h in res.history]
@@ -228,7 +229,7 @@ def test_validation_returns_its_best_checked_point_stops_without_improvement_and
     # A validation loss that no step can improve on (the distance from the start): the start is returned,
     # and two checks without improvement stop the run.
     away = Validation(lambda theta: float(np.sum((np.asarray(theta) - theta0) ** 2)), patience=2)
-    res = run_tuning(obj, iterations=6, validation=away, validate_every=1, progress=False)
+    res = run_tuning(obj, OptimiserSpec(iterations=6, validate_every=1), validation=away, io=QUIET)
     assert res.stopped_early and len(res.history) == 2
     np.testing.assert_array_equal(res.best_theta, theta0)
     assert [c["iteration"] for c in res.validation] == [0, 1, 2]
@@ -240,8 +241,9 @@ def test_validation_returns_its_best_checked_point_stops_without_improvement_and
     def same(theta):
         return float(obj.loss_jit(np.asarray(theta, theta0.dtype), weights)[0])
 
-    plain = run_tuning(obj, iterations=4, progress=False)
-    checked = run_tuning(obj, iterations=4, validation=Validation(same), validate_every=1, progress=False)
+    plain = run_tuning(obj, OptimiserSpec(iterations=4), io=QUIET)
+    every_step = OptimiserSpec(iterations=4, validate_every=1)
+    checked = run_tuning(obj, every_step, validation=Validation(same), io=QUIET)
     np.testing.assert_array_equal(checked.best_theta, plain.best_theta)
     assert not checked.stopped_early and checked.best_loss == plain.best_loss
 
@@ -249,18 +251,18 @@ def test_validation_returns_its_best_checked_point_stops_without_improvement_and
         if row["iteration"] == 1:
             raise KeyboardInterrupt
 
-    part = run_tuning(obj, iterations=4, validation=Validation(same), validate_every=1, checkpoint_dir=tmp_path,
-                      on_iteration=interrupt, progress=False)
+    part = run_tuning(obj, every_step, validation=Validation(same),
+                      io=RunIO(tmp_path, on_iteration=interrupt, progress=False))
     assert part.interrupted
-    resumed = run_tuning(obj, iterations=4, validation=Validation(same), validate_every=1, checkpoint_dir=tmp_path,
-                         resume=True, progress=False)
+    resumed = run_tuning(obj, every_step, validation=Validation(same),
+                         io=RunIO(tmp_path, resume=True, progress=False))
     assert resumed.validation == checked.validation
     np.testing.assert_array_equal(resumed.best_theta, checked.best_theta)
     (tmp_path / "plain").mkdir()
-    run_tuning(obj, iterations=2, checkpoint_dir=tmp_path / "plain", progress=False)
+    run_tuning(obj, OptimiserSpec(iterations=2), io=RunIO(tmp_path / "plain", progress=False))
     with pytest.raises(ValueError, match="without validation"):
-        run_tuning(obj, iterations=4, validation=Validation(same), checkpoint_dir=tmp_path / "plain", resume=True,
-                   progress=False)
+        run_tuning(obj, OptimiserSpec(iterations=4), validation=Validation(same),
+                   io=RunIO(tmp_path / "plain", resume=True, progress=False))
 
 
 _SHARDED_OBJECTIVE = """
@@ -320,7 +322,8 @@ def test_objective_split_over_two_devices_equals_one_device():
 def test_cmaes_lowers_the_loss_checkpoints_and_resumes_to_the_uninterrupted_run(tmp_path, short_objective):
     pytest.importorskip("cma")
     obj = short_objective
-    whole = run_tuning(obj, iterations=5, method="cmaes", seed=4, progress=False)
+    cmaes = OptimiserSpec.of("cmaes", iterations=5)
+    whole = run_tuning(obj, cmaes, seed=4, io=QUIET)
     assert whole.best_loss < min(whole.history[0]["chain_loss"])  # later generations improve on the first
     assert len(whole.history[0]["chain_loss"]) == 4 + int(3 * np.log(6))  # pycma's default population
 
@@ -328,16 +331,15 @@ def test_cmaes_lowers_the_loss_checkpoints_and_resumes_to_the_uninterrupted_run(
         if row["iteration"] == 2:
             raise KeyboardInterrupt
 
-    part = run_tuning(obj, iterations=5, method="cmaes", seed=4, checkpoint_dir=tmp_path, on_iteration=interrupt,
-                      progress=False)
+    part = run_tuning(obj, cmaes, seed=4, io=RunIO(tmp_path, on_iteration=interrupt, progress=False))
     assert part.interrupted and len(part.history) == 3
-    resumed = run_tuning(obj, iterations=5, method="cmaes", seed=4, checkpoint_dir=tmp_path, resume=True,
-                         progress=False)
+    resumed = run_tuning(obj, cmaes, seed=4, io=RunIO(tmp_path, resume=True, progress=False))
     # The replayed strategy asks the same candidates as the uninterrupted run: same losses, same best.
     assert [h["chain_loss"] for h in resumed.history] == [h["chain_loss"] for h in whole.history]
     np.testing.assert_array_equal(resumed.best_theta, whole.best_theta)
     with pytest.raises(ValueError, match="seed"):
-        run_tuning(obj, iterations=6, method="cmaes", seed=5, checkpoint_dir=tmp_path, resume=True, progress=False)
+        run_tuning(obj, OptimiserSpec.of("cmaes", iterations=6), seed=5, io=RunIO(tmp_path, resume=True,
+                                                                                 progress=False))
 
 
 @pytest.mark.xdist_group("short_objective")
@@ -353,7 +355,7 @@ def test_cmaes_without_pycma_names_the_extra(monkeypatch, short_objective):
 
     monkeypatch.setattr(builtins, "__import__", no_cma)
     with pytest.raises(ValueError, match=r"fjsac-jax\[compare\]"):
-        run_tuning(short_objective, iterations=1, method="cmaes", progress=False)
+        run_tuning(short_objective, OptimiserSpec.of("cmaes", iterations=1), io=QUIET)
 
 
 def test_a_task_pool_draws_fresh_tasks_each_step_and_scores_a_draw_as_those_tasks_fixed():
@@ -388,6 +390,6 @@ def test_a_task_pool_draws_fresh_tasks_each_step_and_scores_a_draw_as_those_task
     np.testing.assert_allclose(float(got), float(want), rtol=1e-12)
     np.testing.assert_allclose(np.asarray(member), np.asarray(want_member), rtol=1e-10, atol=1e-14)
     with pytest.raises(ValueError, match="needs the population or CMA-ES"):
-        run_tuning(obj, iterations=1, method="adam", progress=False)
+        run_tuning(obj, OptimiserSpec.of("adam", iterations=1), io=QUIET)
     with pytest.raises(ValueError, match="draws 1 to 3"):
         TaskPool(tasks, task_guards, per_step=4)

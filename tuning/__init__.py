@@ -4,6 +4,7 @@
 :class:`TuneSpec` is one run, complete.
 """
 
+from .aggregate import Aggregation as Aggregation
 from .aggregate import aggregate as aggregate
 from .losses import LossTerms as LossTerms
 from .losses import LossWeights as LossWeights
@@ -13,6 +14,7 @@ from .members import Members as Members
 from .members import build_members as build_members
 from .objective import Objective as Objective
 from .objective import make_objective as make_objective
+from .optimizer import RunIO as RunIO
 from .optimizer import TuneResult as TuneResult
 from .optimizer import run_tuning as run_tuning
 from .options import TuneOptions as TuneOptions

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -38,6 +39,23 @@ def aggregate(
     n = losses.shape[0]
     worst = max(1, math.ceil(round((1.0 - alpha) * n, 9)))
     return jnp.sum(cvar_weights(losses, worst) * losses)
+
+
+class Aggregation(NamedTuple):
+    """How the members' losses combine into one: :func:`aggregate`'s method and its settings.
+
+    Example:
+        >>> float(Aggregation("mean")(jnp.array([1.0, 3.0])))
+        2.0
+    """
+
+    method: str = "cvar"
+    temperature: float = 10.0
+    alpha: float = 0.6
+
+    def __call__(self, losses: jax.Array) -> jax.Array:
+        """The aggregate of ``losses`` (B,)."""
+        return aggregate(losses, self.method, temperature=self.temperature, alpha=self.alpha)
 
 
 #: Members whose losses differ by less than this (relative) count as tied in the CVaR.

@@ -21,7 +21,7 @@ from fjsac_jax.sweep import device_mesh
 from fjsac_jax.system import System, static_config
 from fjsac_jax.trajectory import Trajectory, is_batched, validate_trajectory
 
-from .aggregate import aggregate
+from .aggregate import Aggregation
 from .losses import LossTerms, LossWeights, constraint_penalty, loss_terms, performance_loss
 from .parametrization import GainParametrization
 
@@ -88,9 +88,7 @@ def make_objective(
     plants: PlantParams | Scenario,
     config: SimConfig,
     *,
-    aggregate_method: str = "cvar",
-    temperature: float = 10.0,
-    alpha: float = 0.6,
+    aggregation: Aggregation = Aggregation(),
     trajectory: Trajectory | None = None,
     remat: bool = True,
     guards: PlantParams | Scenario | None = None,
@@ -104,9 +102,8 @@ def make_objective(
         plants: batched train plants on ``trajectory``, or a :class:`Scenario` (a plant and
             a path per member: several paths in one tune).
         config: simulation settings (``save_every`` sets the loss's sampling).
-        aggregate_method: ``"mean"``, ``"softmax"`` or ``"cvar"`` (see :func:`tuning.aggregate`).
-        temperature: soft-max temperature of the aggregate.
-        alpha: CVaR level of the aggregate.
+        aggregation: how the train members' performance losses combine (CVaR at 0.6 by default;
+            see :func:`tuning.aggregate`).
         trajectory: desired path of plant batches (the square by default).
         remat: wrap each recorded block in ``jax.checkpoint`` (bounded memory).
         guards: optional "guard" members, plants (on ``trajectory``) or a :class:`Scenario`
@@ -127,7 +124,7 @@ def make_objective(
     static = static_config(config, remat=remat, realistic=not is_ideal(every.loop),
                            plant=every.plant)
     ref_model = reference_from_config(config)
-    aggregate(jnp.zeros(n_train), aggregate_method, alpha=alpha)  # validates
+    aggregation(jnp.zeros(n_train))  # validates
 
     mesh = device_mesh(jax.local_devices() if devices is None else devices)
     select = _selection(sizes, pool, guards is not None)
@@ -145,7 +142,7 @@ def make_objective(
         terms = batch_terms(theta, members_, scale)
         perf = jax.vmap(performance_loss, in_axes=(0, 0, None))(terms, ref, weights)
         penalty = jax.vmap(constraint_penalty, in_axes=(0, 0, None))(terms, ref, weights)
-        robust = aggregate(perf[:n_train], aggregate_method, temperature=temperature, alpha=alpha)
+        robust = aggregation(perf[:n_train])
         member = perf.at[n_train:].set(0.0) + penalty
         return robust + jnp.sum(penalty), (terms, member)
 
@@ -265,8 +262,9 @@ def _batch_terms(parametrization: GainParametrization, every: Scenario, static, 
         # typed replicated while the scan makes it per-device; the terms and the gradient
         # equal the one-device ones (tests/test_tuning.py checks it).
         spec = PartitionSpec("batch")
-        member_spec = Scenario(spec, spec if paths_batched else PartitionSpec(),
-                               None if every.loop is None else spec, None if every.key is None else spec)
+        per_member = functools.partial(jax.tree_util.tree_map, lambda _: spec)  # None (the ideal loop) stays None
+        member_spec = Scenario(spec, spec if paths_batched else PartitionSpec(), per_member(every.loop),
+                               per_member(every.key))
         local_terms = jax.shard_map(local_terms, mesh=mesh, in_specs=(PartitionSpec(), member_spec, spec),
                                     out_specs=spec, check_vma=False)
 

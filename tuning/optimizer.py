@@ -16,7 +16,7 @@ import os
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -29,14 +29,13 @@ from . import population as pop
 from .checkpoint import CHECKPOINT_NAME, load_checkpoint, save_checkpoint
 from .losses import LossTerms, LossWeights
 from .objective import Objective
+from .spec import DEFAULT_LR, OptimiserSpec
 
 #: An iterate whose loss exceeds this multiple of the best so far is treated like a diverged
 #: one: it has gone unstable (torques blowing up) without yet crossing the divergence bound.
 REJECT_FACTOR = 10.0
 #: Tuning methods: ``"population"`` (Adam chains), ``"adam"`` (one chain) and ``"cmaes"`` (pycma).
 METHODS = ("population", "adam", "cmaes")
-#: Default peak learning rate (log-gain units) of each method; for CMA-ES its initial step size σ₀.
-DEFAULT_LR = {"population": 0.6, "adam": 0.2, "cmaes": 0.3}
 
 
 def schedule_factor(fraction: float, warmup: float) -> float:
@@ -155,27 +154,39 @@ def _invalid_one(loss: float, aux, best: float) -> bool:
     return bool(_invalid(np.asarray([float(loss)]), np.asarray([_any_diverged(aux)]), best)[0])
 
 
+class RunIO(NamedTuple):
+    """How a tuning run meets the outside: where it checkpoints, whether it resumes, whom it tells.
+
+    Attributes:
+        checkpoint_dir: the folder of the run's checkpoint (None: none is written).
+        resume: continue from the checkpoint in ``checkpoint_dir``.
+        on_checkpoint: called with the best result so far at every checkpoint (and on Ctrl-C).
+        on_iteration: called with each history row as it is made.
+        progress: print a progress bar.
+    """
+
+    checkpoint_dir: str | os.PathLike[str] | None = None
+    resume: bool = False
+    on_checkpoint: Callable[[TuneResult], None] | None = None
+    on_iteration: Callable[[dict[str, Any]], None] | None = None
+    progress: bool = True
+
+
+#: A run that writes nothing and prints nothing (the tests' and the studies' runs).
+QUIET = RunIO(progress=False)
+
+
 def run_tuning(
     objective: Objective,
+    optimiser: OptimiserSpec = OptimiserSpec(),
     *,
-    iterations: int,
-    lr: float | None = None,
-    method: str = "population",
-    chains: int = 4,
     seed: int = 0,
     weights: LossWeights = LossWeights(),
-    checkpoint_dir: str | os.PathLike[str] | None = None,
-    checkpoint_every: int = 5,
-    resume: bool = False,
-    on_checkpoint: Callable[[TuneResult], None] | None = None,
-    progress: bool = True,
-    time_budget: float | None = None,
-    on_iteration: Callable[[dict[str, Any]], None] | None = None,
-    timed_schedule: bool = False,
     validation: Validation | None = None,
-    validate_every: int = 5,
+    io: RunIO = RunIO(),
+    timed_schedule: bool = False,
 ) -> TuneResult:
-    """Minimise the objective from the parametrisation's starting θ.
+    """Minimise the objective from the parametrisation's starting θ, as ``optimiser`` says.
 
     ``method="population"`` runs ``chains`` Adam chains from the start, with
     peak step sizes on a ladder around ``lr`` (see :mod:`tuning.population`),
@@ -185,14 +196,15 @@ def run_tuning(
     and half the step. ``method="cmaes"`` runs pycma's CMA-ES (initial step
     size ``lr``, its default population size, ``seed``), one vmapped batch of
     forward runs per generation; ``iterations`` counts generations.
+    (:meth:`OptimiserSpec.of` gives each method its own default steps and ``lr``.)
 
     The gradient methods follow a warmup-cosine step-size schedule over
     ``iterations`` steps; ``time_budget`` (seconds, compilation included) stops
     any method earlier. With ``timed_schedule`` the schedule runs over the
     time budget instead, so the run uses all of it (``iterations`` is then
     only a cap): how ``fjsac-compare`` gives every method the same budget.
-    Every ``checkpoint_every`` steps (and on Ctrl-C) the state is saved and
-    ``on_checkpoint`` is called with the best result so far; ``on_iteration``
+    Every ``checkpoint_every`` steps (and on Ctrl-C) the state is saved to ``io.checkpoint_dir`` and
+    ``io.on_checkpoint`` is called with the best result so far; ``io.on_iteration``
     receives each history row as it is made. With a :class:`Validation`, the start and every
     ``validate_every`` steps' best point are scored on its tasks; the best-scored point is returned and
     the run stops when it asks to.
@@ -202,31 +214,33 @@ def run_tuning(
             count, an unknown method, or a missing or unreadable checkpoint with
             ``resume=True``.
     """
+    iterations, time_budget = optimiser.iterations, optimiser.time_budget
+    checkpoint_every, validate_every = optimiser.checkpoint_every, optimiser.validate_every
     if checkpoint_every < 1 or validate_every < 1:
         raise ValueError("checkpoint_every and validate_every must be >= 1")
-    runner = _make_runner(objective, method, lr, chains, seed, weights, iterations,
-                          time_budget if timed_schedule else None, timed_schedule)
+    runner = _make_runner(objective, optimiser, seed, weights, time_budget if timed_schedule else None,
+                          timed_schedule)
     runner.validation = validation
-    ckpt = Path(checkpoint_dir) / CHECKPOINT_NAME if checkpoint_dir is not None else None
-    if resume:
+    ckpt = Path(io.checkpoint_dir) / CHECKPOINT_NAME if io.checkpoint_dir is not None else None
+    if io.resume:
         if ckpt is None:
             raise ValueError("resume=True needs a checkpoint_dir")
         runner.restore(ckpt)
-    bar = Progress("tuning", iterations, enabled=progress)
+    bar = Progress("tuning", iterations, enabled=io.progress)
 
     def checkpoint(interrupted=False) -> None:
         if ckpt is not None:
             runner.save(ckpt)
-        if on_checkpoint is not None:
-            on_checkpoint(runner.result(interrupted))
+        if io.on_checkpoint is not None:
+            io.on_checkpoint(runner.result(interrupted))
 
     try:
         runner.validate(validate_every)  # the start, or a check an interruption came before
         while runner.iteration < iterations:
             t0 = time.perf_counter()
             row = runner.step()
-            if on_iteration is not None:
-                on_iteration(row)
+            if io.on_iteration is not None:
+                io.on_iteration(row)
             it = runner.iteration
             runner.validate(validate_every)
             bar.update(it, f"loss {row['loss']:.4f} best {runner.best_loss:.4f} {time.perf_counter() - t0:5.2f} s/step "
@@ -247,9 +261,10 @@ def run_tuning(
     return runner.result()
 
 
-def _make_runner(objective: Objective, method: str, lr: float | None, chains: int, seed: int, weights: LossWeights,
-                 iterations: int, schedule_budget: float | None, timed_schedule: bool) -> _Loop:
+def _make_runner(objective: Objective, optimiser: OptimiserSpec, seed: int, weights: LossWeights,
+                 schedule_budget: float | None, timed_schedule: bool) -> _Loop:
     """The method's loop, its arguments checked."""
+    method, lr, chains, iterations = optimiser.method, optimiser.lr, optimiser.chains, optimiser.iterations
     if method not in METHODS:
         raise ValueError(f"method must be one of {METHODS}, got {method!r}")
     lr = DEFAULT_LR[method] if lr is None else lr

@@ -19,8 +19,7 @@ from fjsac_jax.paths import RANDOM, RANDOM_SHORTEST
 from fjsac_jax.stability import sampling_limit
 
 from .members import GUARD_FACTORS, TASK_GUARD_FACTORS, default_held_out_paths, held_out_stiffness, train_stiffness
-from .optimizer import DEFAULT_LR
-from .spec import DEFAULT_ITERATIONS, DT, LossSpec, MemberSpec, OptimiserSpec, ParamSpec, TaskSpec, TuneSpec
+from .spec import DEFAULT_ITERATIONS, DEFAULT_LR, DT, LossSpec, MemberSpec, OptimiserSpec, ParamSpec, TaskSpec, TuneSpec
 
 #: The stiffness range tuned for unless ``--k-range`` says otherwise [N·m/rad].
 DEFAULT_K_RANGE = (150.0, 900.0)

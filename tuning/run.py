@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import sys
 import time
@@ -168,8 +169,7 @@ def train_objective(spec: TuneSpec, s: TuneSetup):
     pool = None if s.members.pool is None else TaskPool(*s.members.pool, per_step=spec.tasks.random_paths,
                                                         seed=spec.seed)
     loss = spec.loss
-    return make_objective(s.param, s.members.train, s.config, aggregate_method=loss.aggregate,
-                          temperature=loss.softmax_temperature, alpha=loss.cvar_alpha, guards=s.members.guards,
+    return make_objective(s.param, s.members.train, s.config, aggregation=loss.aggregation(), guards=s.members.guards,
                           pool=pool)
 
 
@@ -210,7 +210,7 @@ def _optimise(spec: TuneSpec, s: TuneSetup, objective, out: Path, resume: bool, 
     import fjsac_jax as fj
     from fjsac_jax.files import write_json_atomic
 
-    from .optimizer import TuneResult, run_tuning
+    from .optimizer import RunIO, TuneResult, run_tuning
 
     def write_progress(result: TuneResult) -> None:
         write_json_atomic(out / "history.json", {"history": result.history, "best_loss": result.best_loss,
@@ -224,13 +224,9 @@ def _optimise(spec: TuneSpec, s: TuneSetup, objective, out: Path, resume: bool, 
             first_step.append(time.perf_counter() - started)
             print(f"first step done {first_step[0]:.1f} s after the command started", file=sys.stderr)
 
-    opt = spec.optimiser
-    result = run_tuning(objective, iterations=opt.iterations, lr=opt.lr, weights=LossWeights(**spec.loss.weights),
-                        method=opt.method, chains=opt.chains, seed=spec.seed,
-                        checkpoint_dir=out, checkpoint_every=opt.checkpoint_every, resume=resume,
-                        on_checkpoint=write_progress, time_budget=opt.time_budget,
-                        on_iteration=on_iteration, validation=_validation(spec, s),
-                        validate_every=opt.validate_every)
+    io = RunIO(checkpoint_dir=out, resume=resume, on_checkpoint=write_progress, on_iteration=on_iteration)
+    result = run_tuning(objective, spec.optimiser, seed=spec.seed, weights=LossWeights(**spec.loss.weights),
+                        validation=_validation(spec, s), io=io)
     if result.interrupted:
         raise KeyboardInterrupt
     return result, first_step
@@ -251,8 +247,8 @@ def _validation(spec: TuneSpec, s: TuneSetup):
     from .optimizer import Validation
 
     try:
-        objective = make_objective(s.param, s.members.validation, s.config, aggregate_method=spec.loss.aggregate,
-                                   temperature=spec.loss.softmax_temperature, alpha=spec.loss.cvar_alpha)
+        objective = make_objective(s.param, s.members.validation, s.config,
+                                   aggregation=spec.loss.aggregation())
     except ValueError as exc:
         raise ValueError(f"validation tasks: {exc}".replace("a train or guard member", "a validation task")) from None
     dtype = np.asarray(s.param.init()).dtype
@@ -392,10 +388,8 @@ def _pareto(out: Path, spec: TuneSpec, objective, param, weights, members, init,
     for i, w in enumerate(torque_weights):
         print(f"pareto run {i + 1}/{len(torque_weights)}: peak_torque weight {w:g}", file=sys.stderr)
         sub = out / "pareto" / f"run_{i:02d}"
-        opt = spec.optimiser
-        r = run_tuning(objective, iterations=opt.iterations, lr=opt.lr, method=opt.method, chains=opt.chains,
-                       seed=spec.seed,
-                       weights=weights._replace(peak_torque=float(w)), checkpoint_dir=None)
+        whole = dataclasses.replace(spec.optimiser, time_budget=None)  # each front point runs all its steps
+        r = run_tuning(objective, whole, seed=spec.seed, weights=weights._replace(peak_torque=float(w)))
         g = param.to_gains(jax.numpy.asarray(r.best_theta))
         sub.mkdir(parents=True, exist_ok=True)
         fj.save_gains(sub / "gains.json", g, spec.controller)

@@ -16,14 +16,14 @@ from typing import Any
 
 from fjsac_jax.config import SimConfig
 
-from .optimizer import DEFAULT_LR
-
 #: The integration step of every tune (SPEC §6; fjsac-tune has no --dt).
 DT = SimConfig().dt
 #: Key streams of a noisy loop's draws (see fjsac_jax.loop.member_keys): train sample s, guards, held-out.
 TRAIN_KEY_STREAM, GUARD_KEY_STREAM, HELD_OUT_KEY_STREAM = 100, 200, 300
 #: Default optimiser steps per method (CMA-ES: generations).
 DEFAULT_ITERATIONS = {"population": 60, "adam": 120, "cmaes": 150}
+#: Default peak learning rate (log-gain units) of each method; for CMA-ES its initial step size σ₀.
+DEFAULT_LR = {"population": 0.6, "adam": 0.2, "cmaes": 0.3}
 #: The log sweep of the stable stiffness edge of the held-out check: range [N·m/rad] and points.
 EDGE_SWEEP = (10.0, 10000.0, 31)
 
@@ -99,6 +99,12 @@ class LossSpec:
     save_every: int = 10
     beta: float = 0.0
 
+    def aggregation(self):
+        """The :class:`tuning.aggregate.Aggregation` of the members' losses."""
+        from .aggregate import Aggregation
+
+        return Aggregation(self.aggregate, self.softmax_temperature, self.cvar_alpha)
+
 
 @dataclasses.dataclass(frozen=True)
 class ParamSpec:
@@ -143,6 +149,12 @@ class OptimiserSpec:
     validate_every: int = 5
     patience: int = 0
     pareto: int = 0
+
+    @classmethod
+    def of(cls, method: str = "population", **changes: Any) -> OptimiserSpec:
+        """The spec of ``method`` with its own default steps and learning rate, then ``changes``."""
+        defaults = {"iterations": DEFAULT_ITERATIONS.get(method, cls.iterations), "lr": DEFAULT_LR.get(method, cls.lr)}
+        return cls(method=method, **{**defaults, **changes})
 
 
 @dataclasses.dataclass(frozen=True)

@@ -152,7 +152,9 @@ def _inputs(args: argparse.Namespace):
                 raise
             log(f"no multiple shooting: {exc}; fitting the closed-loop replay")
             method = "replay"
-    return names, base, gains, run_log, trajectory, loop, auto, method
+    from ..identify import LoggedRun
+
+    return names, base, LoggedRun(run_log, gains, args.controller, trajectory, args.beta, loop), auto, method
 
 
 def _subsystem(names: list[str]) -> str:
@@ -169,8 +171,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     from ..loopcheck import rate_warnings
 
     t_start = time.perf_counter()
-    names, base, gains, run_log, trajectory, loop, auto, method = _inputs(args)
-    warnings = rate_warnings(run_log, loop.control_period, 1e-3)
+    names, base, run, auto, method = _inputs(args)
+    run_log, loop = run.log, run.loop
+    warnings = rate_warnings(run_log, loop, 1e-3)
     for w in warnings:
         log(f"warning: {w}")
     shown = len(warnings)
@@ -179,13 +182,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     start = start_values(base, names + candidates)
     first = _first_estimate(args, base, names + candidates, run_log, start)
     if auto and method in ("replay", "cmaes"):  # the replay's delay first, on the starting estimate
-        loop = loop.replace(delay=_pick_delay(args, base, names, first.values, run_log, gains, trajectory, loop)[1])
+        loop = loop.replace(delay=_pick_delay(base, names, first.values, run._replace(loop=loop))[1])
     if candidates:
         names, fit, start, first = _fit_selected(args, names, candidates, base, run_log, method, start, first,
-                                                 trajectory)
+                                                 run.trajectory)
     else:
-        fit = _fit(args, method, names, base, run_log, gains, trajectory, loop, first)
-    check, picked = _loop_check(args, base, names, fit["values"], run_log, gains, trajectory, loop, auto)
+        fit = _fit(args, method, names, base, run._replace(loop=loop), first)
+    check, picked = _loop_check(base, names, fit["values"], run._replace(loop=loop), auto)
     if method in ("auto", "shooting"):  # the replay's fits keep the delay they were fitted with
         loop = picked
     # The whole arm's shooting fit can be biased by its interpolated torque (see _consistent_estimate), and then
@@ -195,7 +198,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         log("the closed-loop replay leaves no more than the sensor noise in the positions: refining by the replay"
             if explains else "trying the closed-loop replay (the whole arm's fit interpolates the logged torque)")
         shot = fit
-        refined = _fit(args, "replay", names, base, run_log, gains, trajectory, loop,
+        refined = _fit(args, "replay", names, base, run._replace(loop=loop),
                        first._replace(values=shot["values"], used=True))
         from ..loopcheck import replay_rejected
 
@@ -211,11 +214,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             fit = refined
             fit["shooting_estimate"] = {n: {"value": float(v), "std_error": float(e)} for n, v, e in
                                         zip(names, shot["values"], shot["std_errors"], strict=True)}
-            check, loop = _loop_check(args, base, names, fit["values"], run_log, gains, trajectory, loop, False)
+            check, loop = _loop_check(base, names, fit["values"], run._replace(loop=loop), False)
     warnings += _trust(method, names, fit, check, loop, auto)
     fitted = fj.validate_plant(fj.PlantParams(*(np.asarray(a) for a in plant_with(base, names, fit["values"]))))
-    report = _report_dict(args, names, base, fitted, start, fit, run_log, loop, check, warnings, first,
-                          time.perf_counter() - t_start)
+    report = _report_dict(args, names, base, fitted, start, fit, run._replace(loop=loop), check, warnings, first)
+    report["seconds"] = time.perf_counter() - t_start
     _write(Path(args.out), fitted, report, fit)
     for w in warnings[shown:]:
         log(f"warning: {w}")
@@ -386,13 +389,14 @@ def _first_estimate(args, base, names, run_log, start):
     return first
 
 
-def _fit(args, method, names, base, run_log, gains, trajectory, loop, first) -> dict[str, Any]:
+def _fit(args, method, names, base, run, first) -> dict[str, Any]:
     """A method's fit as one dict: values, standard errors, residuals and what the figures need."""
     if method in ("auto", "shooting"):
-        return _fit_shooting(args, names, base, run_log, first)
+        return _fit_shooting(args, names, base, run.log, first)
     from ..identify import WINDOWS, fit, make_problem, to_internal
 
-    problem = make_problem(base, names, run_log, gains, args.controller, trajectory, args.beta, loop=loop)
+    run_log = run.log
+    problem = make_problem(base, names, run)
     if method == "replay":
         # From the equation-error estimate one fit to the whole log converges; from the plant values the log is
         # taken in growing windows.
@@ -467,30 +471,29 @@ def _replay_explains(check, loop, fit) -> bool:
     return replay_explains(check, loop.delay, fit["noise"])
 
 
-def _pick_delay(args, base, names, values, run_log, gains, trajectory, loop):
+def _pick_delay(base, names, values, run):
     from ..loopcheck import AUTO_DELAYS, replay_check
 
-    check = replay_check(base, names, values, run_log, gains, args.controller, trajectory, args.beta, loop,
-                         AUTO_DELAYS)
+    check = replay_check(base, names, values, run, AUTO_DELAYS)
     shown = ", ".join(f"{c['delay']}: " + ("diverged" if c["diverged"] else f"{c['score']:.3f}")
                       for c in check["candidates"])
     log(f"--delay auto, replay score per delay (lower fits better): {shown} -> delay {check['best']}")
     return check, check["best"]
 
 
-def _loop_check(args, base, names, values, run_log, gains, trajectory, loop, auto):
+def _loop_check(base, names, values, run, auto):
     """The closed-loop replay on the fitted arm: each candidate delay with ``auto``, else the stated one."""
     from ..loopcheck import AUTO_DELAYS, replay_check
 
+    loop = run.loop
     if auto:
-        check, best = _pick_delay(args, base, names, values, run_log, gains, trajectory, loop)
+        check, best = _pick_delay(base, names, values, run)
         return check, loop.replace(delay=best)
     # The neighbouring delays too: a stated delay that the log contradicts is warned about.
     delays = tuple(d for d in AUTO_DELAYS if abs(d - loop.delay) <= 1) or (loop.delay,)
     if loop.delay not in delays:
         delays = (loop.delay,)
-    return replay_check(base, names, values, run_log, gains, args.controller, trajectory, args.beta, loop,
-                        delays), loop
+    return replay_check(base, names, values, run, delays), loop
 
 
 def _trust(method, names, fit, check, loop, auto) -> list[str]:
@@ -568,8 +571,8 @@ def _fit_cmaes(problem, start: np.ndarray, budget: float, seed: int):
     return result._replace(seconds=time.perf_counter() - t0, iterations=generation), history
 
 
-def _report_dict(args, names, base, fitted, start, fit, run_log, loop, check, warnings, first,
-                 seconds: float) -> dict[str, Any]:
+def _report_dict(args, names, base, fitted, start, fit, run, check, warnings, first) -> dict[str, Any]:
+    """The report's JSON (its ``seconds`` set by the caller)."""
     import fjsac_jax as fj
 
     from ..identify import FIT_PARAMETERS
@@ -588,6 +591,7 @@ def _report_dict(args, names, base, fitted, start, fit, run_log, loop, check, wa
                            "physical_unit": None if physical is None else physical[1],
                            "determined": name not in fit["undetermined"]}
     analysis = {k: v for k, v in fit["analysis"].items()}
+    run_log, loop = run.log, run.loop
     return {"log": run_log.source, "samples": len(run_log.t), "duration_s": float(run_log.t[-1]),
             "columns": list(run_log.columns), "method": args.method, "method_used": fit["method"],
             "shooting_estimate": fit.get("shooting_estimate"), "replay_rejected": fit.get("replay_rejected"),
@@ -598,9 +602,9 @@ def _report_dict(args, names, base, fitted, start, fit, run_log, loop, check, wa
             "correlation": np.asarray(fit["correlation"]).tolist(), "noise": fit["noise"],
             "residual_rms": fit["residual_rms"], "undetermined": fit["undetermined"],
             "condition_number": fit["condition"], "iterations": fit["iterations"], "fit_seconds": fit["seconds"],
-            "seconds": seconds, "stages": fit["stages"], "history": fit["history"],
+            "seconds": None, "stages": fit["stages"], "history": fit["history"],
             "seed": args.seed if args.method == "cmaes" else None,
-            "loop": {"control_rate_hz": None if loop.control_period is None else 1.0 / loop.control_period,
+            "loop": {"control_rate_hz": loop.control_rate_hz,
                      "delay": loop.delay, "delay_auto": args.delay == "auto",
                      "torque_limit": None if loop.torque_limit is None else list(loop.torque_limit),
                      "log_start_s": run_log.start},

@@ -320,9 +320,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 + (f" ({sum(len(v[1]) for v in done.values())} done before)" if done else ""))
             bar = Progress(f"  {name}", total)
             cfg = loop.config(fj.SimConfig(duration=args.duration, controller=controller))
-            res = fj.sweep(members, gains, cfg, chunk_size=args.chunk_size, done=done,
-                           on_chunk=lambda chunk, m, t, index=index: store.save(index, chunk, m, t),
-                           progress=lambda d, n, sec, bar=bar: bar.update(d, f"{d / max(sec, 1e-9):.1f} runs/s"))
+            hooks = fj.SweepHooks(done, on_chunk=lambda chunk, m, t, index=index: store.save(index, chunk, m, t),
+                                  progress=lambda d, n, sec, bar=bar: bar.update(d, f"{d / max(sec, 1e-9):.1f} runs/s"))
+            res = fj.sweep(members, gains, cfg, chunk_size=args.chunk_size, hooks=hooks)
             bar.close()
             metrics = fj.metrics_to_dict(res.metrics)
             entry = {"controller": controller, "source": source, "metrics": metrics,
