@@ -3,12 +3,15 @@
 Every candidate term (a stiffening spring, joint damping, bearing friction; each may be 0) is
 fitted beside the parameters that are always fitted; a term stays where its estimate is
 ``z = value / SE ≥`` :data:`Z_KEEP` standard errors above 0, the standard error being the
-fit's cluster-robust one (it holds when the residuals are coloured, as they are on a real
-loop's log). The terms that fall short are dropped together and the rest refitted, until
-every kept term passes. The test is one-sided, since a loss is ≥ 0: under a lossless arm a
-term's z is about standard normal, so a term passes by chance with probability 3e-5 at 4 SE;
-the threshold sits that high because the cluster-robust errors of a few tens of windows are
-themselves uncertain by a third or so (``docs/identification.md``).
+fit's: the larger of the cluster-robust one (it holds when the residuals are coloured, as they
+are on a real loop's log) and the noise model's, which carries the motor encoders' noise in
+through the drive (``docs/identification.md``). The terms that fall short are dropped together
+and the rest refitted, until every kept term passes. The test is one-sided, since a loss is ≥ 0:
+under a lossless arm a term's z is about standard normal or narrower (its spread was 0.51 over
+120 link-side tests on disturbed-loop logs, none above 2.5), so a term passes by chance with
+probability at most 1.3e-3 at 3 SE. The motors' Coulomb friction, tested from the motor
+equation with errors of its own (their null spread 1.19), keeps the stricter
+:data:`Z_KEEP_MOTOR` (``docs/transmission.md``).
 """
 
 from __future__ import annotations
@@ -18,8 +21,10 @@ from typing import Any
 
 import numpy as np
 
-#: A candidate term is kept when its estimate is at least this many standard errors above 0.
-Z_KEEP = 4.0
+#: A link-side candidate term is kept when its estimate is at least this many standard errors above 0.
+Z_KEEP = 3.0
+#: The same for the motors' Coulomb friction (instrumental variables on the motor equation).
+Z_KEEP_MOTOR = 4.0
 
 
 def wald_z(value: float, std_error: float) -> float:

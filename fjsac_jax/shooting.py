@@ -30,13 +30,20 @@ independent, so the cluster-robust covariance ``H⁻¹ (Σ_w g_w g_wᵀ) H⁻¹`
 ``H`` the normal matrix of θ with the window states profiled out and ``g_w``
 each window's leverage-corrected score
 (:func:`fjsac_jax.identify.cluster_covariance`), holds when the residuals
-within a window are coloured or their levels misjudged; the white-residual
-errors are its floor.
+within a window are coloured or their levels misjudged. Its floor is the
+noise model's: white noise in the outputs plus, on the link side, the motor
+encoders' noise that the logged angles carry into the drive (errors in
+variables). That part runs through the same link dynamics as the
+parameters' own effect, so the fit absorbs it into θ and the window states
+and the residuals barely show it; it is computed at the solution by
+linearising the predictions in the drive, over random draws of the noise
+level the log's angles show (:func:`white_level`).
 """
 
 from __future__ import annotations
 
 import functools
+import math
 import time
 from collections.abc import Callable
 from typing import NamedTuple
@@ -60,6 +67,9 @@ SUBSYSTEMS = {
     "link": (("x", "y", "q1", "q2"), 4, "link"),
     "arm": (("x", "y", "q1", "q2", "qm1", "qm2"), 8, None),
 }
+#: Random draws of the motor encoders' noise behind the link side's input-noise covariance (its
+#: standard errors then carry about 1/√(2·64) ≈ 9 % of Monte-Carlo error of their own).
+INPUT_PROBES = 64
 #: Scale of the window-state unknowns (angles [rad], then rates [rad/s]) for a well-conditioned step.
 STATE_SCALE = {"link": np.array([1e-3, 1e-3, 1e-2, 1e-2]),
                "arm": np.array([1e-3, 1e-3, 1e-2, 1e-2, 1e-3, 1e-3, 1e-2, 1e-2])}
@@ -77,6 +87,9 @@ class Windows(NamedTuple):
     start: np.ndarray  # (G, n) first guess of each window's state from the log (n = 4 or 8)
     t0: np.ndarray  # (G,) each window's first sample time [s]
     steps_per_sample: int  # m, integration steps between two samples
+    sample_time: float = 0.0  # h, the log's sample interval [s]
+    drive_noise: np.ndarray | None = None  # (2,) the link side's motor angles' noise σ [rad], from the log;
+    # None for the arm (its logged torque's roughness is mostly the controller's own)
 
 
 def check_subsystem(subsystem: str, names: list[str], columns=None) -> None:
@@ -129,9 +142,12 @@ def make_windows(base: PlantParams, log: RunLog, dt: float, window_s: float = WI
     columns = [c for c in SUBSYSTEMS[subsystem][0] if c in cols]
     measured = np.stack([cols[c] for c in columns], axis=1)
     guess = _state_guess(base, log, h)
+    drive_noise = None
     if subsystem == "link":
-        drive = _hermite_stages(np.stack([cols["qm1"], cols["qm2"]], axis=1), m, h)
+        motors = np.stack([cols["qm1"], cols["qm2"]], axis=1)
+        drive = _hermite_stages(motors, m, h)
         guess = guess[:, :4]
+        drive_noise = white_level(motors)
     else:
         drive = _torque_stages(np.stack([cols["tau1"], cols["tau2"]], axis=1), m, hold)
     count, rest = divmod(n, size)
@@ -139,16 +155,31 @@ def make_windows(base: PlantParams, log: RunLog, dt: float, window_s: float = WI
         pad = size - rest
         count += 1
         measured = np.concatenate([measured, np.repeat(measured[-1:], pad, axis=0)])
-        drive = np.concatenate([drive, np.repeat(drive[-1:], pad, axis=0)])
         guess = np.concatenate([guess, np.repeat(guess[-1:], pad, axis=0)])
     total = count * size
     mask = (np.arange(total) < n).astype(float)
-    drive = np.concatenate([drive, drive[-1:]])[:total]  # one more interval than needed, dropped per window
     shape = (count, size)
-    windows_drive = drive.reshape(shape + drive.shape[1:])[:, : size - 1]
     t0 = log.t[0] + h * size * np.arange(count)
-    return Windows(subsystem, columns, measured[:total].reshape(shape + (-1,)), mask.reshape(shape), windows_drive,
-                   guess[:total][::size], t0, m)
+    return Windows(subsystem, columns, measured[:total].reshape(shape + (-1,)), mask.reshape(shape),
+                   _in_windows(drive, count, size), guess[:total][::size], t0, m, h, drive_noise)
+
+
+def _in_windows(drive: np.ndarray, count: int, size: int) -> np.ndarray:
+    """The (N − 1, ...) per-interval input cut into ``count`` windows of ``size`` samples (the last padded)."""
+    total = count * size
+    if len(drive) + 1 < total:
+        drive = np.concatenate([drive, np.repeat(drive[-1:], total - len(drive) - 1, axis=0)])
+    drive = np.concatenate([drive, drive[-1:]])[:total]  # one more interval than needed, dropped per window
+    return drive.reshape((count, size) + drive.shape[1:])[:, : size - 1]
+
+
+def white_level(signal: np.ndarray, order: int = 6) -> np.ndarray:
+    """Each column's white-noise σ from its ``order``-th differences (an upper bound: the motion's roughness adds).
+
+    A smooth signal's high differences vanish while white noise's grow as ``√C(2·order, order)``.
+    """
+    d = np.diff(np.asarray(signal, float), order, axis=0)
+    return np.std(d, axis=0) / np.sqrt(math.comb(2 * order, order))
 
 
 def _torque_stages(tau: np.ndarray, m: int, hold: bool) -> np.ndarray:
@@ -206,6 +237,7 @@ class ShootingProblem(NamedTuple):
     windows: Windows
     predict: Callable  # (u (P,), delta (G, n)) -> (G, S, C) predicted columns
     jacobian: Callable  # (u, delta) -> (pred, d/du (G, S, C, P), d/ddelta (G, S, C, n))
+    drive_tangent: Callable  # (u, delta, (B, *drive) input changes) -> (B, G, S, C) the predictions' changes
 
 
 def make_shooting_problem(base: PlantParams, names: list[str], windows: Windows, dt: float) -> ShootingProblem:
@@ -231,7 +263,10 @@ def make_shooting_problem(base: PlantParams, names: list[str], windows: Windows,
     def jacobian(u, delta):
         return _jacobian(static, u, delta, *data)
 
-    return ShootingProblem(names, base, windows, predict, jacobian)
+    def drive_tangent(u, delta, changes):
+        return _drive_tangent(static, u, delta, *data, jnp.asarray(changes, dtype))
+
+    return ShootingProblem(names, base, windows, predict, jacobian, drive_tangent)
 
 
 def _window(static, u, delta, base, start, drive, dt):
@@ -278,6 +313,14 @@ def _jacobian(static, u, delta, base, start, drive, dt):
     return jax.vmap(per_window)(delta, start, drive)
 
 
+@functools.partial(jax.jit, static_argnums=0)
+def _drive_tangent(static, u, delta, base, start, drive, dt, changes):
+    def along(change):
+        return jax.jvp(lambda d: _predict(static, u, delta, base, start, d, dt), (drive,), (change,))[1]
+
+    return jax.vmap(along)(changes)
+
+
 def _outputs(plant: PlantParams, state: jax.Array, columns: list[str]) -> jax.Array:
     px, py = kinematic_terms(plant, state[0:2])[:2]
     table = {"x": px, "y": py, "q1": state[0], "q2": state[1]}
@@ -290,7 +333,7 @@ class ShootingFit(NamedTuple):
     """The outcome of :func:`fit_shooting`."""
 
     values: np.ndarray  # (P,) estimates in result units
-    std_errors: np.ndarray  # (P,) the larger of the windows' cluster-robust and the white-residual ones
+    std_errors: np.ndarray  # (P,) the larger of the windows' cluster-robust ones and the noise model's
     white_std_errors: np.ndarray  # (P,) what (JᵀJ)⁻¹ s² (white residuals) would say
     correlation: np.ndarray  # (P, P) of the sandwich covariance
     noise: dict[str, float]  # estimated noise level per column
@@ -323,36 +366,11 @@ def fit_shooting(problem: ShootingProblem, start: np.ndarray, *, max_iterations:
     names, win = problem.names, problem.windows
     u = to_internal(names, np.asarray(start, float))
     delta = np.zeros(win.start.shape)
-    lower_u = internal_lower(names)
     noise = np.maximum(np.std(win.measured[win.mask > 0], axis=0) * 1e-2, 1e-9)
     evaluations = 0
     for round_ in range(5):
-        pred, ju, jd = _host(problem.jacobian(u, delta))
-        evaluations += 1
-        cost, lam = _cost(pred, win, noise), 1e-3
-        if not np.isfinite(cost):
-            raise ValueError("the shooting fit's starting plant gives a non-finite prediction of the log: start "
-                             "closer (--plant) or check the log's units")
-        for _ in range(max_iterations):
-            system = _weighted(pred, ju, jd, win, noise)
-            improved = False
-            while lam < 1e10:
-                step_u, step_d = _lm_step(*system, lam)
-                trial_u, trial_d = np.maximum(u + step_u, lower_u), delta + step_d
-                pred_t = np.asarray(problem.predict(trial_u, trial_d))
-                evaluations += 1
-                cost_t = _cost(pred_t, win, noise)
-                if np.isfinite(cost_t) and cost_t < cost:
-                    rel = (cost - cost_t) / max(cost, 1e-300)
-                    u, delta, cost, lam, improved = trial_u, trial_d, cost_t, max(lam / 5.0, 1e-9), True
-                    break
-                lam *= 8.0
-            if not improved:
-                break
-            pred, ju, jd = _host(problem.jacobian(u, delta))
-            evaluations += 1
-            if rel < tolerance:
-                break
+        u, delta, (pred, ju, jd), count = _levenberg_marquardt(problem, u, delta, noise, max_iterations, tolerance)
+        evaluations += count
         used, noise = noise, _noise_levels(pred, win)
         if progress is not None:
             progress(f"multiple shooting ({win.subsystem}), pass {round_ + 1}: " + ", ".join(
@@ -365,16 +383,51 @@ def fit_shooting(problem: ShootingProblem, start: np.ndarray, *, max_iterations:
     cov_u, white_u, cond = _covariances(r, a, b, win.mask)
     cov = cov_u * np.outer(grad, grad)
     white = np.sqrt(np.maximum(np.diag(white_u), 0.0)) * np.abs(grad)
-    # The larger of the two: the cluster-robust one holds for coloured residuals, but with a few
-    # tens of windows it is itself uncertain by a third, and then white noise's is the floor.
+    # The noise model's errors: white noise in the outputs plus the motor encoders' noise carried
+    # in through the drive, which the fit absorbs and the residuals hide (errors in variables).
+    modelled = np.sqrt(np.maximum(np.diag(white_u + _input_noise_covariance(problem, u, delta, a, b, noise)),
+                                  0.0)) * np.abs(grad)
+    # The larger of the two: the cluster-robust one holds for coloured residuals of any cause, but
+    # with a few tens of windows it is itself uncertain by a third, and it misses what the fit absorbs.
     sd = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    se = np.maximum(sd, white)
+    se = np.maximum(sd, modelled)
     res = (pred - win.measured) * win.mask[..., None]
     count = np.sum(win.mask)
     return ShootingFit(values, se, white, cov / np.maximum(np.outer(sd, sd), 1e-300),
                        dict(zip(win.columns, noise.tolist(), strict=True)),
                        {c: float(np.sqrt(np.sum(res[..., i] ** 2) / count)) for i, c in enumerate(win.columns)},
                        res, delta, evaluations, cond, time.perf_counter() - t0)
+
+
+def _levenberg_marquardt(problem: ShootingProblem, u, delta, noise, max_iterations: int, tolerance: float):
+    """Damped Gauss–Newton steps at fixed noise levels: ``(u, delta, (pred, ju, jd) there, simulations)``."""
+    win, lower_u = problem.windows, internal_lower(problem.names)
+    pred, ju, jd = _host(problem.jacobian(u, delta))
+    evaluations = 1
+    cost, lam = _cost(pred, win, noise), 1e-3
+    if not np.isfinite(cost):
+        raise ValueError("the shooting fit's starting plant gives a non-finite prediction of the log: start "
+                         "closer (--plant) or check the log's units")
+    for _ in range(max_iterations):
+        system = _weighted(pred, ju, jd, win, noise)
+        improved = False
+        while lam < 1e10:
+            step_u, step_d = _lm_step(*system, lam)
+            trial_u, trial_d = np.maximum(u + step_u, lower_u), delta + step_d
+            cost_t = _cost(np.asarray(problem.predict(trial_u, trial_d)), win, noise)
+            evaluations += 1
+            if np.isfinite(cost_t) and cost_t < cost:
+                rel = (cost - cost_t) / max(cost, 1e-300)
+                u, delta, cost, lam, improved = trial_u, trial_d, cost_t, max(lam / 5.0, 1e-9), True
+                break
+            lam *= 8.0
+        if not improved:
+            break
+        pred, ju, jd = _host(problem.jacobian(u, delta))
+        evaluations += 1
+        if rel < tolerance:
+            break
+    return u, delta, (pred, ju, jd), evaluations
 
 
 def _host(tree):
@@ -413,14 +466,50 @@ def _lm_step(r, a, b, lam: float):
     return step_u, step_d
 
 
+def _profiled(a, b):
+    """Each window's Jacobian of θ with its own state profiled out, ``A − B (BᵀB)⁻¹ BᵀA`` (G, K, P)."""
+    inv = np.linalg.inv(np.einsum("wki,wkj->wij", b, b) + 1e-12 * np.eye(b.shape[-1]))
+    return a - np.einsum("wki,wij,wlj,wlp->wkp", b, inv, b, a)
+
+
+def _input_noise_covariance(problem: ShootingProblem, u, delta, a, b, noise, probes: int = INPUT_PROBES):
+    """The covariance of θ (the fit's coordinates) that the motor encoders' noise carries in through the drive.
+
+    The link side is driven by the logged motor angles, noise and all (errors in variables). Their
+    noise's response in the predictions runs through the same link dynamics as the parameters' own,
+    so the fit absorbs most of it into θ and the window states and the residuals, on which the
+    cluster-robust covariance rests, barely show it. Linearised at the solution: ``δθ = −H⁻¹ Σ_w
+    P_wᵀ δr_w`` for the predictions' change ``δr`` under a change of the motor angles; its covariance
+    is estimated over :data:`INPUT_PROBES` draws of white noise at the level the log's motor angles
+    show (:func:`white_level`), always the same draws (``default_rng(0)``). Zero for the arm.
+    """
+    win = problem.windows
+    if win.drive_noise is None or not np.any(win.drive_noise > 0):
+        return np.zeros((a.shape[-1], a.shape[-1]))
+    proj = _profiled(a, b)
+    h_inv = np.linalg.pinv(np.einsum("wkp,wkq->pq", proj, proj))
+    count, size = win.mask.shape
+    samples = int(round(np.sum(win.mask)))
+    weight = win.mask[..., None] / noise
+    rng = np.random.default_rng(0)
+    shifts = []
+    for _ in range(-(-probes // 16)):
+        draws = rng.standard_normal((16, samples, 2)) * win.drive_noise
+        changes = np.stack([_in_windows(_hermite_stages(d, win.steps_per_sample, win.sample_time), count, size)
+                            for d in draws])
+        dr = (np.asarray(problem.drive_tangent(u, delta, changes)) * weight).reshape(len(draws), count, -1)
+        shifts.append(np.einsum("pq,wkq,bwk->bp", h_inv, proj, dr))
+    shifts = np.concatenate(shifts)[:probes]
+    return shifts.T @ shifts / len(shifts)
+
+
 def _covariances(r, a, b, mask):
     """(cluster-robust covariance, white-residual covariance, condition number) of θ in the fit's coordinates.
 
     Each window's Jacobian of θ with its own state profiled out, ``A − B (BᵀB)⁻¹ BᵀA``,
     and its residual are one cluster of :func:`fjsac_jax.identify.cluster_covariance`.
     """
-    inv = np.linalg.inv(np.einsum("wki,wkj->wij", b, b) + 1e-12 * np.eye(b.shape[-1]))
-    proj = a - np.einsum("wki,wij,wlj,wlp->wkp", b, inv, b, a)
+    proj = _profiled(a, b)
     h = np.einsum("wkp,wkq->pq", proj, proj)
     g = r.shape[0]
     residuals = float(np.sum(mask)) * r.shape[1] / mask.shape[1]

@@ -146,6 +146,52 @@ def test_coverage_over_noise_seeds_on_the_realistic_loop():
     assert np.all(np.abs(values[:, :2] / truth[:2] - 1) < 0.01) and np.all(np.abs(values[:, 2] - truth[2]) < 0.03)
 
 
+def test_white_level_reads_the_noise_of_a_smooth_signal():
+    from fjsac_jax.shooting import white_level
+
+    t = np.arange(0.0, 60.0, 0.01)
+    smooth = np.stack([0.3 * np.sin(0.7 * t) + 0.01 * t**2, np.cos(1.3 * t)], axis=1)
+    sigma = np.array([1e-4, 3e-4])
+    noisy = smooth + sigma * np.random.default_rng(3).standard_normal(smooth.shape)
+    np.testing.assert_allclose(white_level(noisy), sigma, rtol=0.05)
+    assert np.all(white_level(smooth) < 1e-6)  # the motion itself: its sixth differences vanish
+
+
+@pytest.mark.xdist_group("identify")
+def test_the_encoders_noise_carried_through_the_drive_is_the_spread_of_refits():
+    """The link side's input-noise covariance (linearised, random probes) against refits under fresh noise.
+
+    One exact motion, its motor angles logged with fresh noise each time (the outputs nearly exact): the
+    estimates' spread over the refits is what the noise in the drive does to them.
+    """
+    from fjsac_jax import shooting as sh
+    from fjsac_jax.named import internal_slope, to_internal
+
+    ref = reference_simulate((TRUE["k1"], TRUE["k2"]), gains=GAINS, duration=8.01, payload_mass=TRUE["payload"])
+    rows = np.arange(0, 8001, 10)
+    clean = {"x": ref["y"][rows, 0], "y": ref["y"][rows, 1], "qm1": ref["q_m"][rows, 0], "qm2": ref["q_m"][rows, 1]}
+    base, truth, sigma = fj.default_plant(), np.array([TRUE[n] for n in NAMES]), 2e-4
+    fits = []
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        columns = {c: v + (sigma if c.startswith("qm") else 1e-5) * rng.standard_normal(v.shape)
+                   for c, v in clean.items()}
+        problem = sh.make_shooting_problem(base, NAMES, sh.make_windows(base, RunLog(ref["t"][rows], columns, ""),
+                                                                        1e-3), 1e-3)
+        fits.append((sh.fit_shooting(problem, truth), problem))
+    spread = np.std([f.values for f, _ in fits], axis=0, ddof=1)
+    fit, problem = fits[0]
+    np.testing.assert_allclose(problem.windows.drive_noise, sigma, rtol=0.15)
+    u = to_internal(NAMES, fit.values)
+    pred, ju, jd = (np.asarray(a) for a in problem.jacobian(u, fit.delta))
+    noise = np.array([fit.noise[c] for c in problem.windows.columns])
+    _, a, b = sh._weighted(pred, ju, jd, problem.windows, noise)
+    modelled = np.sqrt(np.diag(sh._input_noise_covariance(problem, u, fit.delta, a, b, noise)))
+    modelled *= np.abs(internal_slope(NAMES, fit.values))
+    assert np.all(modelled > 0.6 * spread) and np.all(modelled < 1.6 * spread), (modelled, spread)
+    assert np.all(fit.std_errors >= modelled * (1 - 1e-9))  # the reported errors include it
+
+
 @pytest.mark.xdist_group("identify")
 def test_delay_auto_finds_two_periods_at_250_hz():
     from fjsac_jax.identify import LoggedRun

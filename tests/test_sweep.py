@@ -97,6 +97,9 @@ def test_sweep_cli_1d_grid_and_monte_carlo(tmp_path):
     assert sweep_cli.main(["--samples", "3", "--seed", "7", "--duration", "16", "--out", str(out)]) == 0
     mc = json.loads((out / "sweep.json").read_text())
     assert mc["axes"]["seed"] == 7 and (out / "monte_carlo.png").exists()
+    # A horizon that ends before the square's first corner: no overshoot to colour by, still a figure.
+    assert sweep_cli.main(["--samples", "3", "--duration", "2", "--out", str(out / "short")]) == 0
+    assert (out / "short" / "monte_carlo.png").exists()
     assert sweep_cli.main(["--k-min", "-1", "--out", str(out)]) == 2
 
 

@@ -49,7 +49,7 @@ FEW_WINDOWS = 10
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``fjsac-identify``."""
     from ..identify import FIT_PARAMETERS
-    from ..selection import Z_KEEP
+    from ..selection import Z_KEEP, Z_KEEP_MOTOR
     from ..shooting import WINDOW_S
 
     p = command_parser("fjsac-identify", help_text(__doc__), out="results/identify")
@@ -68,11 +68,12 @@ def build_parser() -> argparse.ArgumentParser:
                    "their units; a bare loss name ties both joints")
     p.add_argument("--select", choices=("auto", "link", "all", "none"), default="auto",
                    help="'auto' (default): without --fit, also test the transmission's terms per joint and keep "
-                   f"those whose estimate is at least {Z_KEEP:g} cluster-robust standard errors above 0 (backward "
+                   f"those whose estimate is at least {Z_KEEP:g} standard errors above 0 (backward "
                    "selection; the statistics are in the report): the link side's (stiffness_cubic, joint_damping, "
                    "link_viscous) by multiple shooting, then the motors' Coulomb friction from the motor equation "
-                   "with the desired path's motor rates as the instrument (so a disturbance at the motors is not "
-                   "taken for friction); 'link': the link side's only; 'all': the same as 'auto'; 'none': fit "
+                   f"with the desired path's motor rates as the instrument, kept from {Z_KEEP_MOTOR:g} (so a "
+                   "disturbance at the motors is not taken for friction); 'link': the link side's only; 'all': "
+                   "the same as 'auto'; 'none': fit "
                    "exactly the --fit names")
     p.add_argument("--method", choices=("auto", "shooting", "replay", "cmaes"), default="auto",
                    help="'shooting': multiple shooting, the logged motor angles driving the links (the motor "
@@ -308,14 +309,14 @@ def _select_motor(args, names, fit, base, run_log, method, trajectory):
 
     :func:`fjsac_jax.identify.motor_friction_iv` (the motor equation with the desired path's motor
     rate as the instrument, so a disturbance at the motors that the loop's feedback puts into the motor
-    rate is not taken for friction); a joint's F_c is kept where it is at least :data:`Z_KEEP` standard
+    rate is not taken for friction); a joint's F_c is kept where it is at least :data:`Z_KEEP_MOTOR` standard
     errors above 0. Returns ``(names, fit)`` with the kept terms appended (their standard errors
     conditional on the link side's estimates).
     """
     import fjsac_jax as fj
 
     from ..identify import motor_friction_iv, plant_with
-    from ..selection import Z_KEEP, wald_z
+    from ..selection import Z_KEEP_MOTOR, wald_z
 
     candidates = _candidates(args, names, method, MOTOR_TERMS) if args.select in ("auto", "all") else []
     if not candidates or not {"tau1", "tau2"} <= set(run_log.columns):
@@ -331,13 +332,13 @@ def _select_motor(args, names, fit, base, run_log, method, trajectory):
         j = int(name[-1]) - 1
         value, se = float(estimate.values[j]), float(estimate.std_errors[j])
         z = wald_z(value, se)
-        tests.append({"name": name, "value": value, "std_error": se, "z": z, "kept": z >= Z_KEEP})
-        if z >= Z_KEEP:
+        tests.append({"name": name, "value": value, "std_error": se, "z": z, "kept": z >= Z_KEEP_MOTOR})
+        if z >= Z_KEEP_MOTOR:
             kept.append(name)
             values.append(value)
             errors.append(se)
     log("motors' Coulomb friction by instrumental variables (z = estimate / standard error, kept from "
-        f"{Z_KEEP:g}): " + ", ".join(f"{t['name']} {t['value']:.4g} ± {t['std_error']:.2g} (z {t['z']:.1f})"
+        f"{Z_KEEP_MOTOR:g}): " + ", ".join(f"{t['name']} {t['value']:.4g} ± {t['std_error']:.2g} (z {t['z']:.1f})"
                                       for t in tests) + f"; kept: {', '.join(kept) if kept else 'none'}")
     fit["selection"] = fit["selection"] + tests
     if kept:
@@ -576,7 +577,7 @@ def _report_dict(args, names, base, fitted, start, fit, run, check, warnings, fi
     import fjsac_jax as fj
 
     from ..identify import FIT_PARAMETERS
-    from ..selection import Z_KEEP
+    from ..selection import Z_KEEP, Z_KEEP_MOTOR
 
     estimates = {}
     for i, name in enumerate(names):
@@ -595,7 +596,8 @@ def _report_dict(args, names, base, fitted, start, fit, run, check, warnings, fi
     return {"log": run_log.source, "samples": len(run_log.t), "duration_s": float(run_log.t[-1]),
             "columns": list(run_log.columns), "method": args.method, "method_used": fit["method"],
             "shooting_estimate": fit.get("shooting_estimate"), "replay_rejected": fit.get("replay_rejected"),
-            "selection": None if fit.get("selection") is None else {"threshold_z": Z_KEEP, "terms": fit["selection"]},
+            "selection": None if fit.get("selection") is None else {
+                "threshold_z": Z_KEEP, "threshold_z_motor": Z_KEEP_MOTOR, "terms": fit["selection"]},
             "shooting": None if fit["method"] != "shooting" else {
                 "subsystem": fit["subsystem"], "window_s": fit["window_s"], "windows": fit["windows"]},
             "fit": names, "estimates": estimates,
@@ -700,8 +702,9 @@ def _selection_table(report: dict[str, Any]) -> list[str]:
     if not selection:
         return []
     lines = ["", "## Transmission terms tested (SPEC §1b)", "",
-             f"A term is kept where its estimate is at least {selection['threshold_z']:g} cluster-robust standard "
-             "errors above 0 (z = estimate / standard error). The link side's are fitted beside the parameters "
+             f"A term is kept where its estimate is at least {selection['threshold_z']:g} standard errors above 0 "
+             f"({selection.get('threshold_z_motor', selection['threshold_z']):g} for the motors' friction; "
+             "z = estimate / standard error). The link side's are fitted beside the parameters "
              "above by multiple shooting, and those that fall short are dropped and the rest refitted; the "
              "motors' Coulomb friction (motor_coulomb) is then estimated per joint from the motor equation, the "
              "link side as fitted, with the desired path's motor rates as the instrument (a disturbance at the "

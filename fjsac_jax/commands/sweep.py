@@ -275,9 +275,14 @@ def _plot_mc(path: Path, plants, sets: dict[str, Any]) -> None:
     for ax, (name, res) in zip(ax_list[0], sets.items(), strict=True):
         div = np.asarray(res["metrics"]["diverged"], bool)
         over, label = _headline(res["metrics"])
-        sc = ax.scatter(k[~div, 0], k[~div, 1], c=over[~div], s=12, cmap="viridis")
+        shown = ~div & np.isfinite(over)
+        if shown.any():
+            sc = ax.scatter(k[shown, 0], k[shown, 1], c=over[shown], s=12, cmap="viridis")
+            fig.colorbar(sc, ax=ax, label=label)
+        blank = ~div & ~np.isfinite(over)
+        if blank.any():  # a horizon that ends before the path's first corner has no overshoot to colour by
+            ax.scatter(k[blank, 0], k[blank, 1], c="0.6", s=12, label="held, no corner within the horizon")
         ax.scatter(k[div, 0], k[div, 1], marker="x", c="r", s=16, label="diverged")
-        fig.colorbar(sc, ax=ax, label=label)
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.set_xlabel("k1 [N·m/rad]")
