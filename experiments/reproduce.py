@@ -160,12 +160,12 @@ def _timeseries(path: Path, cases: dict[str, Any]) -> None:
 
 
 def _report(path: Path, main: dict[str, Any], beta: float, beta_one: dict[str, Any] | None,
-            path_name: str = "square", loop_text: str = "ideal loop (SPEC §6)") -> None:
+            path_name: str = "square", loop: LoopSpec = LoopSpec()) -> None:
     square = path_name == "square"
     lines = ["# Reproduction of Ulrich & Sasiadek (2015), Figs. 1–4", "",
              f"Plant: SPEC §1 defaults; paper gains; reference model β = {beta:g}; dt = 1 ms, RK4 + Tustin.",
-             f"Loop: {loop_text}" + ("" if loop_text.startswith("ideal") else
-                                     " (the paper's loop is ideal: its numbers do not apply)."),
+             f"Loop: {loop.describe(1e-3)}" + ("" if loop.ideal else
+                                               " (the paper's loop is ideal: its numbers do not apply)."),
              f"Path: {path_name}" + ("" if square else " (the paper flew the square: its numbers do not apply)."),
              "Overshoots are the exact SPEC §7 metric of each rollout (nothing fitted afterwards).", "",
              "| case | ours (m) | paper (m) | ours − paper (m) |", "|---|---|---|---|"]
@@ -218,7 +218,7 @@ def run(out: Path, beta: float, dt: float, duration: float, beta_one: bool,
 
     plant = plant_from_option(plant_file)
     trajectory = fj.path_from_option(path, duration, plant)
-    loop, key = loop_from_args(loop_args, dt) if loop_args is not None else (fj.LoopSpec(), None)
+    loop, key = (fj.LoopSpec(), None) if loop_args is None else loop_from_args(loop_args, dt)
     loop_text = loop.describe(dt)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -244,7 +244,7 @@ def run(out: Path, beta: float, dt: float, duration: float, beta_one: bool,
     _timeseries(out / "timeseries.png", main)
     result["seconds"] = time.perf_counter() - t0
     write_json_atomic(out / "overshoots.json", jsonable(result))
-    _report(out / "report.md", main, beta, second, path, loop_text)
+    _report(out / "report.md", main, beta, second, path, loop)
     log(f"done in {result['seconds']:.1f} s -> {out}")
     return result
 

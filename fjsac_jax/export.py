@@ -18,7 +18,6 @@ from __future__ import annotations
 import dataclasses
 import datetime
 import hashlib
-import json
 import math
 import os
 from pathlib import Path
@@ -551,9 +550,7 @@ def provenance(gains_file: str | os.PathLike[str], run: dict[str, Any] | None) -
     if run is not None:
         settings = _run_settings(run)
         loop = LoopSpec.from_json(settings.get("loop"))
-        where = "ideal loop (SPEC §6)" if loop.ideal else (
-            f"sampled loop, {1.0 / (loop.control_period or SimConfig().dt):.6g} Hz, {loop.delay} period(s) of "
-            f"delay, noise and limits {json.dumps(loop.to_json()['settings'] or {})}")
+        where = loop.describe(SimConfig().dt)
         paths = ", ".join(settings.get("paths", []) or [])
         out["tuned_on"] = f"{where}; paths {paths or 'square'} (run.json next to the gains)"
     return out
@@ -582,10 +579,5 @@ def spec_defaults_from_run(run: dict[str, Any] | None) -> dict[str, Any]:
     if "beta" in settings:
         out["beta"] = float(settings["beta"])
     loop = LoopSpec.from_json(settings.get("loop"))
-    if not loop.ideal:
-        if loop.control_period is not None:
-            out["control_period"] = float(loop.control_period)
-        out["delay"] = loop.delay
-        if loop.torque_limit is not None:
-            out["torque_limit"] = loop.torque_limit
-    return out
+    given = {"control_period": loop.control_period, "delay": loop.delay or None, "torque_limit": loop.torque_limit}
+    return out | {name: value for name, value in given.items() if value is not None}

@@ -178,12 +178,13 @@ def make_problem(base: PlantParams, names: list[str], run: LoggedRun) -> Problem
     base = validate_plant(base)
     log, loop, dt = run.log, run.loop, run.dt
     steps = int(math.floor((log.start + log.t[-1]) / dt + 1e-9)) + 2  # rows up to and past the last sample
-    config = loop.replace(hold_command=False).config(SimConfig(dt=dt, duration=steps * dt, controller=run.controller,
-                                                               beta=run.beta))
+    # The replay is the stated loop without its noise: the logged torques carry the run's own draws.
+    replay_loop = loop.replace(hold_command=False, settings=loop_settings(torque_limit=loop.settings.torque_limit))
+    config, settings, realistic = replay_loop.resolve(SimConfig(dt=dt, duration=steps * dt, controller=run.controller,
+                                                                beta=run.beta))
     base, gains, trajectory, reference = prepare(base, run.gains, config, run.trajectory,
                                                  reference_from_config(config))
-    settings = None if loop.torque_limit is None else loop_settings(torque_limit=jnp.asarray(loop.torque_limit))
-    static = static_config(config, realistic=settings is not None, plant=None if sets_losses(names) else base)
+    static = static_config(config, realistic=realistic, plant=None if sets_losses(names) else base)
     replay = make_replay(log, dt)
 
     def columns(u):

@@ -77,14 +77,12 @@ def loop_settings(
     ))
 
 
-def validate_loop(loop: LoopSettings | None, batch: bool = False) -> LoopSettings | None:
-    """``loop`` with its checks run where its values are concrete (None, the ideal loop, passes as it is).
+def validate_loop(loop: LoopSettings) -> LoopSettings:
+    """``loop`` with its checks run where its values are concrete.
 
     Raises:
         ValueError: for a negative or non-finite σ, a disturbance time ≤ 0, or a torque limit ≤ 0.
     """
-    if loop is None:
-        return None
     if not isinstance(loop, LoopSettings):
         raise ValueError(f"loop must be LoopSettings (see fjsac_jax.loop_settings), got {type(loop).__name__}")
     if is_traced(loop):
@@ -102,10 +100,8 @@ def validate_loop(loop: LoopSettings | None, batch: bool = False) -> LoopSetting
     return loop
 
 
-def is_ideal(loop: LoopSettings | None) -> bool:
-    """Whether ``loop`` is absent or concretely the ideal loop (no noise, no disturbance, no limit)."""
-    if loop is None:
-        return True
+def is_ideal(loop: LoopSettings) -> bool:
+    """Whether ``loop`` is concretely the ideal loop's settings (no noise, no disturbance, no limit)."""
     if is_traced(loop):
         return False
     return bool(all(np.all(np.asarray(getattr(loop, n)) == 0)
@@ -126,13 +122,17 @@ class LoopSpec:
             than one; None: every step.
         delay: measurement delay in control periods.
         hold_command: the reference model given the path at the control instants only.
-        settings: noise, disturbance and torque limits (None: none).
+        settings: noise, disturbance and torque limits (None reads as the ideal loop's: none).
     """
 
     control_period: float | None = None
     delay: int = 0
     hold_command: bool = False
-    settings: LoopSettings | None = None
+    settings: LoopSettings = None  # type: ignore[assignment]  (filled in by __post_init__)
+
+    def __post_init__(self) -> None:
+        """Absent settings are the ideal loop's; given ones are checked where concrete."""
+        object.__setattr__(self, "settings", settings_or_ideal(self.settings))
 
     def __eq__(self, other: object) -> bool:
         """Equal loops: the same rate, delay, command and settings' values (concrete ones)."""
@@ -149,17 +149,27 @@ class LoopSpec:
         """Integration steps of ``dt`` per control period (1: the controller runs every step)."""
         return steps_per_period(self.control_period, dt)
 
-    @property
-    def control_rate_hz(self) -> float | None:
-        """The controller's rate [Hz], None where it runs every integration step."""
-        return None if self.control_period is None else 1.0 / self.control_period
+    def control_rate_hz(self, dt: float) -> float:
+        """The controller's rate [Hz] with integration step ``dt`` (``1 / dt`` where it runs every step)."""
+        return 1.0 / (self.steps_per_period(dt) * dt)
 
     @property
     def torque_limit(self) -> tuple[float, float] | None:
         """The motors' limits [N·m], None where they have none."""
-        if self.settings is None or np.all(np.isinf(np.asarray(self.settings.torque_limit, float))):
-            return None
-        return tuple(float(v) for v in np.asarray(self.settings.torque_limit, float))
+        limit = np.asarray(self.settings.torque_limit, float)
+        return None if np.all(np.isinf(limit)) else tuple(float(v) for v in limit)
+
+    def resolve(self, config):
+        """``(config, settings, realistic)`` of a rollout on this loop.
+
+        ``config`` (a :class:`fjsac_jax.SimConfig`) with the loop's period, delay and held command,
+        the checked settings, and whether the program is the sampled loop's (a period longer than
+        one step, a delay, noise, a disturbance or a limit) or the ideal loop's (settings None).
+        """
+        config = self.config(config)
+        settings = validate_loop(self.settings)
+        realistic = config.control_every > 1 or config.delay > 0 or not is_ideal(settings)
+        return config, settings if realistic else None, realistic
 
     def config(self, config):
         """``config`` (a :class:`fjsac_jax.SimConfig`) with this loop's control period, delay and held command."""
@@ -173,20 +183,19 @@ class LoopSpec:
         """One line for a summary: the loop's rate, delay, noise and limits, or "ideal"."""
         if self.ideal:
             return "ideal loop (SPEC §6)"
-        parts = [f"control every {(self.control_period or dt) * 1e3:g} ms", f"delay {self.delay} period(s)"]
-        loop = self.settings
-        if loop is not None:
-            parts.append(f"noise pos {float(loop.noise_pos):g} m, vel {float(loop.noise_vel):g} m/s, motor vel "
-                         f"{float(loop.noise_motor_vel):g} rad/s")
-            parts.append(f"disturbance {float(loop.disturbance):g} N·m held {float(loop.disturbance_time):g} s")
-            limit = self.torque_limit
-            parts.append("no torque limit" if limit is None else f"torque limit {list(limit)} N·m")
-        return ", ".join(parts)
+        s, limit = self.settings, self.torque_limit
+        noise = [float(s.noise_pos), float(s.noise_vel), float(s.noise_motor_vel)]
+        return ", ".join([
+            f"control every {self.steps_per_period(dt) * dt * 1e3:g} ms ({self.control_rate_hz(dt):.6g} Hz)",
+            f"delay {self.delay} period(s)",
+            *([f"noise pos {noise[0]:g} m, vel {noise[1]:g} m/s, motor vel {noise[2]:g} rad/s"] if any(noise) else []),
+            *([f"disturbance {float(s.disturbance):g} N·m held {float(s.disturbance_time):g} s"]
+              if float(s.disturbance) else []),
+            "no torque limit" if limit is None else f"torque limit {list(limit)} N·m"])
 
     def to_json(self) -> dict[str, Any]:
-        """JSON-ready: ``settings`` (the :class:`LoopSettings` fields, or None), ``control_period``, ``delay``."""
-        out = {"settings": None if self.settings is None else
-               {k: np.asarray(v).tolist() for k, v in self.settings._asdict().items()},
+        """JSON-ready: ``settings`` (the :class:`LoopSettings` fields), ``control_period``, ``delay``."""
+        out = {"settings": {k: np.asarray(v).tolist() for k, v in self.settings._asdict().items()},
                "control_period": self.control_period, "delay": self.delay}
         return {**out, "hold_command": True} if self.hold_command else out
 
@@ -286,6 +295,17 @@ def ideal_loop() -> LoopSettings:
 def settings_or_ideal(loop: LoopSettings | None) -> LoopSettings:
     """``loop``, or the ideal loop's settings where it is None (how None reads wherever settings are needed)."""
     return ideal_loop() if loop is None else loop
+
+
+def as_loop(loop: LoopSpec | LoopSettings | None, config) -> LoopSpec:
+    """A rollout's ``loop`` argument as a :class:`LoopSpec`.
+
+    A spec as it is; settings (or None, the ideal loop's) on the control period, delay and held
+    command of ``config``.
+    """
+    if isinstance(loop, LoopSpec):
+        return loop
+    return LoopSpec(config.control_period, config.delay, config.hold_command, loop)
 
 
 def member_keys(seed: int, count: int, stream: int = 0) -> np.ndarray:

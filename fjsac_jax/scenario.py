@@ -114,11 +114,12 @@ def concat_scenarios(scenarios: Sequence[Scenario]) -> Scenario:
                            for leaves in zip(*(s.plant for s in scenarios), strict=True)))
     paths = [member_trajectory(s.trajectory, i) if is_batched(s.trajectory) else s.trajectory
              for s in scenarios for i in range(scenario_size(s))]
-    if all(s.loop is None for s in scenarios):
+    sampled = [s.loop is not None for s in scenarios]
+    if not any(sampled):
         return Scenario(plants, _share_or_stack(paths))
     # Some members on a realistic loop: the others get the ideal loop's settings (and key 0).
-    filled = [s if s.loop is not None else with_loop(s, ideal_loop(), np.zeros((scenario_size(s), 2), np.uint32))
-              for s in scenarios]
+    filled = [s if has else with_loop(s, ideal_loop(), np.zeros((scenario_size(s), 2), np.uint32))
+              for s, has in zip(scenarios, sampled, strict=True)]
     loop = LoopSettings(*(np.concatenate([np.asarray(a) for a in leaves])
                           for leaves in zip(*(s.loop for s in filled), strict=True)))
     keys = np.concatenate([np.asarray(s.key) for s in filled])

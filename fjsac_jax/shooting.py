@@ -469,7 +469,8 @@ def _lm_step(r, a, b, lam: float):
 def _profiled(a, b):
     """Each window's Jacobian of θ with its own state profiled out, ``A − B (BᵀB)⁻¹ BᵀA`` (G, K, P)."""
     inv = np.linalg.inv(np.einsum("wki,wkj->wij", b, b) + 1e-12 * np.eye(b.shape[-1]))
-    return a - np.einsum("wki,wij,wlj,wlp->wkp", b, inv, b, a)
+    # Contracted pairwise, BᵀA first: one product over the window's K rows at a time (never K²).
+    return a - np.einsum("wki,wip->wkp", b, inv @ np.einsum("wlj,wlp->wjp", b, a))
 
 
 def _input_noise_covariance(problem: ShootingProblem, u, delta, a, b, noise, probes: int = INPUT_PROBES):

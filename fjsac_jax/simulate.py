@@ -12,7 +12,7 @@ import numpy as np
 from ._validate import is_traced
 from .config import SimConfig
 from .gains import Gains, validate_gains
-from .loop import LoopSettings, LoopSpec, is_ideal, settings_or_ideal, validate_loop
+from .loop import LoopSettings, LoopSpec, as_loop, settings_or_ideal
 from .params import PlantParams, validate_plant
 from .reference_model import ReferenceModel, reference_from_config, validate_reference
 from .scan import run_loop
@@ -207,11 +207,10 @@ def prepare(
     return plant, gains, trajectory, reference
 
 
-def _whole_loop(config, loop):
-    """``(config, settings)``: a :class:`LoopSpec` given as ``loop`` sets the config's rate and delay."""
-    if isinstance(loop, LoopSpec) and isinstance(config, SimConfig):
-        return loop.config(config), loop.settings
-    return config, loop
+def _checked(config) -> SimConfig:
+    if not isinstance(config, SimConfig):
+        raise ValueError(f"config must be a SimConfig, got {type(config).__name__}")
+    return config
 
 
 def simulate(
@@ -250,10 +249,9 @@ def simulate(
         >>> fj.corner_overshoots(r).shape
         (3,)
     """
-    config, loop = _whole_loop(config, loop)
+    config, loop, realistic = as_loop(loop, _checked(config)).resolve(config)
     plant, gains, trajectory, reference = prepare(plant, gains, config, trajectory, reference)
-    loop = validate_loop(loop)
-    static = static_config(config, realistic=not is_ideal(loop), plant=plant)
+    static = static_config(config, realistic=realistic, plant=plant)
     system = System(plant, gains, reference, trajectory, config.dt, config.divergence_bound, loop)
     return _rollout_jit(system, static, key)
 
@@ -296,11 +294,9 @@ def simulate_batch(
     plants, trajectory = scenario.plant, scenario.trajectory
     if loop is None and key is None:  # a Scenario carries its members' loops and keys
         loop, key = scenario.loop, scenario.key
-    config, loop = _whole_loop(config, loop)
+    config, loop, realistic = as_loop(loop, _checked(config)).resolve(config)
     plants, gains, trajectory, reference = prepare(
         plants, gains, config, trajectory, reference, batch=True, gains_batched=gains_batched
     )
-    loop = validate_loop(loop)
     system = System(plants, gains, reference, trajectory, config.dt, config.divergence_bound, loop)
-    return _rollout_batch(system, static_config(config, realistic=not is_ideal(loop), plant=plants), gains_batched,
-                          key)
+    return _rollout_batch(system, static_config(config, realistic=realistic, plant=plants), gains_batched, key)

@@ -21,7 +21,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .config import SimConfig
 from .gains import Gains
-from .loop import LoopSettings, is_ideal, settings_or_ideal, validate_loop
+from .loop import LoopSettings, as_loop, settings_or_ideal
 from .metrics import Metrics, empty_stats, finalize_stats, merge_stats, metric_stats
 from .params import PlantParams
 from .reference_model import ReferenceModel
@@ -195,7 +195,7 @@ def sweep(
     config = config.replace(save_every=1, record_gains=False)
     scenario = as_scenario(plants, trajectory)
     plants, trajectory, loop, key = scenario.plant, scenario.trajectory, scenario.loop, scenario.key
-    loop = validate_loop(loop)
+    config, loop, realistic = as_loop(loop, config).resolve(config)
     plants, gains, trajectory, reference = prepare(
         plants, gains, config, trajectory, reference, batch=True, gains_batched=gains_batched
     )
@@ -205,7 +205,7 @@ def sweep(
     chunks = sweep_chunks(total, chunk_size, n_dev)
     size = _padded_chunk(total, chunk_size, n_dev)
     tc = _time_chunk(config.num_steps, time_chunk, config.control_every)
-    static = static_config(config, realistic=not is_ideal(loop), plant=plants)
+    static = static_config(config, realistic=realistic, plant=plants)
     whole = System(plants, gains, reference, trajectory, config.dt, config.divergence_bound, loop)
     shard = NamedSharding(mesh, PartitionSpec("batch"))
     done, on_chunk, progress = dict(hooks.done or {}), hooks.on_chunk, hooks.progress

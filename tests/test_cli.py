@@ -54,7 +54,7 @@ def test_cli_runs_the_realistic_loop_and_refuses_bad_loop_flags(tmp_path, capsys
              "pos=1e-3,vel=1e-2,motor_vel=1e-2", "--disturbance", "0.5:0.05", "--torque-limit", "30", "--seed", "4"]
     assert cli.main(flags) == 0
     out = capsys.readouterr().out
-    assert "loop: control every 2 ms, delay 1 period(s)" in out and "diverged               False" in out
+    assert "loop: control every 2 ms (500 Hz), delay 1 period(s)" in out and "diverged               False" in out
     for option, message in ((["--control-rate", "300"], "whole multiple of dt"),
                             (["--noise", "pos=-1"], "--noise"),
                             (["--torque-limit", "0"], "--torque-limit"),

@@ -114,7 +114,7 @@ def test_export_takes_the_tuning_runs_loop(tmp_path, capsys):
     source = (out / "fjsac_controller.c").read_text()
     assert "{12.0, 12.0}" in source and "0.004," in source
     readme = (out / "README.md").read_text()
-    assert "250 Hz" in readme and "1 period(s) of delay" in readme
+    assert "control every 4 ms (250 Hz), delay 1 period(s)" in readme
 
 
 def test_the_runs_loop_is_read_from_what_a_tune_writes_and_from_an_older_flat_run_json():

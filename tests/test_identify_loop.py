@@ -91,7 +91,8 @@ def test_a_realistic_loop_log_is_identified_with_honest_errors(realistic_csv, ga
     assert delays == [0, 1, 2] and report["loop_check"]["best"] == 1
     assert (out / "residuals.png").exists() and (out / "fit.png").exists()
     md = (out / "identification.md").read_text()
-    assert "control 500 Hz, delay 1 period(s), torque limit [30.0, 30.0] N·m" in md and "| 1 (used) |" in md
+    assert "control every 2 ms (500 Hz), delay 1 period(s), torque limit [30.0, 30.0] N·m" in md
+    assert "| 1 (used) |" in md
 
 
 @pytest.mark.xdist_group("identify")

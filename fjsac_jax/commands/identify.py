@@ -486,15 +486,14 @@ def _loop_check(base, names, values, run, auto):
     """The closed-loop replay on the fitted arm: each candidate delay with ``auto``, else the stated one."""
     from ..loopcheck import AUTO_DELAYS, replay_check
 
-    loop = run.loop
+    stated = run.loop
     if auto:
         check, best = _pick_delay(base, names, values, run)
-        return check, loop.replace(delay=best)
+        return check, stated.replace(delay=best)
     # The neighbouring delays too: a stated delay that the log contradicts is warned about.
-    delays = tuple(d for d in AUTO_DELAYS if abs(d - loop.delay) <= 1) or (loop.delay,)
-    if loop.delay not in delays:
-        delays = (loop.delay,)
-    return replay_check(base, names, values, run, delays), loop
+    near = tuple(d for d in AUTO_DELAYS if abs(d - stated.delay) <= 1)
+    delays = near if stated.delay in near else (stated.delay,)
+    return replay_check(base, names, values, run, delays), stated
 
 
 def _trust(method, names, fit, check, loop, auto) -> list[str]:
@@ -606,10 +605,9 @@ def _report_dict(args, names, base, fitted, start, fit, run, check, warnings, fi
             "condition_number": fit["condition"], "iterations": fit["iterations"], "fit_seconds": fit["seconds"],
             "seconds": None, "stages": fit["stages"], "history": fit["history"],
             "seed": args.seed if args.method == "cmaes" else None,
-            "loop": {"control_rate_hz": loop.control_rate_hz,
-                     "delay": loop.delay, "delay_auto": args.delay == "auto",
-                     "torque_limit": None if loop.torque_limit is None else list(loop.torque_limit),
-                     "log_start_s": run_log.start},
+            "loop": {"control_rate_hz": loop.control_rate_hz(run.dt), "delay": loop.delay,
+                     "delay_auto": args.delay == "auto", "torque_limit": loop.torque_limit and list(loop.torque_limit),
+                     "description": loop.describe(run.dt), "log_start_s": run_log.start},
             "loop_check": check, "residual_analysis": analysis, "warnings": warnings,
             "trusted": not warnings,
             "equation_error_start": {"used": first.used, "how": first.reason, "seconds": first.seconds,
@@ -629,12 +627,10 @@ def _physical(name: str, base) -> tuple[float, str] | None:
     return (physical_value(base, name), units[p.field]) if p.factor else None
 
 
-def _describe_loop(loop: dict[str, Any]) -> str:
-    rate = "every 1 ms step" if loop["control_rate_hz"] is None else f"{loop['control_rate_hz']:g} Hz"
-    limit = "no torque limit" if loop["torque_limit"] is None else f"torque limit {loop['torque_limit']} N·m"
-    auto = " (picked by --delay auto)" if loop["delay_auto"] else ""
-    start = f", log from t = {loop['log_start_s']:g} s of the run" if loop["log_start_s"] else ""
-    return f"control {rate}, delay {loop['delay']} period(s){auto}, {limit}{start}"
+def _describe_loop(stated: dict[str, Any]) -> str:
+    auto = " (the delay picked by --delay auto)" if stated["delay_auto"] else ""
+    start = f", log from t = {stated['log_start_s']:g} s of the run" if stated["log_start_s"] else ""
+    return f"{stated['description']}{auto}{start}"
 
 
 def _markdown(path: Path, report: dict[str, Any]) -> None:

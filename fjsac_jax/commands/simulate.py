@@ -181,10 +181,7 @@ def _print_run(args, controller: str, plant, loop, config, result: dict, samples
     """The run's settings and metrics, and what was saved."""
     arm = f", plant {args.plant}" if args.plant else ""
     print(f"{controller}, k = {plant.stiffness.tolist()} N·m/rad, beta = {args.beta}, path = {args.path}{arm}")
-    if not loop.ideal:
-        print(f"  loop: control every {config.control_every * config.dt * 1e3:g} ms, delay {config.delay} "
-              f"period(s), noise {args.noise or 'none'}, disturbance {args.disturbance or 'none'}, "
-              f"torque limit {args.torque_limit or 'none'}, seed {args.seed}")
+    print(f"  loop: {loop.describe(config.dt)}, seed {args.seed}")
     for name, value in result.items():
         print(f"  {name:22s} {_shown(name, value)}")
     if args.out:
