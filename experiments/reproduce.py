@@ -207,10 +207,11 @@ def _report(path: Path, main: dict[str, Any], beta: float, beta_one: dict[str, A
     path.write_text("\n".join(lines))
 
 
-def run(out: Path, beta: float, dt: float, duration: float, beta_one: bool,
-        path: str = "square", plant_file: str | None = None, loop_args=None) -> dict[str, Any]:
+def run(out: Path, beta: float, dt: float, duration: float, beta_one: bool, loop_args: argparse.Namespace,
+        path: str = "square", plant_file: str | None = None) -> dict[str, Any]:
     """Run everything and write the outputs; returns the overshoots.json content.
 
+    ``loop_args``: the parsed loop flags (``--control-rate``, ``--noise``, ...; none given: the ideal loop).
     ``plant_file`` (``--plant``) replaces the SPEC §1 arm; each case still sets the stiffness.
     """
     import fjsac_jax as fj
@@ -218,7 +219,7 @@ def run(out: Path, beta: float, dt: float, duration: float, beta_one: bool,
 
     plant = plant_from_option(plant_file)
     trajectory = fj.path_from_option(path, duration, plant)
-    loop, key = (fj.LoopSpec(), None) if loop_args is None else loop_from_args(loop_args, dt)
+    loop, key = loop_from_args(loop_args, dt)
     loop_text = loop.describe(dt)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -254,7 +255,7 @@ def main(argv: list[str] | None = None) -> int:
     return run_cli(
         "fjsac-reproduce",
         build_parser(),
-        lambda a: run(Path(a.out), a.beta, a.dt, a.duration, not a.no_beta_one, a.path, a.plant, a),
+        lambda a: run(Path(a.out), a.beta, a.dt, a.duration, not a.no_beta_one, a, a.path, a.plant),
         argv,
         show="report.md",
     )

@@ -120,25 +120,10 @@ def controller_spec(
             period and delay (``docs/loop.md``): the arm's motor loop would be unstable.
     """
     check_controller(controller)
-    arrays = {name: np.asarray(getattr(gains, name), float) for name in Gains._fields}
-    for name, value in arrays.items():
-        if controller == "DMSAC" and name in FEEDFORWARD_FIELDS:
-            continue
-        if not np.all(np.isfinite(value)) or np.any(value < 0):
-            raise ValueError(f"gain {name} must be finite and >= 0, got {value.tolist()}")
+    arrays = _checked_gains(gains, controller)
     h = float(control_period)
-    if not math.isfinite(h) or h <= 0:
-        raise ValueError(f"the control period must be a time > 0 s, got {control_period!r}")
     limit = np.broadcast_to(np.asarray(torque_limit, float), (2,))
-    if np.any(np.isnan(limit)) or np.any(limit <= 0):
-        raise ValueError(f"the torque limit must be > 0 N·m (inf: none), got {limit.tolist()}")
-    if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
-        raise ValueError(f"the delay must be a whole number of periods >= 0, got {delay!r}")
-    for name, value in (("omega_n", omega_n), ("zeta", zeta)):
-        if not math.isfinite(value) or value <= 0:
-            raise ValueError(f"{name} must be finite and > 0, got {value!r}")
-    if not math.isfinite(beta):
-        raise ValueError(f"beta must be finite, got {beta!r}")
+    _check_loop_numbers(h, limit, delay, omega_n, zeta, beta)
     k_v = np.broadcast_to(arrays["k_v"], (2,))
     jm = np.broadcast_to(np.asarray(plant.motor_inertias, float), (2,))
     bound = sampling_limit(delay) * jm / h
@@ -155,6 +140,32 @@ def controller_spec(
               **(provenance or {})}
     return ControllerSpec(controller, Gains(**arrays), (float(lengths[0]), float(lengths[1])), h, int(substeps),
                           (float(limit[0]), float(limit[1])), float(omega_n), float(zeta), float(beta), record)
+
+
+def _checked_gains(gains: Gains, controller: str) -> dict[str, np.ndarray]:
+    """The gains as arrays by field, each finite and ≥ 0 (DMSAC's unused feedforward ones unchecked)."""
+    arrays = {name: np.asarray(getattr(gains, name), float) for name in Gains._fields}
+    for name, value in arrays.items():
+        if controller == "DMSAC" and name in FEEDFORWARD_FIELDS:
+            continue
+        if not np.all(np.isfinite(value)) or np.any(value < 0):
+            raise ValueError(f"gain {name} must be finite and >= 0, got {value.tolist()}")
+    return arrays
+
+
+def _check_loop_numbers(h: float, limit: np.ndarray, delay, omega_n: float, zeta: float, beta: float) -> None:
+    """The period, torque limit, delay and reference model of an export, each refused where it is invalid."""
+    if not math.isfinite(h) or h <= 0:
+        raise ValueError(f"the control period must be a time > 0 s, got {h!r}")
+    if np.any(np.isnan(limit)) or np.any(limit <= 0):
+        raise ValueError(f"the torque limit must be > 0 N·m (inf: none), got {limit.tolist()}")
+    if isinstance(delay, bool) or not isinstance(delay, int) or delay < 0:
+        raise ValueError(f"the delay must be a whole number of periods >= 0, got {delay!r}")
+    for name, value in (("omega_n", omega_n), ("zeta", zeta)):
+        if not math.isfinite(value) or value <= 0:
+            raise ValueError(f"{name} must be finite and > 0, got {value!r}")
+    if not math.isfinite(beta):
+        raise ValueError(f"beta must be finite, got {beta!r}")
 
 
 def _c_number(value: float) -> str:

@@ -192,22 +192,34 @@ def sweep(
     """
     if not isinstance(chunk_size, int) or chunk_size < 1 or not isinstance(time_chunk, int) or time_chunk < 1:
         raise ValueError(f"chunk_size and time_chunk must be integers >= 1, got {chunk_size}, {time_chunk}")
-    config = config.replace(save_every=1, record_gains=False)
-    scenario = as_scenario(plants, trajectory)
-    plants, trajectory, loop, key = scenario.plant, scenario.trajectory, scenario.loop, scenario.key
-    config, loop, realistic = as_loop(loop, config).resolve(config)
-    plants, gains, trajectory, reference = prepare(
-        plants, gains, config, trajectory, reference, batch=True, gains_batched=gains_batched
-    )
+    whole, key, config, static = _whole_system(plants, gains, config, trajectory, reference, gains_batched)
     mesh = mesh if mesh is not None else device_mesh()
     n_dev = mesh.devices.size
-    total = int(np.shape(plants.stiffness)[0])
+    total = int(np.shape(whole.plant.stiffness)[0])
     chunks = sweep_chunks(total, chunk_size, n_dev)
     size = _padded_chunk(total, chunk_size, n_dev)
     tc = _time_chunk(config.num_steps, time_chunk, config.control_every)
-    static = static_config(config, realistic=realistic, plant=plants)
-    whole = System(plants, gains, reference, trajectory, config.dt, config.divergence_bound, loop)
     shard = NamedSharding(mesh, PartitionSpec("batch"))
+    plan = _Plan(static, gains_batched, total, size, tc, config.num_steps // tc, shard)
+    t0 = time.perf_counter()
+    metrics, dtime = _run_chunks(whole, key, plan, chunks, hooks)
+    return SweepResult(metrics, dtime, time.perf_counter() - t0, n_dev)
+
+
+class _Plan(NamedTuple):
+    """How a sweep's members run: the program, the batch layout, the padded chunk, the time chunks, the devices."""
+
+    static: object
+    gains_batched: bool
+    total: int  # members
+    size: int  # members per compiled call (padded)
+    time_chunk: int  # steps per metric reduction
+    time_chunks: int
+    shard: NamedSharding
+
+
+def _run_chunks(whole: System, key, plan: _Plan, chunks, hooks: SweepHooks):
+    """The metrics and divergence times of every member, chunk by chunk (those in ``hooks.done`` not run again)."""
     done, on_chunk, progress = dict(hooks.done or {}), hooks.on_chunk, hooks.progress
     metrics_parts, time_parts = [], []
     t0 = time.perf_counter()
@@ -215,9 +227,10 @@ def sweep(
         if chunk.index in done:
             m, dtime = done[chunk.index]
         else:
-            idx = np.minimum(np.arange(chunk.start, chunk.start + size), total - 1)  # pad with the last member
-            system, chunk_key = _chunk_system(whole, key, static, gains_batched, total, idx, shard)
-            m, dtime = _gather(_sweep_chunk(system, static, tc, config.num_steps // tc, gains_batched, chunk_key))
+            idx = np.minimum(np.arange(chunk.start, chunk.start + plan.size), plan.total - 1)  # pad: the last member
+            system, chunk_key = _chunk_system(whole, key, plan.static, plan.gains_batched, plan.total, idx, plan.shard)
+            m, dtime = _gather(_sweep_chunk(system, plan.static, plan.time_chunk, plan.time_chunks, plan.gains_batched,
+                                            chunk_key))
             keep = chunk.stop - chunk.start
             m, dtime = _take(m, slice(0, keep)), np.asarray(dtime[:keep])
             if on_chunk is not None:
@@ -225,9 +238,21 @@ def sweep(
         metrics_parts.append(m)
         time_parts.append(dtime)
         if progress is not None:
-            progress(chunk.stop, total, time.perf_counter() - t0)
-    metrics = jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *metrics_parts)
-    return SweepResult(metrics, np.concatenate(time_parts), time.perf_counter() - t0, n_dev)
+            progress(chunk.stop, plan.total, time.perf_counter() - t0)
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs), *metrics_parts), np.concatenate(time_parts)
+
+
+def _whole_system(plants, gains, config: SimConfig, trajectory, reference, gains_batched: bool):
+    """``(system, key, config, static)`` of every member: the scenario read, its loop resolved, its inputs checked."""
+    config = config.replace(save_every=1, record_gains=False)
+    scenario = as_scenario(plants, trajectory)
+    config, loop, realistic = as_loop(scenario.loop, config).resolve(config)
+    plants, gains, trajectory, reference = prepare(
+        scenario.plant, gains, config, scenario.trajectory, reference, batch=True, gains_batched=gains_batched
+    )
+    static = static_config(config, realistic=realistic, plant=plants)
+    whole = System(plants, gains, reference, trajectory, config.dt, config.divergence_bound, loop)
+    return whole, scenario.key, config, static
 
 
 def _chunk_system(whole: System, key, static, gains_batched: bool, total: int, idx: np.ndarray, shard):

@@ -363,7 +363,7 @@ def test_a_loop_spec_is_the_ideal_loop_only_without_rate_delay_noise_or_limit_an
     assert sampled.torque_limit == (30.0, 20.0) and fj.LoopSpec(2e-3).torque_limit is None
     config = sampled.config(fj.SimConfig(duration=1.0))
     assert (config.control_every, config.delay, config.hold_command) == (2, 1, False)
-    assert "control every 2 ms, delay 1 period(s)" in sampled.describe(1e-3)
+    assert "control every 2 ms (500 Hz), delay 1 period(s)" in sampled.describe(1e-3)
     flags = dict(noise=None, disturbance=None, torque_limit=None, delay=0, seed=0)
     every_step, _ = loop_from_args(argparse.Namespace(control_rate=1000.0, **flags), 1e-3)
     assert every_step.ideal  # one control instant per integration step is the ideal loop's rate

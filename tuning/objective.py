@@ -137,6 +137,18 @@ def make_objective(
     reference, torque_scale = _normalisers(all_terms, np.asarray(parametrization.init()), padded_every, sum(sizes))
     drawn = _drawer(every, padded_every, reference, torque_scale, select, mesh.devices.size)
 
+    loss = _loss(batch_terms, drawn, aggregation, n_train)
+    return Objective(loss=loss, value_and_grad=jax.jit(jax.value_and_grad(loss, has_aux=True)),
+                     loss_jit=jax.jit(loss), reference=reference, torque_scale=torque_scale, num_train=n_train,
+                     parametrization=parametrization, config=config, pool=pool)
+
+
+def _loss(batch_terms, drawn, aggregation: Aggregation, n_train: int):
+    """``loss(theta, weights, draw=None)``: the train members' aggregate plus every member's penalty.
+
+    Its aux is the members' loss terms and each member's share (performance for the train members,
+    then the penalty of each).
+    """
     def loss(theta, weights: LossWeights, draw=None):
         members_, ref, scale = drawn(draw)
         terms = batch_terms(theta, members_, scale)
@@ -146,9 +158,7 @@ def make_objective(
         member = perf.at[n_train:].set(0.0) + penalty
         return robust + jnp.sum(penalty), (terms, member)
 
-    return Objective(loss=loss, value_and_grad=jax.jit(jax.value_and_grad(loss, has_aux=True)),
-                     loss_jit=jax.jit(loss), reference=reference, torque_scale=torque_scale, num_train=n_train,
-                     parametrization=parametrization, config=config, pool=pool)
+    return loss
 
 
 def _all_members(plants, trajectory, guards, pool: TaskPool | None) -> tuple[Scenario, list[int]]:

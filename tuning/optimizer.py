@@ -214,19 +214,8 @@ def run_tuning(
             count, an unknown method, or a missing or unreadable checkpoint with
             ``resume=True``.
     """
-    iterations, time_budget = optimiser.iterations, optimiser.time_budget
-    checkpoint_every, validate_every = optimiser.checkpoint_every, optimiser.validate_every
-    if checkpoint_every < 1 or validate_every < 1:
-        raise ValueError("checkpoint_every and validate_every must be >= 1")
-    runner = _make_runner(objective, optimiser, seed, weights, time_budget if timed_schedule else None,
-                          timed_schedule)
-    runner.validation = validation
-    ckpt = Path(io.checkpoint_dir) / CHECKPOINT_NAME if io.checkpoint_dir is not None else None
-    if io.resume:
-        if ckpt is None:
-            raise ValueError("resume=True needs a checkpoint_dir")
-        runner.restore(ckpt)
-    bar = Progress("tuning", iterations, enabled=io.progress)
+    runner, ckpt = _started(objective, optimiser, seed, weights, validation, io, timed_schedule)
+    bar = Progress("tuning", optimiser.iterations, enabled=io.progress)
 
     def checkpoint(interrupted=False) -> None:
         if ckpt is not None:
@@ -235,22 +224,10 @@ def run_tuning(
             io.on_checkpoint(runner.result(interrupted))
 
     try:
-        runner.validate(validate_every)  # the start, or a check an interruption came before
-        while runner.iteration < iterations:
-            t0 = time.perf_counter()
-            row = runner.step()
-            if io.on_iteration is not None:
-                io.on_iteration(row)
-            it = runner.iteration
-            runner.validate(validate_every)
-            bar.update(it, f"loss {row['loss']:.4f} best {runner.best_loss:.4f} {time.perf_counter() - t0:5.2f} s/step "
-                           f"invalid {runner.invalid}/{runner.evaluations}" + _validation_text(validation))
-            if it % checkpoint_every == 0 or it == iterations:
-                checkpoint()
-            if (time_budget is not None and runner.elapsed() > time_budget) or runner.converged() or runner.stop():
-                break
+        runner.validate(optimiser.validate_every)  # the start, or a check an interruption came before
+        _steps(runner, optimiser, io, bar, checkpoint)
         runner.finish()
-        runner.validate(validate_every, final=True)
+        runner.validate(optimiser.validate_every, final=True)
         checkpoint()
     except KeyboardInterrupt:
         runner.drop_partial()
@@ -259,6 +236,40 @@ def run_tuning(
         return runner.result(interrupted=True)
     bar.close()
     return runner.result()
+
+
+def _started(objective: Objective, optimiser: OptimiserSpec, seed: int, weights: LossWeights,
+             validation: Validation | None, io: RunIO, timed_schedule: bool) -> tuple[_Loop, Path | None]:
+    """The run's loop at its start, or where its checkpoint left it (``io.resume``), and the checkpoint's path."""
+    if optimiser.checkpoint_every < 1 or optimiser.validate_every < 1:
+        raise ValueError("checkpoint_every and validate_every must be >= 1")
+    runner = _make_runner(objective, optimiser, seed, weights,
+                          optimiser.time_budget if timed_schedule else None, timed_schedule)
+    runner.validation = validation
+    ckpt = Path(io.checkpoint_dir) / CHECKPOINT_NAME if io.checkpoint_dir is not None else None
+    if io.resume:
+        if ckpt is None:
+            raise ValueError("resume=True needs a checkpoint_dir")
+        runner.restore(ckpt)
+    return runner, ckpt
+
+
+def _steps(runner: _Loop, optimiser: OptimiserSpec, io: RunIO, bar: Progress, checkpoint: Callable[[], None]) -> None:
+    """The steps until the iterations, the time budget, convergence or the validation's patience end them."""
+    iterations, time_budget = optimiser.iterations, optimiser.time_budget
+    while runner.iteration < iterations:
+        t0 = time.perf_counter()
+        row = runner.step()
+        if io.on_iteration is not None:
+            io.on_iteration(row)
+        it = runner.iteration
+        runner.validate(optimiser.validate_every)
+        bar.update(it, f"loss {row['loss']:.4f} best {runner.best_loss:.4f} {time.perf_counter() - t0:5.2f} s/step "
+                       f"invalid {runner.invalid}/{runner.evaluations}" + _validation_text(runner.validation))
+        if it % optimiser.checkpoint_every == 0 or it == iterations:
+            checkpoint()
+        if (time_budget is not None and runner.elapsed() > time_budget) or runner.converged() or runner.stop():
+            break
 
 
 def _make_runner(objective: Objective, optimiser: OptimiserSpec, seed: int, weights: LossWeights,

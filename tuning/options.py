@@ -200,11 +200,12 @@ def spec_from_options(options: TuneOptions) -> TuneSpec:
     }
     settings.update(_uncertain_members(args))
     settings["loop"] = _loop_settings(args)
-    settings["ideal_first"] = _ideal_first(args, settings)
-    settings.update(_tasks(args, settings["loop"], settings["ideal_first"]))
+    on_ideal = settings["loop"] is None  # the one question here: the rules below follow from it
+    settings["ideal_first"] = _ideal_first(args, settings, on_ideal)
+    settings.update(_tasks(args, on_ideal or bool(settings["ideal_first"])))
     # The K_v floor is off where random tasks guard the other paths on the ideal loop; a sampled loop
     # keeps it (the ideal loop's floor-free gains lean on a K_v its delay and noise punish).
-    floor_off = settings["random_paths"] and settings["loop"] is None
+    floor_off = settings["random_paths"] and on_ideal
     settings["kv_floor"] = _kv_floor(args.kv_floor or ("none" if floor_off else "auto"))
     plain_guards = settings["guard_k"]
     if settings["random_paths"] and settings["train_k"] and args.guard_k == "auto":
@@ -217,7 +218,7 @@ def spec_from_options(options: TuneOptions) -> TuneSpec:
     return TuneSpec.from_fields(**settings)
 
 
-def _ideal_first(args: TuneOptions, settings: dict[str, Any]) -> int:
+def _ideal_first(args: TuneOptions, settings: dict[str, Any], on_ideal: bool) -> int:
     """``--ideal-first N|auto``: steps on the ideal loop before a realistic-loop tune (a curriculum; 0: none).
 
     ``auto``: on a realistic loop without ``--init-gains``, half the method's default steps (the rest
@@ -230,7 +231,7 @@ def _ideal_first(args: TuneOptions, settings: dict[str, Any]) -> int:
         box = args.uncertain or args.uncertain_from
         text = "auto" if _random_by_default(args) and not box else "0"
     if text == "auto":
-        if settings["loop"] is None or settings["init_gains"]:
+        if on_ideal or settings["init_gains"]:
             return 0
         if args.iterations is None:
             settings["iterations"] = 2 if settings["quick"] else DEFAULT_ITERATIONS[settings["method"]] // 2
@@ -241,7 +242,7 @@ def _ideal_first(args: TuneOptions, settings: dict[str, Any]) -> int:
         steps = -1
     if steps < 0:
         raise ValueError(f"--ideal-first takes auto or a number of steps >= 0, got {text!r}")
-    if steps and settings["loop"] is None:
+    if steps and on_ideal:
         raise ValueError("--ideal-first is a stage before a realistic loop: give the loop flags (--control-rate, ...)")
     return steps
 
@@ -253,17 +254,18 @@ def _random_by_default(args: TuneOptions) -> int:
     return DEFAULT_RANDOM_PATHS[args.controller]
 
 
-def _tasks(args: TuneOptions, loop: dict[str, Any] | None, ideal_first: int = 0) -> dict[str, int]:
+def _tasks(args: TuneOptions, ideal_stage: bool = True) -> dict[str, int]:
     """``--random-paths``, ``--validation``, ``--validate-every``, ``--patience``, checked.
 
     The random tasks are on by default where they were measured to win: DSAC on the ideal loop, over a
     stiffness range or an ``--uncertain`` box (``docs/tuning.md``), and, on a realistic loop, in the
     curriculum's second stage (``docs/loop.md``; its ideal stage trains without them). A one-stage
-    realistic tune (an ``--uncertain`` box's default there) runs without them.
+    realistic tune (an ``--uncertain`` box's default there) runs without them: ``ideal_stage`` says
+    whether some stage of the run trains on the ideal loop.
     """
     random = args.random_paths
     if random is None:
-        random = _random_by_default(args) if loop is None or ideal_first else 0
+        random = _random_by_default(args) if ideal_stage else 0
     out = {"random_paths": random, "validation_tasks": args.validation, "validate_every": args.validate_every,
            "patience": args.patience, "random_guards": args.random_guards, "task_pool": args.task_pool}
     for name, flag, least in (("random_paths", "--random-paths", 0), ("validation_tasks", "--validation", 0),

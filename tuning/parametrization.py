@@ -156,43 +156,16 @@ def make_parametrization(
         19
     """
     base_flat = np.asarray(flatten_gains(validate_gains(base)), dtype=np.float64)
-    names = entry_names()
-    index = {n: i for i, n in enumerate(names)}
-
-    def select(items: Iterable[str]) -> np.ndarray:
-        mask = np.zeros(len(names), bool)
-        for item in items:
-            if item in FIELDS:
-                mask |= np.array([n.startswith(item + "[") for n in names])
-            elif item in index:
-                mask[index[item]] = True
-            else:
-                raise ValueError(f"unknown gain entry {item!r}; use a field of {FIELDS} or e.g. 'gamma_pe[0]'")
-        return mask
-
-    free = select(tune) if tune is not None else np.ones(len(names), bool)
-    free &= ~select(freeze)
+    free = _select(tune) if tune is not None else np.ones(len(entry_names()), bool)
+    free &= ~_select(freeze)
     if controller == "DMSAC":
-        free &= ~select(FEEDFORWARD_FIELDS)
+        free &= ~_select(FEEDFORWARD_FIELDS)
     if np.any(base_flat[free] <= 0):
-        bad = [n for n, f, b in zip(names, free, base_flat, strict=True) if f and b <= 0]
+        bad = [n for n, f, b in zip(entry_names(), free, base_flat, strict=True) if f and b <= 0]
         raise ValueError(f"cannot tune entries whose starting value is 0 in log space: {bad}; freeze them")
     if span <= 1:
         raise ValueError(f"span must be > 1, got {span}")
-    lower, upper = base_flat / span, base_flat * span
-    jm = np.asarray(motor_inertias if motor_inertias is not None else [0.1, 0.1], dtype=np.float64)
-    kv_cap = 0.9 * MAX_DT_LAMBDA * jm / dt
-    kv = select(["k_v"])
-    upper[kv] = np.minimum(upper[kv], kv_cap)
-    for item, (lo, hi) in (bounds or {}).items():
-        mask = select([item])
-        if not 0 < lo < hi:
-            raise ValueError(f"bounds for {item} must satisfy 0 < lower < upper, got {(lo, hi)}")
-        lower[mask], upper[mask] = lo, hi
-    for item, value in (floors or {}).items():
-        mask = select([item])
-        # A floor never cuts off the start (a start below it stays reachable, nothing lower).
-        lower[mask] = np.maximum(lower[mask], np.minimum(value, base_flat[mask]))
+    lower, upper = _bounds(base_flat, span, bounds or {}, floors or {}, motor_inertias, dt)
     if np.any(base_flat[free] < lower[free]) or np.any(base_flat[free] > upper[free]):
         raise ValueError("starting gains lie outside the bounds")
     group, ratio = _groups(free, base_flat, set(_check_ties(tie)))
@@ -201,6 +174,39 @@ def make_parametrization(
     if np.any(lo > hi):
         raise ValueError("tied entries have bounds that do not overlap once their start ratio is kept")
     return param
+
+
+def _select(items: Iterable[str]) -> np.ndarray:
+    """The mask of the gain entries ``items`` name (fields or single entries)."""
+    names = entry_names()
+    index = {n: i for i, n in enumerate(names)}
+    mask = np.zeros(len(names), bool)
+    for item in items:
+        if item in FIELDS:
+            mask |= np.array([n.startswith(item + "[") for n in names])
+        elif item in index:
+            mask[index[item]] = True
+        else:
+            raise ValueError(f"unknown gain entry {item!r}; use a field of {FIELDS} or e.g. 'gamma_pe[0]'")
+    return mask
+
+
+def _bounds(base_flat: np.ndarray, span: float, bounds: dict, floors: dict, motor_inertias, dt: float):
+    """``(lower, upper)`` of every entry: ``base / span … base · span``, K_v's cap, the overrides, the floors."""
+    lower, upper = base_flat / span, base_flat * span
+    jm = np.asarray(motor_inertias if motor_inertias is not None else [0.1, 0.1], dtype=np.float64)
+    kv = _select(["k_v"])
+    upper[kv] = np.minimum(upper[kv], 0.9 * MAX_DT_LAMBDA * jm / dt)
+    for item, (lo, hi) in bounds.items():
+        mask = _select([item])
+        if not 0 < lo < hi:
+            raise ValueError(f"bounds for {item} must satisfy 0 < lower < upper, got {(lo, hi)}")
+        lower[mask], upper[mask] = lo, hi
+    for item, value in floors.items():
+        mask = _select([item])
+        # A floor never cuts off the start (a start below it stays reachable, nothing lower).
+        lower[mask] = np.maximum(lower[mask], np.minimum(value, base_flat[mask]))
+    return lower, upper
 
 
 #: Lowest joint-damping rate K_v / J_m [1/s] that ``fjsac-tune`` lets the tuner reach, per controller
