@@ -161,20 +161,21 @@ def _timeseries(path: Path, cases: dict[str, Any]) -> None:
 
 def _report(path: Path, main: dict[str, Any], beta: float, beta_one: dict[str, Any] | None,
             path_name: str = "square", loop: LoopSpec = LoopSpec()) -> None:
-    square = path_name == "square"
+    square, paper_loop = path_name == "square", loop.ideal
+    comparable = square and paper_loop  # the paper's numbers are for the ideal loop and the square
     lines = ["# Reproduction of Ulrich & Sasiadek (2015), Figs. 1–4", "",
              f"Plant: SPEC §1 defaults; paper gains; reference model β = {beta:g}; dt = 1 ms, RK4 + Tustin.",
-             f"Loop: {loop.describe(1e-3)}" + ("" if loop.ideal else
+             f"Loop: {loop.describe(1e-3)}" + ("" if paper_loop else
                                                " (the paper's loop is ideal: its numbers do not apply)."),
              f"Path: {path_name}" + ("" if square else " (the paper flew the square: its numbers do not apply)."),
              "Overshoots are the exact SPEC §7 metric of each rollout (nothing fitted afterwards).", "",
              "| case | ours (m) | paper (m) | ours − paper (m) |", "|---|---|---|---|"]
     for _fig, controller, k, stem in PAPER_CASES:
         ours = main[stem][1]["corner_overshoots"]
-        paper = PAPER_OVERSHOOTS[controller][f"{k:.0f}"] if square else None
+        paper = PAPER_OVERSHOOTS[controller][f"{k:.0f}"] if comparable else None
         fmt = lambda v: ", ".join(f"{x:.3f}" for x in v)  # noqa: E731
         diff = fmt(np.subtract(ours, paper)) if paper else "—"
-        shown = fmt(paper) if paper else ("not printed" if square else "—")
+        shown = fmt(paper) if paper else ("not printed" if comparable else "—")
         lines.append(f"| {controller}, k = {k:.0f} | {fmt(ours) or 'no corners'} | {shown} | {diff} |")
     if beta_one is not None:
         lines += ["", "## Same cases with β = 1 (velocity feed-in)", "",

@@ -256,10 +256,10 @@ def test_tuning_members_on_a_noisy_loop_use_fixed_train_keys_and_fresh_held_out_
                                            "pos=1e-3", "--torque-limit", "30"])
     settings = tune.spec_from_args(args)
     loop = settings.loop
-    assert loop["noise_samples"] == 2 and loop["control_period"] == pytest.approx(2e-3)
+    assert loop.noise_samples == 2 and loop.spec.control_period == pytest.approx(2e-3)
     # One period of delay halves the sampled damping loop's limit: K_v h / J_m < 1, so K_v < 0.1 / 0.002 = 50.
     assert sampling_limit(0) == pytest.approx(2.0) and sampling_limit(1) == pytest.approx(1.0)
-    assert loop["k_v_sampling_limit"] == pytest.approx(50.0)
+    assert loop.k_v_sampling_limit == pytest.approx(50.0)
     start = stable_start(fj.paper_gains(), settings, fj.SimConfig(control_period=2e-3,
                                                                                             delay=1))
     np.testing.assert_allclose(start.k_v, [25.0, 25.0])

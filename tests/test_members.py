@@ -196,8 +196,9 @@ def test_an_ideal_loop_stage_goes_only_before_a_realistic_loop_and_auto_halves_t
     from tuning.run import ideal_stage_spec
 
     stage = ideal_stage_spec(spec)
-    assert pick(stage, "loop", "iterations", "ideal_first", "random_paths", "kv_floor", "guard_k") == (
-        None, 30, 0, 0, "auto", [90.0, 1260.0])
+    assert not stage.sampled and stage.loop.to_json() is None  # the ideal loop
+    assert pick(stage, "iterations", "ideal_first", "random_paths", "kv_floor", "guard_k") == (
+        30, 0, 0, "auto", [90.0, 1260.0])
     one = tune_spec(**loop, ideal_first="0")  # one stage: no tasks (as before the curriculum was the default)
     assert pick(one, "ideal_first", "iterations", "random_paths", "guard_k", "ideal_stage") == (
         0, 60, 0, [90.0, 1260.0], None)

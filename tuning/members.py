@@ -22,7 +22,7 @@ from fjsac_jax.trajectory import Trajectory, stack_trajectories
 from .evaluate import HeldOutSet, held_out_set
 
 if TYPE_CHECKING:
-    from .spec import TuneSpec
+    from .spec import TuneLoop, TuneSpec
 
 #: Guard members sit this far outside the train stiffness range (factors on its ends).
 GUARD_FACTORS = (0.6, 1.4)
@@ -165,7 +165,7 @@ def build_members(spec: TuneSpec, base: PlantParams | None = None, start=None) -
         tasks, validation, task_guards, random_guards = (_task_keys(loop, s, stream) for s, stream in (
             (tasks, TASK_KEY_STREAM), (validation, VALIDATION_KEY_STREAM), (task_guards, TASK_GUARD_KEY_STREAM),
             (random_guards, RANDOM_GUARD_KEY_STREAM)))
-        what += f", {loop['noise_samples']} noise key(s) per train member"
+        what += f", {loop.noise_samples} noise key(s) per train member"
     if pooled:
         what += (f", {spec.tasks.random_paths} random tasks a step drawn afresh from a pool of {spec.tasks.task_pool} "
                  "(a random path at a drawn plant each)")
@@ -303,26 +303,17 @@ def _random_guards(spec: TuneSpec, base: PlantParams, table: list[dict[str, Any]
     return task_scenario(labels, plants, spec.loss.duration, base)
 
 
-def _loop_settings(loop: dict[str, Any]):
-    """The traced settings every member of a sampled-loop run carries (the ideal ones where the loop has none)."""
-    from fjsac_jax.loop import LoopSpec, ideal_loop
-
-    settings = LoopSpec.from_json(loop).settings
-    return ideal_loop() if settings is None else settings
-
-
-def _task_keys(loop: dict[str, Any], tasks: Scenario | None, stream: int) -> Scenario | None:
+def _task_keys(loop: TuneLoop, tasks: Scenario | None, stream: int) -> Scenario | None:
     """The tasks on the run's loop, one noise key each from ``stream`` (fresh draws: no other member's)."""
     if tasks is None:
         return None
     import fjsac_jax as fj
     from fjsac_jax.loop import member_keys
 
-    settings = _loop_settings(loop)
-    return fj.with_loop(tasks, settings, member_keys(loop["seed"], scenario_size(tasks), stream))
+    return fj.with_loop(tasks, loop.spec.settings, member_keys(loop.seed, scenario_size(tasks), stream))
 
 
-def _on_loop(loop: dict[str, Any], train: Scenario, guards: Scenario | None, held):
+def _on_loop(loop: TuneLoop, train: Scenario, guards: Scenario | None, held):
     """Every member on the run's loop, each with its own keys.
 
     Each train member runs once per noise sample with fixed keys (common random numbers, so the loss is a
@@ -332,8 +323,7 @@ def _on_loop(loop: dict[str, Any], train: Scenario, guards: Scenario | None, hel
     import fjsac_jax as fj
     from fjsac_jax.loop import member_keys
 
-    settings = _loop_settings(loop)
-    seed, streams, n = loop["seed"], loop["key_streams"], scenario_size(train)
+    settings, seed, streams, n = loop.spec.settings, loop.seed, loop.key_streams, scenario_size(train)
     train = concat_scenarios([fj.with_loop(train, settings, member_keys(seed, n, stream))
                               for stream in streams["train"]])
     if guards is not None:

@@ -19,7 +19,18 @@ from fjsac_jax.paths import RANDOM, RANDOM_SHORTEST
 from fjsac_jax.stability import sampling_limit
 
 from .members import GUARD_FACTORS, TASK_GUARD_FACTORS, default_held_out_paths, held_out_stiffness, train_stiffness
-from .spec import DEFAULT_ITERATIONS, DEFAULT_LR, DT, LossSpec, MemberSpec, OptimiserSpec, ParamSpec, TaskSpec, TuneSpec
+from .spec import (
+    DEFAULT_ITERATIONS,
+    DEFAULT_LR,
+    DT,
+    LossSpec,
+    MemberSpec,
+    OptimiserSpec,
+    ParamSpec,
+    TaskSpec,
+    TuneLoop,
+    TuneSpec,
+)
 
 #: The stiffness range tuned for unless ``--k-range`` says otherwise [N·m/rad].
 DEFAULT_K_RANGE = (150.0, 900.0)
@@ -200,7 +211,7 @@ def spec_from_options(options: TuneOptions) -> TuneSpec:
     }
     settings.update(_uncertain_members(args))
     settings["loop"] = _loop_settings(args)
-    on_ideal = settings["loop"] is None  # the one question here: the rules below follow from it
+    on_ideal = settings["loop"].spec.ideal  # the one question here: the rules below follow from it
     settings["ideal_first"] = _ideal_first(args, settings, on_ideal)
     settings.update(_tasks(args, on_ideal or bool(settings["ideal_first"])))
     # The K_v floor is off where random tasks guard the other paths on the ideal loop; a sampled loop
@@ -358,26 +369,22 @@ def _check_budget(settings: dict[str, Any]) -> None:
         raise ValueError("--pareto must be >= 0")
 
 
-def _loop_settings(args: TuneOptions) -> dict[str, Any] | None:
-    """The sampled loop of the flags (:meth:`fjsac_jax.LoopSpec.to_json`) and its keys (None: the ideal loop)."""
+def _loop_settings(args: TuneOptions) -> TuneLoop:
+    """The loop of the flags and its keys (:class:`tuning.spec.TuneLoop`; on the ideal loop the keys go unused)."""
     loop, _ = loop_from_args(args, DT)
-    if loop.ideal:
-        if args.noise_samples is not None:
-            raise ValueError("--noise-samples needs a noisy loop (--noise or --disturbance)")
-        return None
     settings = loop.settings
-    noisy = settings is not None and any(float(getattr(settings, n)) > 0 for n in
-                                         ("noise_pos", "noise_vel", "noise_motor_vel", "disturbance"))
+    noisy = any(float(getattr(settings, n)) > 0 for n in ("noise_pos", "noise_vel", "noise_motor_vel", "disturbance"))
+    if args.noise_samples is not None and not noisy:
+        raise ValueError("--noise-samples needs a noisy loop (--noise or --disturbance)")
     samples = args.noise_samples if args.noise_samples is not None else (2 if noisy else 1)
     if samples < 1:
         raise ValueError(f"--noise-samples must be >= 1, got {samples}")
     h = loop.control_period or DT
     inertia = float(np.min(np.asarray(plant_from_option(args.plant).motor_inertias)))
-    return {**loop.to_json(), "noise_samples": samples,
-            # The start's K_v: at most half the sampled motor-damping loop's limit (see _stable_start).
-            "k_v_sampling_limit": sampling_limit(loop.delay) * inertia / h,
-            "seed": args.seed, "key_streams": {"train": [TRAIN_KEY_STREAM + i for i in range(samples)],
-                                               "guard": GUARD_KEY_STREAM, "held_out": HELD_OUT_KEY_STREAM}}
+    streams = {"train": [TRAIN_KEY_STREAM + i for i in range(samples)], "guard": GUARD_KEY_STREAM,
+               "held_out": HELD_OUT_KEY_STREAM}
+    # The start's K_v: at most half the sampled motor-damping loop's limit (see _stable_start).
+    return TuneLoop(loop, samples, args.seed, streams, sampling_limit(loop.delay) * inertia / h)
 
 
 def _kv_floor(text: str) -> str | float | None:

@@ -18,7 +18,7 @@ from fjsac_jax.options import plant_from_option
 from fjsac_jax.versions import versions
 
 from .losses import LossWeights
-from .spec import DT, TuneSpec, loop_of
+from .spec import DT, TuneLoop, TuneSpec
 
 
 def build_parametrization(spec: TuneSpec, init, base, dt: float):
@@ -69,7 +69,7 @@ def loss_definition(spec: TuneSpec, members, param, objective) -> dict[str, Any]
                             "kv_floor": spec.parametrisation.kv_floor, "log_bounds": [lower.tolist(), upper.tolist()]},
         "simulation": {"duration": spec.loss.duration, "save_every": spec.loss.save_every,
                        "beta": spec.loss.beta, "dt": DT},
-        "loop": spec.loop or "ideal (SPEC §6)",
+        "loop": spec.loop.to_json() or "ideal (SPEC §6)",
     }
 
 
@@ -183,8 +183,8 @@ def ideal_stage_spec(spec: TuneSpec) -> TuneSpec:
     It takes the fields ``spec.curriculum.ideal_stage`` sets (by default the tuned paths alone, the K_v floor
     and the plain guards).
     """
-    return spec.replace(loop=None, iterations=spec.curriculum.ideal_first, ideal_first=0, pareto=0, time_budget=None,
-                        ideal_stage=None, **(spec.curriculum.ideal_stage or {}))
+    return spec.replace(loop=TuneLoop(), iterations=spec.curriculum.ideal_first, ideal_first=0, pareto=0,
+                        time_budget=None, ideal_stage=None, **(spec.curriculum.ideal_stage or {}))
 
 
 def _ideal_stage(spec: TuneSpec, out: Path, resume: bool, started: float):
@@ -295,7 +295,7 @@ def stable_start(paper, spec: TuneSpec, config):
     """
     if config.control_every == 1 and not config.delay:  # the controller runs every step: no sampling limit
         return paper
-    k_v = np.minimum(np.broadcast_to(np.asarray(paper.k_v, float), (2,)), 0.5 * spec.loop["k_v_sampling_limit"])
+    k_v = np.minimum(np.broadcast_to(np.asarray(paper.k_v, float), (2,)), 0.5 * spec.loop.k_v_sampling_limit)
     return paper._replace(k_v=k_v)
 
 
@@ -337,11 +337,9 @@ def _loop_summary(spec: TuneSpec) -> dict[str, Any] | None:
     loop = spec.loop
     if not spec.sampled:
         return None
-
-    text = loop_of(spec).describe(DT)
-    return {**loop, "description": text,
+    return {**loop.to_json(), "description": loop.spec.describe(DT),
             "reference": "paper gains on the ideal loop (SPEC §6); tuned gains on this loop with fresh noise keys "
-                         f"(stream {loop['key_streams']['held_out']} of seed {loop['seed']})"}
+                         f"(stream {loop.key_streams['held_out']} of seed {loop.seed})"}
 
 
 def _plot(out: Path, spec: TuneSpec, members, evaluation, result, init, tuned, eval_config) -> None:

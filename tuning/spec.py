@@ -4,7 +4,7 @@ A spec holds the controller and six sections, each a frozen dataclass with its d
 it: the members the gains must hold on (:class:`MemberSpec`), the random tasks beside them
 (:class:`TaskSpec`), the loss (:class:`LossSpec`), the tuned gain entries and their bounds
 (:class:`ParamSpec`), the optimiser and its budget (:class:`OptimiserSpec`) and the curriculum
-(:class:`Curriculum`); the loop is ``loop`` (JSON-ready settings, None: the ideal loop).
+(:class:`Curriculum`); the loop is ``loop`` (:class:`TuneLoop`: the loop and its noise keys).
 :func:`tuning.run.tune` runs one; :func:`tuning.options.tune_spec` builds one from ``fjsac-tune``'s
 options with their defaults and checks every value.
 """
@@ -15,6 +15,7 @@ import dataclasses
 from typing import Any
 
 from fjsac_jax.config import SimConfig
+from fjsac_jax.loop import LoopSpec
 
 #: The integration step of every tune (SPEC §6; fjsac-tune has no --dt).
 DT = SimConfig().dt
@@ -186,6 +187,53 @@ _FLAT_ADDED = {"time_budget": None, "require": {}, "tie": [], "kv_floor": None, 
                "eval_samples": None, "samples": None}
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class TuneLoop:
+    """The loop a run tunes on and its noise keys; ``TuneLoop()`` is the ideal loop of SPEC §6.
+
+    Attributes:
+        spec: the loop (rate, delay, noise, disturbance, limits).
+        noise_samples: noise keys per train member (fixed: common random numbers).
+        seed: the seed of every member's keys.
+        key_streams: the key streams of the members: ``{"train": [one per sample], "guard": g, "held_out": h}``.
+        k_v_sampling_limit: the sampled motor-damping loop's K_v limit on the lighter motor [N·m·s/rad]
+            (the start takes half of it).
+    """
+
+    spec: LoopSpec = dataclasses.field(default_factory=LoopSpec)
+    noise_samples: int = 1
+    seed: int = 0
+    key_streams: dict[str, Any] | None = None
+    k_v_sampling_limit: float | None = None
+
+    def __eq__(self, other: object) -> bool:
+        """Equal where their JSON forms are."""
+        return isinstance(other, TuneLoop) and self.to_json() == other.to_json()
+
+    __hash__ = None
+
+    def to_json(self) -> dict[str, Any] | None:
+        """``run.json``'s ``loop``: the loop's fields (``LoopSpec.to_json``) and its keys' (None: the ideal loop)."""
+        if self.spec.ideal:
+            return None
+        return {**self.spec.to_json(), "noise_samples": self.noise_samples,
+                "k_v_sampling_limit": self.k_v_sampling_limit, "seed": self.seed, "key_streams": self.key_streams}
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any] | None) -> TuneLoop:
+        """The loop of :meth:`to_json`'s form (None: the ideal loop).
+
+        Raises:
+            ValueError: for a loop that is not a JSON object.
+        """
+        if data is None:
+            return cls()
+        if not isinstance(data, dict):
+            raise ValueError(f"settings loop must be a JSON object or null, got {type(data).__name__}")
+        return cls(LoopSpec.from_json(data), int(data.get("noise_samples", 1)), int(data.get("seed", 0)),
+                   data.get("key_streams"), data.get("k_v_sampling_limit"))
+
+
 @dataclasses.dataclass(frozen=True)
 class TuneSpec:
     """One tuning run, complete: the controller, the loop and the six sections.
@@ -197,7 +245,7 @@ class TuneSpec:
     Attributes:
         controller: ``"DSAC"`` or ``"DMSAC"``.
         seed: seed of the jitter, CMA-ES, the samples, the random tasks and the loop's keys.
-        loop: the sampled loop (settings, control period, delay, noise keys), None: the ideal loop.
+        loop: the loop and its noise keys (:class:`TuneLoop`; ``TuneLoop()``: the ideal loop).
         quick: the tiny run of the tests.
     """
 
@@ -209,12 +257,21 @@ class TuneSpec:
     parametrisation: ParamSpec = dataclasses.field(default_factory=ParamSpec)
     optimiser: OptimiserSpec = dataclasses.field(default_factory=OptimiserSpec)
     curriculum: Curriculum = dataclasses.field(default_factory=Curriculum)
-    loop: dict[str, Any] | None = None
+    loop: TuneLoop = dataclasses.field(default_factory=lambda: TuneLoop())
     quick: bool = False
+
+    def __post_init__(self) -> None:
+        """A loop given in its JSON form (or None, the ideal loop) is read into a :class:`TuneLoop`."""
+        if not isinstance(self.loop, TuneLoop):
+            object.__setattr__(self, "loop", TuneLoop.from_json(self.loop))
 
     def to_json(self) -> dict[str, Any]:
         """The JSON-ready settings (``run.json``'s ``settings``), one object per section."""
-        return dataclasses.asdict(self)
+        def part(name: str) -> Any:
+            value = getattr(self, name)
+            return value.to_json() if name == "loop" else dataclasses.asdict(value) if name in SECTIONS else value
+
+        return {f.name: part(f.name) for f in dataclasses.fields(self)}
 
     @classmethod
     def from_json(cls, data: Any) -> TuneSpec:
@@ -275,13 +332,12 @@ class TuneSpec:
     @property
     def sampled(self) -> bool:
         """Whether the run tunes on a sampled loop (``loop``), not on the ideal loop of SPEC §6."""
-        return self.loop is not None
+        return not self.loop.spec.ideal
 
     def sim_config(self) -> SimConfig:
         """The :class:`fjsac_jax.SimConfig` of the tuning loss (the loop's control period and delay included)."""
-        loop = self.loop or {}
         return SimConfig(duration=self.loss.duration, controller=self.controller, save_every=self.loss.save_every,
-                         beta=self.loss.beta, control_period=loop.get("control_period"), delay=loop.get("delay", 0))
+                         beta=self.loss.beta, control_period=self.loop.spec.control_period, delay=self.loop.spec.delay)
 
 
 def _default_weights() -> dict[str, float]:
@@ -299,10 +355,3 @@ def _flat(data: dict[str, Any]) -> dict[str, Any]:
     if unknown:
         raise ValueError(f"unknown settings {', '.join(unknown)}")
     return {**_FLAT_ADDED, **data}
-
-
-def loop_of(spec: TuneSpec):
-    """The :class:`~fjsac_jax.LoopSpec` of a run (the ideal loop's where it has none)."""
-    from fjsac_jax.loop import LoopSpec
-
-    return LoopSpec.from_json(spec.loop)
