@@ -316,6 +316,7 @@ def _select_motor(args, names, fit, base, run_log, method, trajectory):
     import fjsac_jax as fj
 
     from ..identify import motor_friction_iv, plant_with
+    from ..named import PARAMETERS
     from ..selection import Z_KEEP_MOTOR, wald_z
 
     candidates = _candidates(args, names, method, MOTOR_TERMS) if args.select in ("auto", "all") else []
@@ -329,7 +330,7 @@ def _select_motor(args, names, fit, base, run_log, method, trajectory):
         return names, fit
     tests, kept, values, errors = [], [], [], []
     for name in candidates:
-        j = int(name[-1]) - 1
+        (j,) = PARAMETERS[name].joints  # each candidate is one joint's
         value, se = float(estimate.values[j]), float(estimate.std_errors[j])
         z = wald_z(value, se)
         tests.append({"name": name, "value": value, "std_error": se, "z": z, "kept": z >= Z_KEEP_MOTOR})
