@@ -131,7 +131,7 @@ class LoopSpec:
     settings: LoopSettings = None  # type: ignore[assignment]  (filled in by __post_init__)
 
     def __post_init__(self) -> None:
-        """Absent settings are the ideal loop's; given ones are checked where concrete."""
+        """Absent settings (None) are the ideal loop's; given ones are checked when the loop is resolved."""
         object.__setattr__(self, "settings", settings_or_ideal(self.settings))
 
     def __eq__(self, other: object) -> bool:
