@@ -44,6 +44,9 @@ from jax.typing import ArrayLike
 
 from ._validate import is_traced
 
+#: How long a disturbance draw is held unless said otherwise [s].
+DISTURBANCE_TIME = 0.05
+
 
 class LoopSettings(NamedTuple):
     """The traced part of a realistic loop (a pytree; all zero and an infinite limit is the ideal loop)."""
@@ -61,7 +64,7 @@ def loop_settings(
     noise_vel: ArrayLike = 0.0,
     noise_motor_vel: ArrayLike = 0.0,
     disturbance: ArrayLike = 0.0,
-    disturbance_time: ArrayLike = 0.05,
+    disturbance_time: ArrayLike = DISTURBANCE_TIME,
     torque_limit: ArrayLike = math.inf,
 ) -> LoopSettings:
     """Loop settings, checked when concrete (the defaults are the ideal loop).
@@ -131,8 +134,13 @@ class LoopSpec:
     settings: LoopSettings = None  # type: ignore[assignment]  (filled in by __post_init__)
 
     def __post_init__(self) -> None:
-        """Absent settings (None) are the ideal loop's; given ones are checked when the loop is resolved."""
-        object.__setattr__(self, "settings", settings_or_ideal(self.settings))
+        """Absent settings (None) are the ideal loop's; given ones are checked when the loop is resolved.
+
+        The ideal loop's are host (NumPy) arrays, so that a ``LoopSpec()`` made at import time (a
+        default argument) does not start JAX's backend; a rollout casts them to its float type.
+        """
+        if self.settings is None:
+            object.__setattr__(self, "settings", _IDEAL_ON_HOST)
 
     def __eq__(self, other: object) -> bool:
         """Equal loops: the same rate, delay, command and settings' values (concrete ones)."""
@@ -207,6 +215,16 @@ class LoopSpec:
         settings = data.get("settings")
         return cls(data.get("control_period"), int(data.get("delay", 0)), bool(data.get("hold_command", False)),
                    None if settings is None else loop_settings(**settings))
+
+
+def _read_only(value) -> np.ndarray:
+    out = np.array(value, float)
+    out.flags.writeable = False
+    return out
+
+
+#: The ideal loop's settings as read-only NumPy arrays (what :func:`ideal_loop` holds, on the host).
+_IDEAL_ON_HOST = LoopSettings(*(_read_only(v) for v in (0.0, 0.0, 0.0, 0.0, DISTURBANCE_TIME, [math.inf, math.inf])))
 
 
 def steps_per_period(control_period: float | None, dt: float) -> int:
