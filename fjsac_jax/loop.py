@@ -202,9 +202,10 @@ class LoopSpec:
             "no torque limit" if limit is None else f"torque limit {list(limit)} N·m"])
 
     def to_json(self) -> dict[str, Any]:
-        """JSON-ready: ``settings`` (the :class:`LoopSettings` fields), ``control_period``, ``delay``."""
-        out = {"settings": {k: np.asarray(v).tolist() for k, v in self.settings._asdict().items()},
-               "control_period": self.control_period, "delay": self.delay}
+        """JSON-ready: ``settings`` (the :class:`LoopSettings` fields, null for none), ``control_period``, ``delay``."""
+        settings = None if is_ideal(self.settings) else {k: np.asarray(v).tolist()
+                                                         for k, v in self.settings._asdict().items()}
+        out = {"settings": settings, "control_period": self.control_period, "delay": self.delay}
         return {**out, "hold_command": True} if self.hold_command else out
 
     @classmethod
