@@ -70,6 +70,11 @@ MAX_REWEIGHTINGS = 3
 WINDOWS = (3.0, 6.0, 12.0, 24.0, 48.0)
 #: Blocks of the log [s] that the replay's standard errors take as independent.
 BLOCK_S = 4.0
+#: The motors' friction is read where the path's motor rate stays above this over the smoothing
+#: window [rad/s]: at a reversal the loop's noise and disturbance make the rate dither faster than
+#: a 100 Hz log shows, and the logged sign there overstates the friction's swing (a 1–2 % low
+#: estimate on a disturbed loop; ``docs/transmission.md``).
+REVERSAL_RATE = 0.05
 #: A parameter whose standard error exceeds this fraction of its value (or of 1 kg for the payload) is
 #: reported as not determined by the log.
 UNDETERMINED = 1.0
@@ -440,12 +445,12 @@ class FrictionEstimate(NamedTuple):
 
     values: np.ndarray  # (2,) F_c [N·m]
     std_errors: np.ndarray  # (2,) cluster-robust
-    instrument_correlation: np.ndarray  # (2,) of the instrument with the regressor
+    instrument_correlation: np.ndarray  # (2,) z·r / (|z| |r|) of the instrument and the regressor (no intercept)
     seconds: float
 
 
 def motor_friction_iv(plant: PlantParams, log: RunLog, trajectory: Trajectory, smoothing_s: float = 0.3,
-                      sign_window_s: float = 0.05) -> FrictionEstimate | None:
+                      sign_window_s: float = 0.05, reversal_rate: float = REVERSAL_RATE) -> FrictionEstimate | None:
     """Each motor's Coulomb friction F_c from the motor equation, with the desired path as the instrument.
 
     The motor side of SPEC §1b, ``J_m q̈_m − τ − τ_s = −F_c tanh(q̇_m / v_s) − B_m q̇_m + d``, is linear in F_c
@@ -456,7 +461,9 @@ def motor_friction_iv(plant: PlantParams, log: RunLog, trajectory: Trajectory, s
     inverse kinematics), follows the regressor's sign wherever the arm tracks the path and owes nothing
     to ``d``. The signals are the local cubic fit's of :func:`equation_error_start`; the regressor is
     the sign of a short-window rate (``sign_window_s``) put through the same smoothing as the equation's
-    other terms, since a friction that flips sign at a reversal is smoothed by it too. Standard errors are
+    other terms, since a friction that flips sign at a reversal is smoothed by it too. The samples whose
+    smoothing window holds a desired motor rate below ``reversal_rate`` (:data:`REVERSAL_RATE`) are left
+    out: the path's own reversals, chosen by the instrument, not by the noisy rate. Standard errors are
     cluster-robust over :data:`BLOCK_S` blocks. Returns None where the log lacks what it needs (as
     :func:`equation_error_start`), where the path gives no instrument (a motor it does not move) or
     where the signals are not finite.
@@ -487,17 +494,20 @@ def motor_friction_iv(plant: PlantParams, log: RunLog, trajectory: Trajectory, s
     if not (np.all(np.isfinite(instrument)) and np.all(np.isfinite(regressor)) and np.all(np.isfinite(force))):
         return None  # a path the arm cannot reach, or a log with gaps
     blocks = np.floor(np.asarray(log.t, float)[half:half + q.shape[0]] / BLOCK_S).astype(int)
+    # The slowest desired rate over each smoothed sample's window (the windows of the 'valid' smoothing).
+    slowest = np.lib.stride_tricks.sliding_window_view(np.abs(desired), len(value_row), axis=0).min(axis=-1)
     values, errors, corr = np.zeros(2), np.zeros(2), np.zeros(2)
     for j in range(2):
-        z, r, y = instrument[:, j], regressor[:, j], force[:, j]
+        keep = slowest[:, j] > reversal_rate
+        z, r, y, block = instrument[keep, j], regressor[keep, j], force[keep, j], blocks[keep]
         cross = float(z @ r)
         if abs(cross) <= 1e-9 * max(float(np.sqrt((z @ z) * (r @ r))), 1e-300):
             return None  # the path asks this motor for no motion: nothing to tell friction from
         values[j] = float(z @ y) / cross
         e = y - values[j] * r
-        scores = np.array([z[blocks == b] @ e[blocks == b] for b in np.unique(blocks)])
+        scores = np.array([z[block == b] @ e[block == b] for b in np.unique(block)])
         errors[j] = float(np.sqrt(np.sum(scores**2)) / abs(cross))
-        corr[j] = float(np.corrcoef(z, r)[0, 1])
+        corr[j] = cross / max(float(np.sqrt((z @ z) * (r @ r))), 1e-300)
     return FrictionEstimate(values, errors, corr, time.perf_counter() - t0)
 
 
