@@ -12,7 +12,7 @@ import numpy as np
 from jax.sharding import PartitionSpec
 
 from fjsac_jax.config import SimConfig
-from fjsac_jax.loop import is_ideal, settings_or_ideal
+from fjsac_jax.loop import as_loop
 from fjsac_jax.params import PlantParams, validate_plant
 from fjsac_jax.reference_model import reference_from_config
 from fjsac_jax.scenario import Scenario, as_scenario, concat_scenarios, scenario_size, take_members
@@ -121,8 +121,8 @@ def make_objective(
     """
     every, sizes = _all_members(plants, trajectory, guards, pool)
     n_train = sizes[0] + (pool.per_step if pool is not None else 0)
-    static = static_config(config, remat=remat, realistic=not is_ideal(settings_or_ideal(every.loop)),
-                           plant=every.plant)
+    _, _, realistic = as_loop(every.loop, config).resolve(config)
+    static = static_config(config, remat=remat, realistic=realistic, plant=every.plant)
     ref_model = reference_from_config(config)
     aggregation(jnp.zeros(n_train))  # validates
 
