@@ -71,16 +71,25 @@ def _periods(period_step, se: int, ce: int, skip_unrecorded: bool):
     records its first and runs the others in a ``fori_loop``, without rows.
     """
     def skipping(carry, part):
-        """The ideal loop's block: the first step recorded, the others run in a ``fori_loop``."""
-        t, u_m, _, _ = part
-        carry, row = period_step(carry, (t[:1], u_m[:1], None, None))
-        if se > 1:
-            def one(i, c):
-                pick = (jax.lax.dynamic_slice_in_dim(t, i, 1), jax.lax.dynamic_slice_in_dim(u_m, i, 1))
-                return period_step(c, pick + (None, None))[0]
+        """The ideal loop's block: its ``se`` steps in one ``fori_loop`` that keeps the first step's row.
 
-            carry = jax.lax.fori_loop(1, se, one, carry)
-        return carry, row
+        The step is traced once (not once for the recorded step and once for the others): half the
+        kernels XLA compiles for it, and for its transpose in a gradient.
+        """
+        t, u_m, _, _ = part
+        first = (t[:1], u_m[:1], None, None)
+        if se == 1:
+            return period_step(carry, first)
+
+        def one(i, state_row):
+            c, row = state_row
+            pick = (jax.lax.dynamic_slice_in_dim(t, i, 1), jax.lax.dynamic_slice_in_dim(u_m, i, 1))
+            c, new = period_step(c, pick + (None, None))
+            return c, jax.tree_util.tree_map(lambda a, b: jnp.where(i == 0, a, b), new, row)
+
+        shape = jax.eval_shape(lambda c: period_step(c, first)[1], carry)
+        empty = jax.tree_util.tree_map(lambda s: jnp.zeros(s.shape, s.dtype), shape)
+        return jax.lax.fori_loop(0, se, one, (carry, empty))
 
     def periods(carry, part):
         """Run the whole periods (then a partial one) of ``part``, steps starting on a control instant."""
