@@ -15,7 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .simulate import Rollout
-from .trajectory import Trajectory, corner_indices
+from .trajectory import Trajectory, corner_indices, count_at_most
 
 #: Length of the overshoot window after each corner [s] (SPEC §7).
 OVERSHOOT_WINDOW = 5.0
@@ -99,7 +99,7 @@ def path_projections(
     # t_n = n·dt may land a rounding error off a window edge (the end of the path sets the scale:
     # a padded path's last time is a rest far beyond it).
     eps = 1e-9 * (1.0 + jnp.max(jnp.where(jnp.concatenate([moving[:1], moving]), ts, 0.0)))
-    s = jnp.clip(jnp.searchsorted(ts, t + eps, side="right") - 1, 0, n_seg - 1)
+    s = jnp.clip(count_at_most(ts, t + eps) - 1, 0, n_seg - 1)
     in_side = (t >= ts[s] + SETTLE_TIME - eps) & (t < ts[s + 1] - eps) & moving[s]
     cross = _project(x_r, wp[s], normal[s])
     index = corner_indices(trajectory)
@@ -111,7 +111,7 @@ def path_projections(
         # An empty corner slot (index 0, padding) gets an infinite time: no row falls in its window.
         t_c = jnp.where(index > 0, ts[index], jnp.inf)
         window = jnp.where(index > 0, jnp.minimum(overshoot_window, ts[index + 1] - ts[index]), 0.0)
-        c = jnp.clip(jnp.searchsorted(t_c, t + eps, side="right") - 1, 0, n_corners - 1)
+        c = jnp.clip(count_at_most(t_c, t + eps) - 1, 0, n_corners - 1)
         in_window = (t >= t_c[c] - eps) & (t <= t_c[c] + window[c] + eps)
         corner = jnp.where(in_window, c, n_corners).astype(jnp.int32)
         points, arriving = wp[index], direction[index - 1]

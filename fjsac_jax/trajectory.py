@@ -252,6 +252,17 @@ def repeat_trajectory(trajectory: Trajectory, laps: int) -> Trajectory:
     return Trajectory(waypoints=all_wp, times=all_ts, corners=all_corners)
 
 
+#: Up to this many sorted times, :func:`count_at_most` compares with every one (one fused kernel);
+#: beyond, it searches (a while loop of several kernels, O(log n) a query). The same index either way.
+COMPARE_ALL_UP_TO = 64
+
+
+def count_at_most(times: jax.Array, t: jax.Array) -> jax.Array:
+    """How many of the nondecreasing ``times`` are ≤ ``t`` (``searchsorted(..., side="right")``)."""
+    method = "compare_all" if times.shape[-1] <= COMPARE_ALL_UP_TO else "scan"
+    return jnp.searchsorted(times, t, side="right", method=method)
+
+
 def desired_state(trajectory: Trajectory, t: jax.Array) -> tuple[jax.Array, jax.Array]:
     """Desired position and velocity ``(x_rd(t), ẋ_rd(t))``, each (2,).
 
@@ -260,7 +271,7 @@ def desired_state(trajectory: Trajectory, t: jax.Array) -> tuple[jax.Array, jax.
     velocity is zero.
     """
     wp, ts = trajectory.waypoints, trajectory.times
-    seg = jnp.clip(jnp.searchsorted(ts, t, side="right") - 1, 0, ts.shape[0] - 2)
+    seg = jnp.clip(count_at_most(ts, t) - 1, 0, ts.shape[0] - 2)
     p0, p1 = wp[seg], wp[seg + 1]
     vel = (p1 - p0) / (ts[seg + 1] - ts[seg])
     finished = t >= ts[-1]
