@@ -68,7 +68,7 @@ def _periods(period_step, se: int, ce: int, skip_unrecorded: bool):
     """``(carry, (t, u_m, ν, d)) -> (carry, rows)``: the periods of a run of steps, every ``se``-th row kept.
 
     With ``skip_unrecorded`` (the ideal loop: one step a period, no draws) a block of ``se`` steps
-    records its first and runs the others in a ``fori_loop``, without rows.
+    runs in one ``fori_loop`` that keeps only its first step's row.
     """
     def skipping(carry, part):
         """The ideal loop's block: its ``se`` steps in one ``fori_loop`` that keeps the first step's row.
