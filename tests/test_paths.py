@@ -3,6 +3,7 @@
 import json
 import math
 
+import jax
 import numpy as np
 import pytest
 
@@ -176,3 +177,19 @@ def test_a_random_path_refuses_a_horizon_too_short_for_two_corners():
         random_polyline(1, 10.0)
     with pytest.raises(ValueError, match="integer >= 0"):
         random_polyline(-3)
+
+
+@pytest.mark.parametrize("knots", [5, 64, 65, 300])
+def test_a_times_segment_count_equals_numpys_search_either_way_it_is_found(knots):
+    """``count_at_most`` compares with every time up to 64 and searches beyond: NumPy's count either way."""
+    from fjsac_jax.trajectory import COMPARE_ALL_UP_TO, count_at_most
+
+    rng = np.random.default_rng(knots)
+    times = np.cumsum(rng.uniform(0.0, 1.0, knots))
+    times[knots // 2] = times[knots // 2 - 1]  # a tie, as a rest's repeated time
+    times[-1] = np.inf  # an empty corner slot's time
+    queries = np.concatenate([times[:-1], times[:-1] - 1e-12, times[:-1] + 1e-12, [-1.0, 1e9],
+                              rng.uniform(-1.0, times[-2] + 1.0, 200)])
+    got = np.asarray(jax.jit(count_at_most)(times, queries))
+    np.testing.assert_array_equal(got, np.searchsorted(times, queries, side="right"))
+    assert (knots <= COMPARE_ALL_UP_TO) == (knots in (5, 64))
