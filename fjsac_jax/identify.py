@@ -500,14 +500,14 @@ def motor_friction_iv(plant: PlantParams, log: RunLog, trajectory: Trajectory, s
     for j in range(2):
         keep = slowest[:, j] > reversal_rate
         z, r, y, block = instrument[keep, j], regressor[keep, j], force[keep, j], blocks[keep]
-        cross = float(z @ r)
-        if abs(cross) <= 1e-9 * max(float(np.sqrt((z @ z) * (r @ r))), 1e-300):
+        cross, norms = float(z @ r), max(float(np.sqrt((z @ z) * (r @ r))), 1e-300)
+        if abs(cross) <= 1e-9 * norms:
             return None  # the path asks this motor for no motion: nothing to tell friction from
         values[j] = float(z @ y) / cross
         e = y - values[j] * r
         scores = np.array([z[block == b] @ e[block == b] for b in np.unique(block)])
         errors[j] = float(np.sqrt(np.sum(scores**2)) / abs(cross))
-        corr[j] = cross / max(float(np.sqrt((z @ z) * (r @ r))), 1e-300)
+        corr[j] = cross / norms
     return FrictionEstimate(values, errors, corr, time.perf_counter() - t0)
 
 
