@@ -198,7 +198,8 @@ def _measure_costs(objective, weights, members: int, chains: int = 4, repeats: i
     calls = {
         "forward": lambda: objective.loss_jit(theta, weights),
         "gradient": lambda: step(theta, adam_state, weights, np.asarray(0.1, theta.dtype)),
-        "population": lambda: update(state.thetas, state.opt_state, weights, np.full(chains, 0.1)),
+        "population": lambda: update(state.thetas, state.opt_state, weights, np.full(chains, 0.1), None,
+                                     objective.data),
     }
     seconds = {}
     for name, call in calls.items():

@@ -353,6 +353,12 @@ def test_random_tasks_the_start_diverges_on_are_replaced_by_further_draws():
     broken = [task for task in first if not holds(*task)]
     assert broken  # the case is a real one: the first draw has a task the start diverges on
     assert [task for task in first if task not in broken] == checked[: 4 - len(broken)]  # the rest kept, in order
+    # A tune checks them by running the start for its normalisers: it draws again there, the same tasks.
+    from tuning.run import start_objective
+
+    s, objective = start_objective(spec.replace(method="adam"))  # (no population update compiled ahead)
+    assert tasks(s.members.table) == checked
+    assert not np.any(objective.reference.diverged)
 
 
 

@@ -146,6 +146,23 @@ def test_quick_cli_run_lowers_loss_writes_files_and_resumes(tmp_path):
     assert hist2[4]["iteration"] == 4
 
 
+@pytest.mark.xdist_group("quick_tuning")  # the quick run's programs, compiled by the test above
+def test_the_first_steps_update_compiled_ahead_is_the_one_the_run_takes():
+    from fjsac_jax.compilation import count_compilations
+    from tuning.run import setup, start_objective, train_objective
+
+    spec = tune.spec_from_args(tune.build_parser().parse_args(["--quick", "--iterations", "2"]))
+    s, objective = start_objective(spec)
+    with count_compilations() as counts:
+        run = run_tuning(objective, spec.optimiser, seed=spec.seed, weights=LossWeights(**spec.loss.weights), io=QUIET)
+    assert counts["population_update"] == 0, dict(counts)  # compiled in its thread, before the run
+    plain = run_tuning(train_objective(spec, setup(spec)), spec.optimiser, seed=spec.seed,
+                       weights=LossWeights(**spec.loss.weights), io=QUIET)
+    assert [h["chain_loss"] for h in run.history] == [h["chain_loss"] for h in plain.history]
+    np.testing.assert_array_equal(run.best_theta, plain.best_theta)
+    assert s.members.table == setup(spec).members.table
+
+
 @pytest.fixture(scope="module")
 def wide_bounds_objective():
     """One member, bounds wide enough (span 1e4) for large steps to diverge; shared by both methods."""

@@ -31,9 +31,14 @@ class Objective:
     """Jitted loss of θ for a fixed train batch.
 
     Attributes:
-        loss: ``(theta, weights) -> (loss, (terms, member_losses))``.
+        loss: ``(theta, weights, draw=None) -> (loss, (terms, member_losses))``.
         value_and_grad: jitted ``jax.value_and_grad(loss, has_aux=True)``.
         reference: per-member :class:`LossTerms` of the starting gains (normalisers).
+        loss_with: ``(theta, weights, draw, data) -> loss`` as :attr:`loss`, with the members and their
+            normalisers as an argument (``data``), not constants: a program of it compiles on their
+            shapes alone (the population update does, and can start before the normalisers are known).
+        data: ``(members, reference, torque_scale)`` of :attr:`loss` (host arrays); without the
+            normalisers (``normalise=False``) the last two are their shapes (``jax.ShapeDtypeStruct``).
     """
 
     loss: Callable
@@ -46,10 +51,17 @@ class Objective:
     config: SimConfig
     cache: dict = dataclasses.field(default_factory=dict)  # compiled functions built on this objective
     pool: TaskPool | None = None  # tasks drawn afresh every step, or None (a fixed member set)
+    loss_with: Callable | None = None
+    data: tuple | None = None
+    static: object = None  # the rollout's static config (what shapes its program besides the data's shapes)
 
     def draw(self, step: int) -> np.ndarray | None:
         """Step ``step``'s draw from the task pool (the ``draw`` argument of :attr:`loss`), None without one."""
         return None if self.pool is None else self.pool.draw(step)
+
+
+class StartDiverges(ValueError):
+    """The starting gains diverge on a member of the loss (its normalisers would be meaningless)."""
 
 
 #: Stream of the task pool's draws (see :meth:`TaskPool.draw`).
@@ -94,6 +106,7 @@ def make_objective(
     guards: PlantParams | Scenario | None = None,
     pool: TaskPool | None = None,
     devices=None,
+    normalise: bool = True,
 ) -> Objective:
     """Build the objective over the train members ``plants`` (a plant batch, or a :class:`Scenario`).
 
@@ -115,6 +128,9 @@ def make_objective(
             tasks), or None.
         devices: devices the members are split over (all of ``jax.devices()`` by
             default; see :func:`fjsac_jax.use_cpu_cores` for one CPU device per core).
+        normalise: False skips running the starting gains (the normalisers): the objective then has
+            only :attr:`Objective.loss_with` and the shapes of its data, enough to compile a program
+            of it ahead (its ``loss`` and ``reference`` are None).
 
     The loss is ``aggregate(performance of train members) + Σ_all members penalty``:
     the constraints bind on every member, not only on the aggregate's tail.
@@ -131,26 +147,36 @@ def make_objective(
     # The members of one loss evaluation, and the batch they are run as (padded to the devices).
     loss_members = every if select is None else take_members(every, select(None))
     batch_terms = _batch_terms(parametrization, loss_members, static, ref_model, config, mesh)
-    all_terms = batch_terms if select is None else _batch_terms(parametrization, every, static, ref_model, config,
-                                                                mesh)
     padded_every = _pad_members(every, mesh.devices.size)
-    reference, torque_scale = _normalisers(all_terms, np.asarray(parametrization.init()), padded_every, sum(sizes))
-    drawn = _drawer(every, padded_every, reference, torque_scale, select, mesh.devices.size)
+    members = padded_every if select is None else every
+    loss_with = _loss(batch_terms, _drawer(select, mesh.devices.size), aggregation, n_train)
+    if not normalise:  # every loss term is one value a member, of the simulation's float type
+        term = jax.ShapeDtypeStruct((sum(sizes),), jnp.zeros((), config.dtype).dtype)
+        data = (members, LossTerms(*(term for _ in LossTerms._fields)), term)
+        return Objective(loss=None, value_and_grad=None, loss_jit=None, reference=None, torque_scale=None,
+                         num_train=n_train, parametrization=parametrization, config=config, pool=pool,
+                         loss_with=loss_with, data=data, static=static)
+    start_terms = _batch_terms(parametrization, every, static, ref_model, config, mesh, own_scale=True)
+    reference, torque_scale = _normalisers(start_terms, np.asarray(parametrization.init()), padded_every, sum(sizes))
+    data = (members, reference, torque_scale)
 
-    loss = _loss(batch_terms, drawn, aggregation, n_train)
+    def loss(theta, weights, draw=None):
+        return loss_with(theta, weights, draw, data)
+
     return Objective(loss=loss, value_and_grad=jax.jit(jax.value_and_grad(loss, has_aux=True)),
                      loss_jit=jax.jit(loss), reference=reference, torque_scale=torque_scale, num_train=n_train,
-                     parametrization=parametrization, config=config, pool=pool)
+                     parametrization=parametrization, config=config, pool=pool, loss_with=loss_with, data=data,
+                     static=static)
 
 
 def _loss(batch_terms, drawn, aggregation: Aggregation, n_train: int):
-    """``loss(theta, weights, draw=None)``: the train members' aggregate plus every member's penalty.
+    """``loss(theta, weights, draw, data)``: the train members' aggregate plus every member's penalty.
 
     Its aux is the members' loss terms and each member's share (performance for the train members,
     then the penalty of each).
     """
-    def loss(theta, weights: LossWeights, draw=None):
-        members_, ref, scale = drawn(draw)
+    def loss(theta, weights: LossWeights, draw, data):
+        members_, ref, scale = drawn(draw, data)
         terms = batch_terms(theta, members_, scale)
         perf = jax.vmap(performance_loss, in_axes=(0, 0, None))(terms, ref, weights)
         penalty = jax.vmap(constraint_penalty, in_axes=(0, 0, None))(terms, ref, weights)
@@ -174,34 +200,35 @@ def _all_members(plants, trajectory, guards, pool: TaskPool | None) -> tuple[Sce
     return concat_scenarios(parts), [scenario_size(p) for p in parts]
 
 
-def _normalisers(all_terms, theta0: np.ndarray, every: Scenario, n_members: int):
-    """Every member's terms at the start (the normalisers) and its peak torque there (the torque scale)."""
-    terms_jit = jax.jit(all_terms)
-    # Host arrays in both calls: a device output (sharded by shard_map) as the second call's
-    # input would compile the function again.
-    first = terms_jit(theta0, every, np.ones(n_members, theta0.dtype))
-    torque_scale = np.asarray(first.peak_torque)  # soft peak ≈ hard peak: a fine relative scale
-    reference = jax.tree_util.tree_map(np.asarray, terms_jit(theta0, every, torque_scale))
-    if bool(jnp.any(reference.diverged > 0)):
-        raise ValueError("the starting gains diverge on a train or guard member; start from stable gains")
+def _normalisers(start_terms, theta0: np.ndarray, every: Scenario, n_members: int):
+    """Every member's terms at the start (the normalisers) and its peak torque there (the torque scale).
+
+    ``start_terms`` runs each member once and scores its soft peak torque on the scale of that
+    run's own peak (:func:`_batch_terms` with ``own_scale``).
+    """
+    # Host arrays in: a device output (sharded by shard_map) as an input would compile it again.
+    terms, torque_scale = jax.jit(start_terms)(theta0, every, np.ones(n_members, theta0.dtype))
+    reference, torque_scale = jax.tree_util.tree_map(np.asarray, terms), np.asarray(torque_scale)
+    if bool(np.any(reference.diverged > 0)):
+        raise StartDiverges("the starting gains diverge on a train or guard member; start from stable gains")
     return reference, torque_scale
 
 
-def _drawer(every: Scenario, padded_every: Scenario, reference: LossTerms, torque_scale: np.ndarray, select,
-            n_dev: int):
-    """``drawn(draw)``: the members (padded to the devices), normalisers and torque scales of one evaluation."""
+def _drawer(select, n_dev: int):
+    """``drawn(draw, data)``: the members (padded to the devices), normalisers and torque scales of one evaluation.
+
+    ``data`` is :attr:`Objective.data`: without a pool the members are already padded and all of them
+    evaluate; with one, every member is in it and ``select`` picks the evaluation's (``draw=None``:
+    the first tasks).
+    """
     if select is None:
-        return lambda draw: (padded_every, reference, torque_scale)
-    first = select(None)
-    fixed = (_pad_members(take_members(every, first), n_dev),
-             jax.tree_util.tree_map(lambda a: a[first], reference), torque_scale[first])
-    n_loss = len(first)
+        return lambda draw, data: data
+    n_loss = len(select(None))
     padded = -(-n_loss // n_dev) * n_dev
 
-    def drawn(draw):
-        if draw is None:
-            return fixed
-        index = select(jnp.asarray(draw))
+    def drawn(draw, data):
+        every, reference, torque_scale = data
+        index = select(None) if draw is None else select(jnp.asarray(draw))
         batch = jnp.concatenate([index, jnp.repeat(index[-1:], padded - n_loss)])
         take = functools.partial(jnp.take, axis=0)
         return _gather(every, batch), jax.tree_util.tree_map(lambda a: take(a, index), reference), take(
@@ -252,8 +279,14 @@ def _pad_members(every: Scenario, n_dev: int) -> Scenario:
     return every
 
 
-def _batch_terms(parametrization: GainParametrization, every: Scenario, static, ref_model, config: SimConfig, mesh):
-    """``batch_terms(theta, members, torque_scale)``: every member's loss terms, the members split over ``mesh``."""
+def _batch_terms(parametrization: GainParametrization, every: Scenario, static, ref_model, config: SimConfig, mesh,
+                 own_scale: bool = False):
+    """``batch_terms(theta, members, torque_scale)``: every member's loss terms, the members split over ``mesh``.
+
+    ``own_scale``: the terms with each member's soft peak torque scored on the scale of its own soft
+    peak at ``torque_scale`` (the start's normalisers: one run, not one to find the scale and another
+    to score it), and that peak: ``(terms, peak)``.
+    """
     n_members = scenario_size(every)
     n_dev = mesh.devices.size
     padded = -(-n_members // n_dev) * n_dev
@@ -263,7 +296,10 @@ def _batch_terms(parametrization: GainParametrization, every: Scenario, static, 
         system = System(members_.plant, gains, ref_model, members_.trajectory, config.dt, config.divergence_bound,
                         members_.loop)
         r = rollout_batch(system, static, key=members_.key)
-        return jax.vmap(loss_terms)(r, torque_scale_)
+        terms = jax.vmap(loss_terms)(r, torque_scale_)
+        if own_scale:
+            return jax.vmap(loss_terms)(r, terms.peak_torque), terms.peak_torque
+        return terms
 
     if n_dev > 1:
         # Members are independent: each device runs its share (one CPU device per core, or
@@ -281,7 +317,7 @@ def _batch_terms(parametrization: GainParametrization, every: Scenario, static, 
     def batch_terms(theta, members_, torque_scale):
         ts = jnp.broadcast_to(torque_scale, (n_members,))
         ts = jnp.concatenate([ts, jnp.repeat(ts[-1:], padded - n_members)])
-        terms = local_terms(parametrization.to_gains(theta), members_, ts)
-        return jax.tree_util.tree_map(lambda a: a[:n_members], terms)
+        out = local_terms(parametrization.to_gains(theta), members_, ts)
+        return jax.tree_util.tree_map(lambda a: a[:n_members], out)
 
     return batch_terms

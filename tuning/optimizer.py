@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import os
+import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -421,7 +422,7 @@ class _PopulationLoop(_Loop):
         factor = schedule_factor(self.fraction(), self.warmup())
         steps = (state.lrs * factor).astype(state.thetas.dtype)
         new, new_opt, loss, aux, gnorm = _host(self.update(state.thetas, state.opt_state, self.weights, steps,
-                                                           self.objective.draw(it)))
+                                                           self.objective.draw(it), self.objective.data))
         diverged = np.asarray(aux[0].diverged).max(axis=1) > 0
         bad = _invalid(loss, diverged, self.best_loss)
         self.evaluations += len(bad)
@@ -649,6 +650,86 @@ def population_update(objective: Objective, chains: int):
         optimizer = pop.make_optimizer()
         objective.cache[key] = (optimizer, pop.make_population_update(objective, optimizer))
     return objective.cache[key]
+
+
+class UpdateAhead:
+    """The population method's update compiled in a thread, for an objective not yet built.
+
+    :func:`compile_ahead` starts it from an objective of the same members' shapes whose normalisers
+    are not computed (``make_objective(..., normalise=False)``); :meth:`install` hands it to the
+    objective that is then built, so its first step finds the program compiled. The update's data
+    (members, normalisers) is an argument of the program, so the two objectives' values may differ;
+    where the shapes or the rollout's static config do, the update compiles as it would have.
+    """
+
+    def __init__(self, objective: Objective, chains: int, args: tuple):
+        self.chains, self.static, self.num_train = chains, objective.static, objective.num_train
+        self._jitted = population_update(objective, chains)[1]
+        self._result: list = []
+        self.lowered = threading.Event()  # set once tracing is over (what remains, XLA's compile, frees the GIL)
+        self._thread = threading.Thread(target=self._compile, args=(args,), daemon=True, name="fjsac-compile")
+        self._thread.start()
+
+    def _compile(self, args) -> None:
+        try:
+            lowered = self._jitted.trace(*args).lower()
+            self.lowered.set()
+            self._result.append(lowered.compile())
+        except Exception as exc:  # noqa: BLE001  (the first step then compiles as usual, and reports it)
+            self._result.append(exc)
+        finally:
+            self.lowered.set()
+
+    def install(self, objective: Objective) -> bool:
+        """Give ``objective`` the compiled update (False, and nothing changed, where it is not its program)."""
+        if objective.static != self.static or objective.num_train != self.num_train:
+            return False
+        optimizer, jitted = population_update(objective, self.chains)
+        objective.cache[("population", self.chains)] = (optimizer, _Prepared(self, jitted))
+        return True
+
+    def compiled(self):
+        """The compiled program (waiting for it), or None where compiling it failed."""
+        self._thread.join()
+        result = self._result[0]
+        return None if isinstance(result, Exception) else result
+
+
+class _Prepared:
+    """A jitted update that runs the program compiled ahead while its arguments' types are that program's."""
+
+    def __init__(self, ahead: UpdateAhead, jitted: Callable):
+        self._ahead, self._jitted, self._compiled = ahead, jitted, None
+
+    def __call__(self, *args):
+        if self._ahead is not None:
+            self._compiled, self._ahead = self._ahead.compiled(), None
+        if self._compiled is not None:
+            try:
+                return self._compiled(*args)
+            except TypeError:  # other shapes or types than those it was compiled for: the jit compiles them
+                self._compiled = None
+        return self._jitted(*args)
+
+
+def compile_ahead(objective: Objective, optimiser: OptimiserSpec, seed: int,
+                  weights: LossWeights) -> UpdateAhead | None:
+    """Start compiling, in a thread, the update a run of ``optimiser`` on ``objective`` takes first.
+
+    ``objective`` may lack its normalisers (``make_objective(..., normalise=False)``): the program
+    depends on their shapes alone. Only the population method's update takes its data as an
+    argument; for the other methods None.
+    """
+    if optimiser.method != "population" or objective.data is None:
+        return None
+    runner = _make_runner(objective, optimiser, seed, weights, None, False)
+    state = runner.state
+    steps = (state.lrs * 0.0).astype(state.thetas.dtype)
+    data = objective.data
+    shapes = (data[0], *(jax.tree_util.tree_map(lambda a: jax.ShapeDtypeStruct(np.shape(a), a.dtype), d)
+                          for d in data[1:]))
+    return UpdateAhead(objective, runner.chains, (state.thetas, state.opt_state, runner.weights, steps,
+                                                  objective.draw(0), shapes))
 
 
 def adam_update(objective: Objective):

@@ -54,17 +54,18 @@ def make_optimizer() -> optax.GradientTransformation:
 
 
 def make_population_update(objective: Objective, optimizer: optax.GradientTransformation):
-    """Jitted ``(thetas, opt_state, weights, step_sizes, draw) -> (thetas', opt_state', loss, aux, |g|)``.
+    """Jitted ``(thetas, opt_state, weights, step_sizes, draw, data) -> (thetas', opt_state', loss, aux, |g|)``.
 
     Evaluates the loss and gradient of every chain at ``thetas`` (vmapped; every chain on the same
     ``draw`` of a task pool, None without one) and takes one projected Adam step per chain with its
-    own step size.
+    own step size. ``data`` is the objective's :attr:`~tuning.objective.Objective.data` (an argument,
+    so the program compiles on its shapes alone: :func:`tuning.optimizer.compile_ahead`).
     """
     param = objective.parametrization
-    value_and_grad = jax.value_and_grad(objective.loss, has_aux=True)
+    value_and_grad = jax.value_and_grad(objective.loss_with, has_aux=True)
 
-    def population_update(thetas, opt_state, weights, step_sizes, draw=None):
-        (loss, aux), grads = jax.vmap(value_and_grad, in_axes=(0, None, None))(thetas, weights, draw)
+    def population_update(thetas, opt_state, weights, step_sizes, draw, data):
+        (loss, aux), grads = jax.vmap(value_and_grad, in_axes=(0, None, None, None))(thetas, weights, draw, data)
         grads = jnp.where(jnp.isfinite(grads), grads, 0.0)
         updates, new_state = jax.vmap(optimizer.update)(grads, opt_state, thetas)
         new = jax.vmap(param.project)(thetas - step_sizes[:, None] * updates)

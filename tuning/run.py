@@ -84,11 +84,13 @@ class TuneSetup(NamedTuple):
     members: Any  # Members: train, guards, held out
 
 
-def setup(spec: TuneSpec, start=None) -> TuneSetup:
+def setup(spec: TuneSpec, start=None, check: bool = True) -> TuneSetup:
     """The config, arm, start, parametrisation and members of ``spec`` (shared by :func:`tune` and fjsac-compare).
 
     ``start``: gains to start from instead of the paper's (or ``--init-gains``), which stay the
-    reference the held-out check compares with (the curriculum's second stage).
+    reference the held-out check compares with (the curriculum's second stage). ``check=False``
+    keeps the random tasks as first drawn, even where the start diverges on them (members of the
+    right shapes, for a program compiled ahead).
     """
     from .members import build_members
 
@@ -97,7 +99,7 @@ def setup(spec: TuneSpec, start=None) -> TuneSetup:
     paper = _start_gains(spec)
     init = stable_start(paper if start is None else start, spec, config)
     param = build_parametrization(spec, init, base, config.dt)
-    return TuneSetup(config, base, paper, init, param, build_members(spec, base, init))
+    return TuneSetup(config, base, paper, init, param, build_members(spec, base, init if check else None))
 
 
 class TuneOutcome(NamedTuple):
@@ -127,12 +129,15 @@ def tune(spec: TuneSpec, out: str | Path, resume: bool = False, started: float |
 
     out = Path(out)
     started = time.perf_counter() if started is None else started
-    s = setup(spec, _ideal_stage(spec, out, resume, started) if spec.curriculum.ideal_first else None)
-    method, steps = spec.optimiser.method, spec.optimiser.iterations
-    print(f"fjsac-tune: {spec.controller}, {s.param.size} free gains, {s.members.description}, method "
-          f"{method}, {steps} {'generations' if method == 'cmaes' else 'iterations'} -> {out}", file=sys.stderr)
+    start = _ideal_stage(spec, out, resume, started) if spec.curriculum.ideal_first else None
     t0 = time.perf_counter()
-    objective = train_objective(spec, s)
+    method, steps = spec.optimiser.method, spec.optimiser.iterations
+
+    def announce(s: TuneSetup) -> None:
+        print(f"fjsac-tune: {spec.controller}, {s.param.size} free gains, {s.members.description}, method "
+              f"{method}, {steps} {'generations' if method == 'cmaes' else 'iterations'} -> {out}", file=sys.stderr)
+
+    s, objective = start_objective(spec, start, announce)
     out.mkdir(parents=True, exist_ok=True)
     arm = {"file": spec.members.plant, "values": fj.plant_to_dict(s.base)}
     write_json_atomic(out / "run.json", {"settings": spec.to_json(), "plant": arm,
@@ -162,15 +167,53 @@ def write_report(outcome: TuneOutcome) -> None:
           s.config.replace(save_every=1))
 
 
-def train_objective(spec: TuneSpec, s: TuneSetup):
-    """The loss of ``spec`` over its train and guard members (and its task pool, drawn afresh every step)."""
+def train_objective(spec: TuneSpec, s: TuneSetup, normalise: bool = True):
+    """The loss of ``spec`` over its train and guard members (and its task pool, drawn afresh every step).
+
+    ``normalise=False``: without running the start (no normalisers), for a program compiled ahead.
+    """
     from .objective import TaskPool, make_objective
 
     pool = None if s.members.pool is None else TaskPool(*s.members.pool, per_step=spec.tasks.random_paths,
                                                         seed=spec.seed)
     loss = spec.loss
     return make_objective(s.param, s.members.train, s.config, aggregation=loss.aggregation(), guards=s.members.guards,
-                          pool=pool)
+                          pool=pool, normalise=normalise)
+
+
+
+def start_objective(spec: TuneSpec, start=None, announce=None) -> tuple[TuneSetup, Any]:
+    """:func:`setup` and :func:`train_objective` of ``spec``, the first step's update compiling meanwhile.
+
+    The population update takes the members and their normalisers as arguments, so it compiles on
+    their shapes alone, in a thread, while the start runs for the normalisers. On the ideal loop
+    without validation tasks the random tasks are not checked by a run of their own: the normalisers
+    run the start on every train and guard member, the random tasks and their guard copies
+    among them, and only where it diverges there are the tasks drawn again, as the check would have
+    (the same members either way: both runs are the same deterministic simulation). ``announce(setup)``
+    is called once the members are known, before the start runs.
+    """
+    from .objective import StartDiverges
+    from .optimizer import compile_ahead
+
+    deferred = not spec.sampled and not spec.tasks.validation_tasks
+    s = setup(spec, start, check=not deferred)
+    if announce is not None:
+        announce(s)
+    ahead = compile_ahead(train_objective(spec, s, normalise=False), spec.optimiser, spec.seed,
+                          LossWeights(**spec.loss.weights))
+    if ahead is not None:  # its tracing first (Python, one thread at a time), then the start's run beside its compile
+        ahead.lowered.wait()
+    try:
+        objective = train_objective(spec, s)
+    except StartDiverges:
+        if not deferred:
+            raise
+        s = setup(spec, start)  # the random tasks the start diverges on replaced by further draws
+        objective = train_objective(spec, s)
+    if ahead is not None:
+        ahead.install(objective)
+    return s, objective
 
 
 #: The folder (under the run's) of the curriculum's ideal-loop stage.
@@ -196,9 +239,8 @@ def _ideal_stage(spec: TuneSpec, out: Path, resume: bool, started: float):
 
     stage = ideal_stage_spec(spec)
     folder = out / IDEAL_STAGE
-    s = setup(stage)
     print(f"fjsac-tune: stage 1 of 2, the ideal loop, {stage.optimiser.iterations} steps -> {folder}", file=sys.stderr)
-    objective = train_objective(stage, s)
+    s, objective = start_objective(stage)
     folder.mkdir(parents=True, exist_ok=True)
     result, _ = _optimise(stage, s, objective, folder, resume and (folder / CHECKPOINT_NAME).exists(), started)
     print("fjsac-tune: stage 2 of 2, the stated loop, from the ideal stage's gains", file=sys.stderr)
