@@ -55,7 +55,15 @@ import numpy as np
 from .dynamics import inverse_kinematics, kinematic_terms, plant_derivative
 from .identify import cluster_covariance, plant_with, savitzky_golay
 from .logs import RunLog
-from .named import PARAMETERS, from_internal, internal_lower, internal_slope, sets_losses, to_internal
+from .named import (
+    PARAMETERS,
+    from_internal,
+    internal_lower,
+    internal_slope,
+    physical_value,
+    sets_losses,
+    to_internal,
+)
 from .params import PlantParams, is_lossless, validate_plant
 
 #: Window length [s]: several periods of the joint oscillations, short enough that a window's drift
@@ -240,31 +248,53 @@ class ShootingProblem(NamedTuple):
     drive_tangent: Callable  # (u, delta, (B, *drive) input changes) -> (B, G, S, C) the predictions' changes
 
 
-def make_shooting_problem(base: PlantParams, names: list[str], windows: Windows, dt: float) -> ShootingProblem:
+def make_shooting_problem(base: PlantParams, names: list[str], windows: Windows, dt: float,
+                          program: list[str] | None = None) -> ShootingProblem:
     """The windows' predictions and their forward-mode Jacobian for this log.
 
-    The compiled programs depend only on the fitted names, the columns, the subsystem and
-    the windows' shapes, so logs of one shape share them.
+    The compiled programs depend only on the parameters they take, the columns, the subsystem and
+    the windows' shapes, so logs of one shape share them. ``program`` (a superset of ``names``):
+    the programs take these parameters, those not in ``names`` held at ``base``'s values, so fits
+    of different subsets of it (a term selection's) share one program, and each gives what a
+    program of its own names would (a term held at 0 adds exact zeros).
 
     Raises:
-        ValueError: for a parameter the subsystem does not determine.
+        ValueError: for a parameter the subsystem does not determine, or ``names`` not in ``program``.
     """
     names = list(names)
-    check_subsystem(windows.subsystem, names)
+    program = names if program is None else list(program)
+    if not set(names) <= set(program):
+        raise ValueError(f"the fitted parameters {names} are not all among the program's {program}")
+    check_subsystem(windows.subsystem, program)
     base = validate_plant(base)
-    static = (tuple(names), tuple(windows.columns), windows.subsystem, sets_losses(names) or not is_lossless(base))
+    static = (tuple(program), tuple(windows.columns), windows.subsystem,
+              sets_losses(program) or not is_lossless(base))
     dtype = jnp.zeros(()).dtype
     data = (jax.tree_util.tree_map(lambda v: jnp.asarray(v, dtype), base), jnp.asarray(windows.start, dtype),
             jnp.asarray(windows.drive, dtype), jnp.asarray(dt, dtype))
+    free = np.asarray([program.index(n) for n in names], int)
+    others = [n for n in program if n not in names]
+    held = np.zeros(len(program))
+    held[[program.index(n) for n in others]] = to_internal(others, [physical_value(base, n) for n in others])
+
+    whole = names == program
+
+    def full(u):  # the program's parameters: the fitted ones from u, the rest at the base's values
+        if whole:
+            return u
+        values = held.copy()
+        values[free] = np.asarray(u, float)
+        return values
 
     def predict(u, delta):
-        return _predict(static, u, delta, *data)
+        return _predict(static, full(u), delta, *data)
 
     def jacobian(u, delta):
-        return _jacobian(static, u, delta, *data)
+        value, du, dd = _jacobian(static, full(u), delta, *data)
+        return value, (du if whole else np.asarray(du)[..., free]), dd
 
     def drive_tangent(u, delta, changes):
-        return _drive_tangent(static, u, delta, *data, jnp.asarray(changes, dtype))
+        return _drive_tangent(static, full(u), delta, *data, jnp.asarray(changes, dtype))
 
     return ShootingProblem(names, base, windows, predict, jacobian, drive_tangent)
 

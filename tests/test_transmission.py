@@ -181,6 +181,32 @@ def test_the_default_fit_finds_the_arms_terms_and_no_others(lossy_log):
     assert "Transmission terms tested" in (out / "identification.md").read_text()
 
 
+def test_a_larger_program_holds_the_other_terms_at_the_arms_values_and_gives_the_fits_own_slopes(lossy_log):
+    # The term selection fits subsets of its candidates on one compiled program (the dropped terms held at the
+    # arm's values): each fit must be the one a program of its own names gives.
+    from fjsac_jax.logs import RunLog, load_log
+    from fjsac_jax.shooting import make_shooting_problem, make_windows
+
+    whole = load_log(lossy_log / "run.csv")
+    rows = whole.t <= 8.0
+    log = RunLog(whole.t[rows], {c: v[rows] for c, v in whole.columns.items()}, "")
+    arm = fj.default_plant(list(K))._replace(joint_damping=np.array([0.0, 0.9]))  # a held term that is not 0
+    windows = make_windows(arm, log, 1e-3)
+    names = ["k1", "k2", "joint_damping1"]
+    own = make_shooting_problem(arm, names, windows, 1e-3)
+    shared = make_shooting_problem(arm, names, windows, 1e-3, ["k1", "payload", "joint_damping1", "k2",
+                                                               "joint_damping2"])
+    u = named.to_internal(names, [420.0, 550.0, 0.5])
+    delta = np.random.default_rng(3).standard_normal(windows.start.shape)
+    for got, want in zip(shared.jacobian(u, delta), own.jacobian(u, delta), strict=True):  # the fit's inputs
+        np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-10, atol=1e-12)
+    changes = 1e-4 * np.random.default_rng(4).standard_normal((2,) + windows.drive.shape)
+    np.testing.assert_allclose(np.asarray(shared.drive_tangent(u, delta, changes)),
+                               np.asarray(own.drive_tangent(u, delta, changes)), rtol=1e-10, atol=1e-14)
+    with pytest.raises(ValueError, match="not all among"):
+        make_shooting_problem(arm, names, windows, 1e-3, ["k1", "k2"])
+
+
 @pytest.mark.parametrize("friction", [0.0, 0.9])
 def test_the_motors_friction_is_not_a_disturbance_taken_for_it(friction, tmp_path):
     # A loop with a disturbance at the motors (0.5 N·m held 50 ms): the feedback puts it into the motor rate, so

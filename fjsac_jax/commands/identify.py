@@ -286,7 +286,7 @@ def _shooter(args, base, run_log, first, tested):
 
     def shoot(fitted, begin):
         values = np.asarray([begin.get(n, started[n]) for n in fitted])
-        result = _fit_shooting(args, fitted, base, run_log, first._replace(values=values))
+        result = _fit_shooting(args, fitted, base, run_log, first._replace(values=values), program=tested)
         return SimpleNamespace(values=result["values"], std_errors=result["std_errors"], full=result)
 
     return shoot
@@ -420,7 +420,12 @@ def _fit(args, method, names, base, run, first) -> dict[str, Any]:
                      "start": start_sim, "fitted": sim}}
 
 
-def _fit_shooting(args, names, base, run_log, first) -> dict[str, Any]:
+def _fit_shooting(args, names, base, run_log, first, program=None) -> dict[str, Any]:
+    """Multiple shooting of ``names`` (the fit as one dict).
+
+    ``program``: the parameters its compiled programs take (a selection's every candidate, so that
+    its fits of fewer share them), the others held at ``base``'s values.
+    """
     from ..identify import UNDETERMINED, to_internal
     from ..named import undetermined
     from ..shooting import fit_shooting, make_shooting_problem, make_windows
@@ -429,7 +434,7 @@ def _fit_shooting(args, names, base, run_log, first) -> dict[str, Any]:
     hold = sub == "arm" and args.control_rate is not None and float(np.median(np.diff(run_log.t))) <= \
         1.0 / args.control_rate + 1e-9
     windows = make_windows(base, run_log, 1e-3, args.window, sub, hold)
-    problem = make_shooting_problem(base, names, windows, 1e-3)
+    problem = make_shooting_problem(base, names, windows, 1e-3, program)
     result = fit_shooting(problem, first.values, progress=log)
     size = windows.measured.shape[1]
     loose = undetermined(names, result.values, result.std_errors, UNDETERMINED)
