@@ -163,6 +163,22 @@ def test_the_first_steps_update_compiled_ahead_is_the_one_the_run_takes():
     assert s.members.table == setup(spec).members.table
 
 
+def test_a_start_that_diverges_ends_the_command_with_one_line_while_the_update_was_compiling(tmp_path):
+    # The first step's update compiles in a thread from the start, and the error comes while it does: the command
+    # still ends with the error's one line and exit code (the process waits for the compile), nothing written.
+    import subprocess
+    import sys
+
+    out = tmp_path / "tune"
+    done = subprocess.run([sys.executable, "-m", "fjsac_jax.commands.tune", "--k-range", "2.7:3.7", "--train-points",
+                           "2", "--guard-k", "none", "--random-paths", "0", "--eval-path", "none", "--chains", "2",
+                           "--out", str(out)], capture_output=True, text=True, timeout=600)
+    assert done.returncode == 2, done.stderr[-2000:]
+    assert done.stderr.strip().splitlines()[-1] == ("fjsac-tune: error: the starting gains diverge on a train or "
+                                                    "guard member; start from stable gains")
+    assert not out.exists()
+
+
 @pytest.fixture(scope="module")
 def wide_bounds_objective():
     """One member, bounds wide enough (span 1e4) for large steps to diverge; shared by both methods."""

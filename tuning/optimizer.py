@@ -667,7 +667,9 @@ class UpdateAhead:
         self._jitted = population_update(objective, chains)[1]
         self._result: list = []
         self.lowered = threading.Event()  # set once tracing is over (what remains, XLA's compile, frees the GIL)
-        self._thread = threading.Thread(target=self._compile, args=(args,), daemon=True, name="fjsac-compile")
+        # Not a daemon: a process that ends (an error, Ctrl-C) waits for XLA's compile to return, which
+        # aborts the process when it is torn down under it.
+        self._thread = threading.Thread(target=self._compile, args=(args,), daemon=False, name="fjsac-compile")
         self._thread.start()
 
     def _compile(self, args) -> None:

@@ -181,7 +181,6 @@ def train_objective(spec: TuneSpec, s: TuneSetup, normalise: bool = True):
                           pool=pool, normalise=normalise)
 
 
-
 def start_objective(spec: TuneSpec, start=None, announce=None) -> tuple[TuneSetup, Any]:
     """:func:`setup` and :func:`train_objective` of ``spec``, the first step's update compiling meanwhile.
 
