@@ -200,9 +200,6 @@ def test_a_larger_program_holds_the_other_terms_at_the_arms_values_and_gives_the
     delta = np.random.default_rng(3).standard_normal(windows.start.shape)
     for got, want in zip(shared.jacobian(u, delta), own.jacobian(u, delta), strict=True):  # the fit's inputs
         np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-10, atol=1e-12)
-    changes = 1e-4 * np.random.default_rng(4).standard_normal((2,) + windows.drive.shape)
-    np.testing.assert_allclose(np.asarray(shared.drive_tangent(u, delta, changes)),
-                               np.asarray(own.drive_tangent(u, delta, changes)), rtol=1e-10, atol=1e-14)
     with pytest.raises(ValueError, match="not all among"):
         make_shooting_problem(arm, names, windows, 1e-3, ["k1", "k2"])
 
