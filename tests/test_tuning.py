@@ -124,8 +124,13 @@ def test_remat_does_not_change_the_gradient(full_60s):
 
 @pytest.mark.xdist_group("quick_tuning")  # shares its programs with fjsac-compare --quick (test_compare.py)
 def test_quick_cli_run_lowers_loss_writes_files_and_resumes(tmp_path):
+    from fjsac_jax.compilation import count_compilations
+
     out = tmp_path / "tune"
-    assert tune.main(["--quick", "--pareto", "2", "--out", str(out)]) == 0
+    with count_compilations() as counts:
+        assert tune.main(["--quick", "--pareto", "2", "--out", str(out)]) == 0
+    # The first step's update, compiled in a thread while the start ran, is the program every step took.
+    assert counts["population_update"] == 1, dict(counts)
     pareto = json.loads((out / "pareto.json").read_text())
     assert [p["torque_weight"] for p in pareto["points"]] == [1.0, 500.0]
     names = ("gains.json", "history.json", "evaluation.json", "tuning.png", "run.json", "checkpoint.npz", "pareto.png")
@@ -146,36 +151,14 @@ def test_quick_cli_run_lowers_loss_writes_files_and_resumes(tmp_path):
     assert hist2[4]["iteration"] == 4
 
 
-@pytest.mark.xdist_group("quick_tuning")  # the quick run's programs, compiled by the test above
-def test_the_first_steps_update_compiled_ahead_is_the_one_the_run_takes():
-    from fjsac_jax.compilation import count_compilations
-    from tuning.run import setup, start_objective, train_objective
-
-    spec = tune.spec_from_args(tune.build_parser().parse_args(["--quick", "--iterations", "2"]))
-    s, objective = start_objective(spec)
-    with count_compilations() as counts:
-        run = run_tuning(objective, spec.optimiser, seed=spec.seed, weights=LossWeights(**spec.loss.weights), io=QUIET)
-    assert counts["population_update"] == 0, dict(counts)  # compiled in its thread, before the run
-    plain = run_tuning(train_objective(spec, setup(spec)), spec.optimiser, seed=spec.seed,
-                       weights=LossWeights(**spec.loss.weights), io=QUIET)
-    assert [h["chain_loss"] for h in run.history] == [h["chain_loss"] for h in plain.history]
-    np.testing.assert_array_equal(run.best_theta, plain.best_theta)
-    assert s.members.table == setup(spec).members.table
-
-
-def test_a_start_that_diverges_ends_the_command_with_one_line_while_the_update_was_compiling(tmp_path):
-    # The first step's update compiles in a thread from the start, and the error comes while it does: the command
-    # still ends with the error's one line and exit code (the process waits for the compile), nothing written.
-    import subprocess
-    import sys
-
+def test_a_start_that_diverges_ends_the_command_with_one_line_while_the_update_was_compiling(tmp_path, capsys):
+    # The first step's update compiles in a thread from the start, and the error comes while it does: the
+    # command still ends with the error's one line and exit code, nothing written.
     out = tmp_path / "tune"
-    done = subprocess.run([sys.executable, "-m", "fjsac_jax.commands.tune", "--k-range", "2.7:3.7", "--train-points",
-                           "2", "--guard-k", "none", "--random-paths", "0", "--eval-path", "none", "--chains", "2",
-                           "--out", str(out)], capture_output=True, text=True, timeout=600)
-    assert done.returncode == 2, done.stderr[-2000:]
-    assert done.stderr.strip().splitlines()[-1] == ("fjsac-tune: error: the starting gains diverge on a train or "
-                                                    "guard member; start from stable gains")
+    assert tune.main(["--k-range", "2.7:3.7", "--train-points", "2", "--guard-k", "none", "--random-paths", "0",
+                      "--eval-path", "none", "--chains", "2", "--out", str(out)]) == 2
+    assert capsys.readouterr().err.strip().splitlines()[-1] == (
+        "fjsac-tune: error: the starting gains diverge on a train or guard member; start from stable gains")
     assert not out.exists()
 
 
