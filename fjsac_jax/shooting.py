@@ -276,7 +276,6 @@ def make_shooting_problem(base: PlantParams, names: list[str], windows: Windows,
     others = [n for n in program if n not in names]
     held = np.zeros(len(program))
     held[[program.index(n) for n in others]] = to_internal(others, [physical_value(base, n) for n in others])
-
     whole = names == program
 
     def full(u):  # the program's parameters: the fitted ones from u, the rest at the base's values
