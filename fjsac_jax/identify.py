@@ -70,6 +70,11 @@ MAX_REWEIGHTINGS = 3
 WINDOWS = (3.0, 6.0, 12.0, 24.0, 48.0)
 #: Blocks of the log [s] that the replay's standard errors take as independent.
 BLOCK_S = 4.0
+#: Blocks of the log [s] that the motors' friction estimate takes as independent: a few times the 0.3 s
+#: smoothing of its signals, the residual's correlation length. Longer blocks are fewer clusters and their
+#: errors came out low (4 s: 0.66 of the estimates' spread over twenty disturbed logs, 1 s: 0.83;
+#: ``docs/transmission.md``).
+FRICTION_BLOCK_S = 1.0
 #: The motors' friction is read where the path's motor rate stays above this over the smoothing
 #: window [rad/s]: at a reversal the loop's noise and disturbance make the rate dither faster than
 #: a 100 Hz log shows, and the logged sign there overstates the friction's swing (a 1–2 % low
@@ -464,7 +469,7 @@ def motor_friction_iv(plant: PlantParams, log: RunLog, trajectory: Trajectory, s
     other terms, since a friction that flips sign at a reversal is smoothed by it too. The samples whose
     smoothing window holds a desired motor rate below ``reversal_rate`` (:data:`REVERSAL_RATE`) are left
     out: the path's own reversals, chosen by the instrument, not by the noisy rate. Standard errors are
-    cluster-robust over :data:`BLOCK_S` blocks. Returns None where the log lacks what it needs (as
+    cluster-robust over :data:`FRICTION_BLOCK_S` blocks. Returns None where the log lacks what it needs (as
     :func:`equation_error_start`), where the path gives no instrument (a motor it does not move) or
     where the signals are not finite.
     """
@@ -493,7 +498,7 @@ def motor_friction_iv(plant: PlantParams, log: RunLog, trajectory: Trajectory, s
     instrument = smoothed(-np.tanh(desired / v_s))
     if not (np.all(np.isfinite(instrument)) and np.all(np.isfinite(regressor)) and np.all(np.isfinite(force))):
         return None  # a path the arm cannot reach, or a log with gaps
-    blocks = np.floor(np.asarray(log.t, float)[half:half + q.shape[0]] / BLOCK_S).astype(int)
+    blocks = np.floor(np.asarray(log.t, float)[half:half + q.shape[0]] / FRICTION_BLOCK_S).astype(int)
     # The slowest desired rate over each smoothed sample's window (the windows of the 'valid' smoothing).
     slowest = np.lib.stride_tricks.sliding_window_view(np.abs(desired), len(value_row), axis=0).min(axis=-1)
     values, errors, corr = np.zeros(2), np.zeros(2), np.zeros(2)
