@@ -10,7 +10,7 @@ and the rest refitted, until every kept term passes. The test is one-sided, sinc
 under a lossless arm a term's z is about standard normal or narrower (its spread was 0.51 over
 120 link-side tests on disturbed-loop logs, none above 2.5), so a term passes by chance with
 probability at most 1.3e-3 at 3 SE. The motors' Coulomb friction, tested from the motor
-equation with errors of its own (their null spread 1.19), keeps the stricter
+equation with errors of its own (their null spread 1.17), keeps the stricter
 :data:`Z_KEEP_MOTOR` (``docs/transmission.md``).
 """
 
