@@ -4,7 +4,7 @@
 :data:`ARMS` (k = 420 / 560 N·m/rad, a 0.5 kg payload, and the §1b terms named there), a 60 s log
 of the square with ``fjsac-simulate`` on the loop of the README's section 3 without its in-loop
 noise (500 Hz, one period of delay, 30 N·m limits, ``docs/log_gains.json``; 100 Hz samples, the
-README's log noise, ``--log-rate`` for other rates; ``--in-loop-noise`` adds the README's in-loop
+README's log noise, ``--log-rate`` and ``--log-noise`` for others; ``--in-loop-noise`` adds the README's in-loop
 noise and disturbance at the motors), runs ``fjsac-identify`` with the loop flags and its defaults
 (the terms the log supports are selected), and records the estimates, the terms kept with every
 tested term's z, the warnings and the time. Log seeds 11, 12, ... (one per arm and seed;
@@ -57,15 +57,16 @@ def run(command: list[str]) -> subprocess.CompletedProcess:
 
 
 def identify(arm: dict, seed: int, folder: Path, extra: list[str], in_loop: list[str] = (),
-             log_rate: int = 100) -> dict:
-    """The log of ``arm`` with ``seed`` (``log_rate`` samples a second) and the default fit's report.
+             log_rate: int = 100, log_noise: str = LOG_NOISE) -> dict:
+    """The log of ``arm`` with ``seed`` (``log_rate`` samples a second, ``log_noise``) and the default fit's report.
 
     The report's estimates, kept terms, warnings and time.
     """
     plant = folder / "arm.json"
     plant.write_text(json.dumps({**BASE, **arm}))
+    noise = ["--log-noise", log_noise] if log_noise != "none" else []
     run(["fjsac-simulate", "--plant", str(plant), "--gains", str(GAINS), *LOOP, *in_loop, "--seed", str(seed), "--log",
-         str(folder / "run.csv"), "--log-rate", str(log_rate), "--log-noise", LOG_NOISE, "--out", str(folder / "sim")])
+         str(folder / "run.csv"), "--log-rate", str(log_rate), *noise, "--out", str(folder / "sim")])
     t0 = time.perf_counter()
     run(["fjsac-identify", "--log", str(folder / "run.csv"), "--gains", str(GAINS), *LOOP, *extra, "--out",
          str(folder / "id")])
@@ -113,6 +114,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="run the arm's loop with the README's in-loop noise and 0.5 N·m disturbance at the motors")
     p.add_argument("--log-rate", type=int, default=100,
                    help="the log's samples per second (default 100; --append needs the saved study's)")
+    p.add_argument("--log-noise", default=LOG_NOISE,
+                   help=f"fjsac-simulate --log-noise, or none (default {LOG_NOISE}; --append needs the saved study's)")
     p.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS), metavar="ARM",
                    help="which arms (default all): " + "; ".join(ARMS))
     p.add_argument("--out", default=str(HERE / "transmission_identification.json"))
@@ -121,8 +124,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.append and Path(args.out).exists():
         before = json.loads(Path(args.out).read_text())
         if before["select"] != args.select or before.get("in_loop", []) != (IN_LOOP if args.in_loop_noise else []) \
-                or before.get("log_rate", 100) != args.log_rate:
-            p.error(f"--append: {args.out} was made with other --select / --in-loop-noise / --log-rate settings")
+                or before.get("log_rate", 100) != args.log_rate or before["log_noise"] != args.log_noise:
+            p.error(f"--append: {args.out} was made with other --select / --in-loop-noise / --log-rate / --log-noise "
+                    "settings")
         results = before["results"]
     lines = ["| the arm's transmission | k1 | k2 | payload | terms kept (estimate ± SE) | the report | time |",
              "|---|---|---|---|---|---|---|"]
@@ -138,12 +142,12 @@ def main(argv: list[str] | None = None) -> int:
                 folder = Path(tmp) / f"{i}_{s}"
                 folder.mkdir()
                 result = identify(arm, 11 + s, folder, ["--select", args.select], IN_LOOP if args.in_loop_noise else [],
-                                  args.log_rate)
+                                  args.log_rate, args.log_noise)
                 results[name].append(result)
                 lines.append(row(name, arm, result))
                 print(lines[-1], flush=True)
     coverage = {name: coverage_table(ARMS[name], runs) for name, runs in results.items() if len(runs) > 2}
-    Path(args.out).write_text(json.dumps({"arms": ARMS, "base": BASE, "loop": LOOP, "log_noise": LOG_NOISE,
+    Path(args.out).write_text(json.dumps({"arms": ARMS, "base": BASE, "loop": LOOP, "log_noise": args.log_noise,
                                           "log_rate": args.log_rate, "in_loop": IN_LOOP if args.in_loop_noise else [],
                                           "select": args.select, "results": results, "coverage": coverage},
                                          indent=1) + "\n")
