@@ -71,9 +71,9 @@ WINDOWS = (3.0, 6.0, 12.0, 24.0, 48.0)
 #: Blocks of the log [s] that the replay's standard errors take as independent.
 BLOCK_S = 4.0
 #: Blocks of the log [s] that the motors' friction estimate takes as independent: a few times the 0.3 s
-#: smoothing of its signals, the residual's correlation length. Longer blocks are fewer clusters and their
-#: errors came out low (4 s: 0.66 of the estimates' spread over twenty disturbed logs, 1 s: 0.83;
-#: ``docs/transmission.md``).
+#: smoothing of its signals (its default), the residual's correlation length. Longer blocks are fewer
+#: clusters and their errors came out low (joint 2's over twenty disturbed logs: 0.68 of the estimates'
+#: spread with 4 s blocks, 0.84 with 1 s; ``docs/transmission.md``).
 FRICTION_BLOCK_S = 1.0
 #: The motors' friction is read where the path's motor rate stays above this over the smoothing
 #: window [rad/s]: at a reversal the loop's noise and disturbance make the rate dither faster than
