@@ -184,6 +184,29 @@ def make_problem(base: PlantParams, names: list[str], run: LoggedRun) -> Problem
     Raises:
         ValueError: for bad names or inputs (as :func:`fjsac_jax.simulate`).
     """
+    names, base, replay, replayed = _replayed(base, names, run)
+
+    def columns(u):
+        return replayed(u, None)
+
+    return Problem(names, base, replay, jax.jit(columns), jax.jit(_forward_jacobian(columns)),
+                   jax.jit(jax.vmap(columns)))
+
+
+def replay_at_delays(base: PlantParams, names: list[str], run: LoggedRun,
+                     most: int) -> tuple[Replay, Callable]:
+    """The replay of :func:`make_problem` for every delay up to ``most`` periods in one program.
+
+    Returns:
+        ``(replay, columns)``: the log's samples, and the jitted ``(u, delay) -> ((N, C) simulated,
+        diverged)`` with the loop's delay ``delay`` (a value, 0…``most``) in place of ``run``'s.
+    """
+    _, _, replay, replayed = _replayed(base, names, run._replace(loop=run.loop.replace(delay=most)))
+    return replay, jax.jit(replayed)
+
+
+def _replayed(base: PlantParams, names: list[str], run: LoggedRun):
+    """The checked names and base plant, the log's replay, and ``(u, delay) -> (simulated columns, diverged)``."""
     names = check_fit_names(names)
     base = validate_plant(base)
     log, loop, dt = run.log, run.loop, run.dt
@@ -197,13 +220,13 @@ def make_problem(base: PlantParams, names: list[str], run: LoggedRun) -> Problem
     static = static_config(config, realistic=realistic, plant=None if sets_losses(names) else base)
     replay = make_replay(log, dt)
 
-    def columns(u):
+    def replayed(u, delay):
         plant = plant_with(base, names, from_internal(names, u))
-        r = rollout(System(plant, gains, reference, trajectory, config.dt, config.divergence_bound, settings), static)
+        r = rollout(System(plant, gains, reference, trajectory, config.dt, config.divergence_bound, settings,
+                           delay), static)
         return simulated_columns(r, replay), r.diverged
 
-    return Problem(names, base, replay, jax.jit(columns), jax.jit(_forward_jacobian(columns)),
-                   jax.jit(jax.vmap(columns)))
+    return names, base, replay, replayed
 
 
 def _forward_jacobian(columns: Callable) -> Callable:

@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from .identify import LoggedRun, make_problem, to_internal
+from .identify import LoggedRun, replay_at_delays, to_internal
 from .logs import RunLog
 from .loop import LoopSpec
 from .params import PlantParams
@@ -78,14 +78,16 @@ def replay_check(base: PlantParams, names: list[str], values: np.ndarray, run: L
     """
     candidates = []
     u = to_internal(names, np.asarray(values, float))
-    for delay in (delays if delays is not None else (run.loop.delay,)):
-        problem = make_problem(base, names, run._replace(loop=run.loop.replace(delay=delay)))
-        sim, diverged = (np.asarray(a) for a in problem.columns(u))
-        res = sim - problem.replay.measured
+    delays = delays if delays is not None else (run.loop.delay,)
+    # One program for every candidate: the buffer sized for the longest delay, the delay a value.
+    replay, columns = replay_at_delays(base, names, run, max(delays))
+    for delay in delays:
+        sim, diverged = (np.asarray(a) for a in columns(u, np.int32(delay)))
+        res = sim - replay.measured
         rms = np.sqrt(np.mean(res**2, axis=0))
         score = math.inf if bool(diverged) else float(np.mean(np.log(np.maximum(rms, 1e-300))))
         candidates.append({"delay": delay, "score": score, "diverged": bool(diverged),
-                           "residual_rms": dict(zip(problem.replay.columns, rms.tolist(), strict=True))})
+                           "residual_rms": dict(zip(replay.columns, rms.tolist(), strict=True))})
     best = min(candidates, key=lambda c: c["score"])
     return {"candidates": candidates, "best": best["delay"]}
 

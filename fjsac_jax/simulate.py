@@ -83,7 +83,19 @@ def prepare_member(system: System, static: Static) -> tuple[System, LoopState]:
     trajectory = trajectory._replace(waypoints=waypoints, times=times)
     gains = gains._replace(k_v=jnp.broadcast_to(gains.k_v, (2,)))
     state = initial_state(plant, trajectory, static.controller, dtype, static.delay if static.realistic else None)
-    return System(plant, gains, reference, trajectory, dt, bound, system.loop), state
+    delay = None if system.delay is None else _checked_delay(system.delay, static)
+    return System(plant, gains, reference, trajectory, dt, bound, system.loop, delay), state
+
+
+def _checked_delay(delay, static: Static) -> jax.Array:
+    """A delay given as a value (int32), checked where concrete: 0…the static delay, on the sampled loop."""
+    if not is_traced(delay):
+        d = np.asarray(delay)
+        most = static.delay if static.realistic else 0
+        if d.shape != () or not np.issubdtype(d.dtype, np.integer) or not 0 <= int(d) <= most:
+            raise ValueError(f"System.delay must be a whole number of periods from 0 to the static delay "
+                             f"({most}, which sizes the measurement buffer), got {d.tolist()}")
+    return jnp.asarray(delay, jnp.int32)
 
 
 def _loop_inputs(loop: LoopSettings | None, key: jax.Array | None, static: Static, size: int | None = None):
@@ -127,7 +139,7 @@ def prepare_batch(system: System, static: Static, gains_batched: bool) -> tuple[
         return prepare_member(system._replace(plant=plant, gains=gain, trajectory=path, loop=None), static)
 
     prepared, states = jax.vmap(
-        member, in_axes=(0, g_axis, p_axis), out_axes=(System(0, g_axis, None, p_axis, None, None, None), 0),
+        member, in_axes=(0, g_axis, p_axis), out_axes=(System(0, g_axis, None, p_axis, None, None, None, None), 0),
     )(system.plant, system.gains, system.trajectory)
     gains = batch_last(prepared.gains) if gains_batched else prepared.gains
     trajectory = batch_last(prepared.trajectory) if p_axis is not None else prepared.trajectory

@@ -91,8 +91,12 @@ def _ideal_interface() -> _Interface:
     return _Interface(sense, lambda tau: checkpoint_name(tau, TORQUE), lambda tau, d: tau)
 
 
-def _sampled_interface(loop, dtype) -> _Interface:
-    """The sampled loop (:mod:`fjsac_jax.loop`): noisy delayed measurements, clipped torques, a disturbance."""
+def _sampled_interface(loop, dtype, slots: int, delay: jax.Array | None) -> _Interface:
+    """The sampled loop (:mod:`fjsac_jax.loop`): noisy delayed measurements, clipped torques, a disturbance.
+
+    The buffer keeps the last ``slots + 1`` instants' measurements, the oldest first; the controller
+    reads the oldest, or with ``delay`` (a value, at most ``slots``) the one ``delay`` periods old.
+    """
     scale = jnp.stack([loop.noise_pos, loop.noise_pos, loop.noise_vel, loop.noise_vel,
                        loop.noise_motor_vel, loop.noise_motor_vel]).astype(dtype)
 
@@ -102,7 +106,8 @@ def _sampled_interface(loop, dtype) -> _Interface:
         # rather than q, so the delayed Jacobian costs no second sin/cos), q̇ and the noisy q̇_m.
         measured = jnp.concatenate([y + nu[:4], jnp.stack(jac), x[2:4], x[6:8] + nu[4:]])
         buffer = jnp.concatenate([state.buffer[1:], measured[None]])
-        seen = buffer[0]  # the measurement `delay` control periods old
+        # The measurement `delay` control periods old.
+        seen = buffer[0] if delay is None else jax.lax.dynamic_index_in_dim(buffer, slots - delay, keepdims=False)
         return Measurement(seen[0:4], tuple(seen[4:8]), seen[8:10], seen[10:12]), buffer
 
     def at_plant(tau, d):
@@ -132,7 +137,8 @@ def make_period(system: System, static: Static):
     """
     dt, record_gains = system.dt, static.record_gains
     controller = make_controller(system.gains, static.controller, dt * static.control_every, system.reference)
-    io = _sampled_interface(system.loop, dt.dtype) if static.realistic else _ideal_interface()
+    io = _sampled_interface(system.loop, dt.dtype, static.delay, system.delay) if static.realistic \
+        else _ideal_interface()
 
     def held_step(x, y, t, u_m, tau, disturbance, status, extra_ok=True):
         return plant_step(system, x, y, t, u_m, io.at_plant(tau, disturbance), controller, status, extra_ok,

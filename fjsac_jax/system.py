@@ -23,6 +23,10 @@ class System(NamedTuple):
     The arm, its gains, the reference model, the desired path, the integration step, the
     divergence bound, and the sampled loop's noise, disturbance and limits (``loop``, None on
     the ideal loop). Inside a batch the batched parts carry the batch on their last axis.
+
+    ``delay`` (the sampled loop's, in control periods; shared by a batch) is the measurement
+    delay as a value: one program then runs every delay up to the static one, which sizes the
+    measurement buffer (:class:`Static`). None: the static delay.
     """
 
     plant: PlantParams
@@ -32,6 +36,7 @@ class System(NamedTuple):
     dt: jax.Array
     bound: jax.Array
     loop: LoopSettings | None = None
+    delay: jax.Array | None = None
 
 
 class Layout(NamedTuple):

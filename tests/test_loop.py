@@ -9,9 +9,10 @@ import numpy as np
 import pytest
 
 import fjsac_jax as fj
+from fjsac_jax.compilation import count_compilations
 from fjsac_jax.loop import LoopSettings
 from fjsac_jax.numpy_reference import reference_simulate
-from fjsac_jax.simulate import _rollout_jit, prepare
+from fjsac_jax.simulate import _rollout_jit, prepare, rollout
 from fjsac_jax.stability import sampling_limit
 from fjsac_jax.system import System, static_config
 from tuning.aggregate import Aggregation
@@ -90,6 +91,31 @@ def test_sampled_control_with_delay_and_everything_on_matches_the_reference(peri
     # Zero-order hold: the torque changes only at the control instants.
     tau = np.asarray(r.tau).reshape(-1, config.control_every, 2)
     np.testing.assert_array_equal(tau, np.broadcast_to(tau[:, :1], tau.shape))
+
+
+@pytest.mark.xdist_group("loop")
+def test_a_delay_given_as_a_value_runs_each_delay_up_to_the_buffers_in_one_program():
+    """System.delay: one program (the buffer sized for two periods) runs delays 0, 1 and 2 as the reference does."""
+    settings = {**NOISE, **LIMIT}
+    key = jax.random.PRNGKey(12)
+    config = fj.SimConfig(duration=DURATION, control_period=2e-3, delay=2)
+    gains = fj.paper_gains()._replace(k_v=30.0)
+    plant, g, trajectory, reference = prepare(fj.default_plant(K), gains, config, None, None)
+    system = System(plant, g, reference, trajectory, config.dt, config.divergence_bound, fj.loop_settings(**settings))
+
+    @jax.jit
+    def delayed(system_, key_):
+        return rollout(system_, static_config(config), key_)
+
+    with count_compilations() as counts:
+        for delay in (0, 1, 2):
+            r = delayed(system._replace(delay=np.int32(delay)), key)
+            assert not bool(r.diverged)
+            _agree(r, _reference(settings, key, control_every=2, delay=delay, gains=gains))
+    assert counts["delayed"] == 1, dict(counts)
+    for bad in (3, -1, 1.0):  # checked where concrete, before anything runs
+        with pytest.raises(ValueError, match="System.delay must be a whole number of periods from 0 to the static"):
+            rollout(system._replace(delay=np.asarray(bad)), static_config(config), key)
 
 
 @pytest.mark.xdist_group("loop")

@@ -499,6 +499,8 @@ def _loop_check(base, names, values, run, auto):
     # The neighbouring delays too: a stated delay that the log contradicts is warned about.
     near = tuple(d for d in AUTO_DELAYS if abs(d - stated.delay) <= 1)
     delays = near if stated.delay in near else (stated.delay,)
+    log("the closed-loop replay on the fitted arm, delay " + ", ".join(map(str, delays)) + " period(s)"
+        + (" (the stated one and its neighbours)" if len(delays) > 1 else ""))
     return replay_check(base, names, values, run, delays), stated
 
 
