@@ -163,8 +163,8 @@ def main() -> None:
                    help="also fit each run's log without its sensors' noise (what the splines and the model cost)")
     p.add_argument("--gains", default=None, help="gains JSON (default: a fresh fjsac-tune's, else the paper's "
                    "with K_v = 15)")
-    p.add_argument("--arms", nargs="+", default=list(ARMS))
-    p.add_argument("--loops", nargs="+", default=list(LOOPS))
+    p.add_argument("--arms", nargs="+", default=list(ARMS), choices=list(ARMS))
+    p.add_argument("--loops", nargs="+", default=list(LOOPS), choices=list(LOOPS))
     p.add_argument("--replay", type=int, default=3, help="logs per case also fitted by the closed-loop replay")
     p.add_argument("--windows", nargs="*", type=float, default=[], help="other window lengths to compare [s]")
     p.add_argument("--out", default="results/identification_study")
@@ -181,13 +181,13 @@ def main() -> None:
         for loop_name in args.loops:
             seeds = list(range(args.first_seed, args.first_seed + args.seeds))
             logs, loop, cleans = make_logs(ARMS[arm_name], loop_name, gains, seeds, rate=args.log_rate,
-                                              losses=losses)
+                                           losses=losses)
             t0 = time.perf_counter()
             fits = [shoot(log, terms=terms) for log in logs]
             seconds = (time.perf_counter() - t0) / len(logs)
             for r in summarise(truth, fits, f"shooting {WINDOW_S:g} s", names):
                 rows.append({"arm": arm_name, "loop": loop_name, "seconds_per_fit": seconds, **r})
-            if args.shuffle and float(loop[2] and loop[2]["noise_pos"] or 0) > 0:
+            if args.shuffle and (loop[2] or {}).get("noise_pos", 0.0) > 0:  # x, y as the controller measured them
                 mixed = [shoot(shuffled(log, clean, seed), terms=terms)
                          for log, clean, seed in zip(logs, cleans, seeds, strict=True)]
                 for r in summarise(truth, mixed, f"shooting {WINDOW_S:g} s, position noise shuffled", names):
