@@ -38,6 +38,7 @@ from fjsac_jax.identify import (  # noqa: E402
 )
 from fjsac_jax.logs import RunLog  # noqa: E402
 from fjsac_jax.loopcheck import replay_check, replay_explains, replay_rejected  # noqa: E402
+from fjsac_jax.named import physical_value  # noqa: E402
 from fjsac_jax.shooting import WINDOW_S, fit_shooting, make_shooting_problem, make_windows  # noqa: E402
 from fjsac_jax.versions import versions  # noqa: E402
 
@@ -56,14 +57,18 @@ LOOPS = {
 }
 
 
-def make_logs(arm, loop_name: str, gains, seeds: list[int], duration: float = 60.0, rate: float = 100.0,
-              losses: dict | None = None):
+def true_plant(arm_name: str):
+    """The arm ``arm_name`` names: its stiffnesses and payload (:data:`ARMS`) and its §1b terms (:data:`LOSSES`)."""
+    k1, k2, payload = ARMS[arm_name]
+    return fj.default_plant(stiffness=np.array([k1, k2]), payload_mass=payload)._replace(
+        **{k: np.asarray(v, float) for k, v in LOSSES.get(arm_name, {}).items()})
+
+
+def make_logs(plant, loop_name: str, gains, seeds: list[int], duration: float = 60.0, rate: float = 100.0):
     """One log per seed: the loop's own draws from the seed's key, the log noise from a NumPy generator."""
     period, delay, settings = LOOPS[loop_name]
     config = fj.SimConfig(duration=duration + 0.01, control_period=period, delay=delay)
     loop = None if settings is None else fj.loop_settings(**settings)
-    plant = fj.default_plant(stiffness=np.array(arm[:2]), payload_mass=arm[2])._replace(
-        **{k: np.asarray(v, float) for k, v in (losses or {}).items()})
     plants = fj.stack_plants([plant] * len(seeds))
     keys = np.stack([np.asarray(jax.random.PRNGKey(s)) for s in seeds])
     batch = fj.simulate_batch(plants, gains, config, loop=loop, key=keys if loop is not None else None)
@@ -175,13 +180,12 @@ def main() -> None:
     rows, started = [], time.perf_counter()
     for arm_name in args.arms:
         terms = LINK_TERMS.get(arm_name, [])
-        losses = LOSSES.get(arm_name, {})
-        truth = list(ARMS[arm_name]) + [losses[t[:-1]][int(t[-1]) - 1] for t in terms]
         names = NAMES + terms
+        plant = true_plant(arm_name)
+        truth = [physical_value(plant, n) for n in names]
         for loop_name in args.loops:
             seeds = list(range(args.first_seed, args.first_seed + args.seeds))
-            logs, loop, cleans = make_logs(ARMS[arm_name], loop_name, gains, seeds, rate=args.log_rate,
-                                           losses=losses)
+            logs, loop, cleans = make_logs(plant, loop_name, gains, seeds, rate=args.log_rate)
             t0 = time.perf_counter()
             fits = [shoot(log, terms=terms) for log in logs]
             seconds = (time.perf_counter() - t0) / len(logs)
@@ -196,7 +200,7 @@ def main() -> None:
                 exact = [shoot(clean, terms=terms) for clean in cleans]
                 for r in summarise(truth, exact, f"shooting {WINDOW_S:g} s, the same runs logged without noise", names):
                     rows.append({"arm": arm_name, "loop": loop_name, **r})
-            if losses:  # the replay and the default's refinement are for SPEC §1 arms
+            if terms:  # the replay and the default's refinement are for SPEC §1 arms
                 print(f"{arm_name} {loop_name}: done ({time.perf_counter() - started:.0f} s)", flush=True)
                 write_tables(out, rows, args)
                 continue
