@@ -73,11 +73,28 @@ def _grad_setup(batch: int, duration: float, dtype: str, remat: bool):
     return obj, param.init(), LossWeights()
 
 
+def peak_rss_mb() -> float:
+    """This process's peak resident memory [MB], from its own start.
+
+    Linux's ``ru_maxrss`` is inherited through ``fork`` and kept across ``exec``: a probe started by
+    a parent holding 5 GB would report 5 GB whatever it used itself. The kernel's ``VmHWM`` belongs to
+    the process's own address space, new at ``exec``; ``ru_maxrss`` where it is not available.
+    """
+    try:
+        with open("/proc/self/status") as status:
+            for line in status:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def memory_probe(batch: int, remat: bool, duration: float, dtype: str) -> dict[str, float]:
     """Run in a fresh process: one value_and_grad, report peak RSS."""
     obj, theta, w = _grad_setup(batch, duration, dtype, remat)
     _block(obj.value_and_grad(theta, w))
-    return {"peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+    return {"peak_rss_mb": peak_rss_mb()}
 
 
 def sweep_probe(points: int) -> dict[str, float]:
@@ -89,7 +106,7 @@ def sweep_probe(points: int) -> dict[str, float]:
     first = fj.sweep(plants, fj.paper_gains(), chunk_size=chunk).seconds
     res = fj.sweep(plants, fj.paper_gains(), chunk_size=chunk)
     return {"points": points, "seconds": res.seconds, "runs_per_second": points / res.seconds,
-            "first_call_seconds": first, "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+            "first_call_seconds": first, "peak_rss_mb": peak_rss_mb()}
 
 
 def run_sweep_scaling(points: list[int], out: Path) -> list[dict[str, float]]:

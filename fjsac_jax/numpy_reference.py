@@ -116,16 +116,18 @@ def reference_simulate(
         s1, s2 = shaft(0, q1, w1, p1, v1), shaft(1, q2, w2, p2, v2)
         f1 = -cq1 - b_link[0] * w1 - s1
         f2 = -cq2 - b_link[1] * w2 - s2
-        inv = np.linalg.inv(np.array([[M11, M12], [M12, M22]]))
-        a1 = inv[0, 0] * f1 + inv[0, 1] * f2
-        a2 = inv[1, 0] * f1 + inv[1, 1] * f2
+        # M [a1, a2] = [f1, f2], M symmetric positive definite: the 2×2 solve by Cramer's rule.
+        det = M11 * M22 - M12 * M12
+        a1 = (M22 * f1 - M12 * f2) / det
+        a2 = (M11 * f2 - M12 * f1) / det
         b1 = (tau1 + s1 - b_motor[0] * v1 - coulomb[0] * math.tanh(v1 / v_s[0])) / jm1
         b2 = (tau2 + s2 - b_motor[1] * v2 - coulomb[1] * math.tanh(v2 / v_s[1])) / jm2
         return a1, a2, b1, b2
 
     def deriv(s, tau, xrd, vrd):
-        q1, q2, w1, w2, p1, p2, v1, v2, mx, my, mvx, mvy = s
-        a1, a2, b1, b2 = accel(q1, q2, w1, w2, p1, p2, tau[0], tau[1], v1, v2)
+        # Python floats: the scalar arithmetic below runs some 3× faster on them than on NumPy scalars.
+        q1, q2, w1, w2, p1, p2, v1, v2, mx, my, mvx, mvy = s.tolist()
+        a1, a2, b1, b2 = accel(q1, q2, w1, w2, p1, p2, float(tau[0]), float(tau[1]), v1, v2)
         ax = omega_n**2 * (xrd[0] - mx) + 2 * zeta * omega_n * (beta * vrd[0] - mvx)
         ay = omega_n**2 * (xrd[1] - my) + 2 * zeta * omega_n * (beta * vrd[1] - mvy)
         return np.array([w1, w2, a1, a2, v1, v2, b1, b2, mvx, mvy, ax, ay])
