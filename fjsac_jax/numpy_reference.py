@@ -125,7 +125,7 @@ def reference_simulate(
         return a1, a2, b1, b2
 
     def deriv(s, tau, xrd, vrd):
-        # Python floats: the scalar arithmetic below runs some 3× faster on them than on NumPy scalars.
+        # Python floats: scalar arithmetic on them is several times cheaper than on NumPy scalars.
         q1, q2, w1, w2, p1, p2, v1, v2, mx, my, mvx, mvy = s.tolist()
         a1, a2, b1, b2 = accel(q1, q2, w1, w2, p1, p2, float(tau[0]), float(tau[1]), v1, v2)
         ax = omega_n**2 * (xrd[0] - mx) + 2 * zeta * omega_n * (beta * vrd[0] - mvx)
