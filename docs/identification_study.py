@@ -200,25 +200,22 @@ def main() -> None:
                 exact = [shoot(clean, terms=terms) for clean in cleans]
                 for r in summarise(truth, exact, f"shooting {WINDOW_S:g} s, the same runs logged without noise", names):
                     rows.append({"arm": arm_name, "loop": loop_name, **r})
-            if terms:  # the replay and the default's refinement are for SPEC §1 arms
-                print(f"{arm_name} {loop_name}: done ({time.perf_counter() - started:.0f} s)", flush=True)
-                write_tables(out, rows, args)
-                continue
-            t0 = time.perf_counter()
-            chosen = [auto(log, gains, loop, shot) for log, shot in zip(logs, fits, strict=True)]
-            seconds = (time.perf_counter() - t0) / len(logs)
-            refined = sum(not hasattr(c, "delta") for c in chosen)
-            for r in summarise(truth, chosen, f"default (refined by the replay on {refined} of {len(logs)})"):
-                rows.append({"arm": arm_name, "loop": loop_name, "seconds_extra_per_fit": seconds, **r})
-            for w in args.windows:
-                for r in summarise(truth, [shoot(log, w) for log in logs], f"shooting {w:g} s"):
-                    rows.append({"arm": arm_name, "loop": loop_name, **r})
-            if args.replay:
+            if not terms:  # the replay and the default's refinement are for SPEC §1 arms
                 t0 = time.perf_counter()
-                fits = [replay(log, gains, loop) for log in logs[: args.replay]]
-                seconds = (time.perf_counter() - t0) / len(fits)
-                for r in summarise(truth, fits, "closed-loop replay"):
-                    rows.append({"arm": arm_name, "loop": loop_name, "seconds_per_fit": seconds, **r})
+                chosen = [auto(log, gains, loop, shot) for log, shot in zip(logs, fits, strict=True)]
+                seconds = (time.perf_counter() - t0) / len(logs)
+                refined = sum(not hasattr(c, "delta") for c in chosen)
+                for r in summarise(truth, chosen, f"default (refined by the replay on {refined} of {len(logs)})"):
+                    rows.append({"arm": arm_name, "loop": loop_name, "seconds_extra_per_fit": seconds, **r})
+                for w in args.windows:
+                    for r in summarise(truth, [shoot(log, w) for log in logs], f"shooting {w:g} s"):
+                        rows.append({"arm": arm_name, "loop": loop_name, **r})
+                if args.replay:
+                    t0 = time.perf_counter()
+                    fits = [replay(log, gains, loop) for log in logs[: args.replay]]
+                    seconds = (time.perf_counter() - t0) / len(fits)
+                    for r in summarise(truth, fits, "closed-loop replay"):
+                        rows.append({"arm": arm_name, "loop": loop_name, "seconds_per_fit": seconds, **r})
             print(f"{arm_name} {loop_name}: done ({time.perf_counter() - started:.0f} s)", flush=True)
             write_tables(out, rows, args)
 
